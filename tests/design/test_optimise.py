@@ -236,7 +236,6 @@ def test_no_delay_plant_meets_the_nominal_targets():
 # (−10 V is far from the hold input) and this structure's switch comes a sample or more late.
 MEASURED_MISSES = {
     "fast-lag": "decelerate ratio 1.67 (0.05 s vs limit 0.03 s)",
-    "slow-lag": "decelerate ratio 1.39 (0.25 s vs limit 0.18 s)",
     "integer-delay": "decelerate ratio 1.43 (0.10 s vs limit 0.07 s)",
 }
 
@@ -271,3 +270,35 @@ def test_robust_uses_the_grid_and_bounds_the_worst_overshoot(robust_result):
 @pytest.mark.xfail(reason="measured worst step settling ratio 4.88 over the grid (target 4)", strict=True)
 def test_robust_worst_settling_ratio_is_at_most_4(robust_result):
     assert robust_result.verification.worst()["step"]["settling_ratio"] <= 4.0
+
+
+# ---------------------------------------------------------------------------------------------
+# The CMA-ES objective agrees with the exact-loop judgement
+
+
+def test_violation_is_at_most_1_exactly_when_every_window_meets_its_target():
+    windows = opt._windows([PAPER_MODEL], TS, -10.0, 10.0, 0.3, False)
+    holds = opt._rest_points([PAPER_MODEL], 0.3)
+    rng = np.random.default_rng(5)
+    base = PidnnController.from_pid(*opt.kuhn_gains(PAPER_MODEL), sample_time_s=TS).weights
+    good = np.array([8.27, -8.85, 0.0221, -0.0221, 19.8, -54.1, 0.989, 11.23, 0.194])  # a pidnn-opt result
+    cand = np.vstack([base * np.exp(0.5 * rng.standard_normal((300, 9))),
+                      good * np.exp(0.01 * rng.standard_normal((300, 9)))])
+    cand[:, 3] = -cand[:, 2]
+    batch = lambda c, w: opt._pidnn_batch(c, w, LIMITS)  # noqa: E731
+    viol = opt._violations(batch, cand, windows, holds, LIMITS)
+    met = opt._can_rest(cand, holds, LIMITS)
+    for win in windows:
+        y, _, feasible = batch(cand, win)
+        settle, over, _ = opt._window_score(y, feasible, win, TS)
+        met &= settle <= win.target_k
+        if win.overshoot_target is not None:
+            met &= over <= win.overshoot_target
+    assert 0 < met.sum() < met.size  # both kinds are present, so the comparison can fail
+    assert np.array_equal(viol <= 1.0, met)
+
+
+def test_cma_parameters_map_back_to_the_same_weights():
+    w = np.array([8.27, -8.85, 0.0221, -0.0221, 19.8, -54.1, 0.989, 11.23, -0.194])
+    back = opt._pidnn_from_free(opt._pidnn_to_free(w))[0]
+    assert np.allclose(back, w, rtol=1e-12, atol=0.0) and back[3] == -back[2]
