@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     nn_wall = time.perf_counter() - t
     nn_nom = nn.verification.nominal()
     ok, misses = _nominal_verdict(nn_nom)
-    print(f"pidnn-opt: {nn_wall:.2f} s wall (IPOPT {nn.solve_time_s:.2f} s, pre-search {nn.presearch_time_s:.2f} s, "
+    print(f"pidnn-opt: {nn_wall:.2f} s wall (CMA-ES {nn.cma_time_s:.2f} s, IPOPT {nn.solve_time_s:.2f} s, pre-search {nn.presearch_time_s:.2f} s, "
           f"{nn.iterations} iterations, {nn.status}, start {nn.start}); target < 10 s: ratio {nn_wall / 10.0:.2f}")
     print("\n".join(_segment_table("pidnn-opt (verified, full scenarios)", nn_nom)))
     print("  targets met" if ok else "  targets missed: " + "; ".join(misses))

@@ -92,20 +92,22 @@ class _Run:
 
 def minimise(fn: Callable[[np.ndarray], np.ndarray], starts: Sequence[np.ndarray], sigma0: float,
              generations: int, rng: np.random.Generator, popsize: int | None = None,
-             f_stop: float = -math.inf, sigma_min: float = 1e-6) -> list[CmaResult]:
+             f_stop: float = -math.inf, sigma_min: float = 1e-6, stop_all: bool = False) -> list[CmaResult]:
     """Minimise ``fn`` (rows of an (m, n) array -> m values; inf/nan count as worst) from each start.
 
     The runs are independent but advance in lockstep, each generation's populations evaluated in
     one call of ``fn`` (a vectorised loop simulation costs little more for 64 rows than for 32).
     A run stops after ``generations``, once its best value is ≤ ``f_stop``, or when its step
     size collapses below ``sigma_min`` (converged) or explodes (the objective is flat there).
+    ``stop_all``: every run stops as soon as one of them reaches ``f_stop`` (when any answer
+    that good is all the caller needs).
     """
     x0s = [np.asarray(x, dtype=float) for x in starts]
     f0 = np.asarray(fn(np.array(x0s)), dtype=float) if x0s else np.zeros(0)
     runs = [_Run(x, sigma0, popsize, float(f)) for x, f in zip(x0s, f0)]
     for _ in range(generations):
         live = [r for r in runs if not r.stopped and r.best_f > f_stop]
-        if not live:
+        if not live or (stop_all and any(r.best_f <= f_stop for r in runs)):
             break
         pops = [r.ask(rng) for r in live]
         f = np.asarray(fn(np.vstack(pops)), dtype=float)

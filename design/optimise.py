@@ -27,22 +27,36 @@ L ±30 %, or the identified 95 % intervals) plus the nominal model's other windo
 ≤ 4 % (target 5 %), aim 3.5 × each model's limit (target 4), and the worst model's cost
 minimised in epigraph form (min τ s.t. J_i ≤ τ).
 
-Search, then IPOPT, then polish
--------------------------------
+Search, CMA-ES, IPOPT, polish
+-----------------------------
 This problem has many poor local optima (a saturated neuron has no gradient; many weight sets
-give nearly the same trajectory), so IPOPT starts from the best two of 20 000 (robust: 3 000)
-random weight sets drawn log-uniformly around the Kuhn mapping (which is candidate 0), each
-scored on the exact hard-saturation loop in numpy, vectorised over candidates and models, by
-its worst settling time relative to the target (≤ 1: every window met its target) plus
-overshoot penalties; nominal designs also simulate the load window to the end of its 5 s
-segment and count a steady-state error there above 0.45 RPM (target 0.5) as a miss of the same
-kind (|sse| / 0.45 RPM), because a slow plant's integral tail can sit inside the ±2 % band for
-seconds (measured: slow-lag plant, 2.5 RPM before this check, 0.43 RPM with it). IPOPT
-(see :mod:`design._casadi`) stops at its iteration limit on this problem, so the answer of
-each continuation stage is scored on the exact loop, and the best — or the start, if IPOPT
-made it worse there — is polished by a few rounds of random multiplicative perturbations
-scored the same way. Up to three such rounds run with fresh
-candidates (robust: always three, one start each), stopping once every window meets its target.
+give nearly the same trajectory), so each round goes:
+
+1. *Pre-search.* 20 000 (robust: 3 000) random weight sets drawn log-uniformly around the Kuhn
+   mapping (which is candidate 0), each simulated on the exact hard-saturation loop in numpy,
+   vectorised over candidates and models.
+2. *CMA-ES* (:mod:`design.cmaes`, nominal designs only), from the two best distinct sets, on
+   :func:`_violations`: per window the largest |e| / band from the target sample on, overshoot /
+   its target, and the load segment's |sse| / 0.45 RPM; the worst over windows, ≤ 1 exactly
+   when every target is met (a test checks this against the exact judgement). Unlike the
+   settling time it is continuous in the weights, so the search can follow it; the two runs
+   stop together once one is ≤ 0.95, or after 150 generations of 32. Measured on the slow-lag
+   test plant: decelerate ratio 1.39 without this stage, 1.28 with it (every target met). It is
+   off for ``robust``: there its runs end at an excess of 1.07-1.09 from every start tried (the
+   same P-neuron weights each time), IPOPT and the polish then reach a worst ratio of 4.83 against
+   4.88 without it, and it costs about 80 s against the 60 s target.
+3. *IPOPT* (see :mod:`design._casadi`) from each CMA-ES answer (robust: from the pre-search's
+   best). It stops at its iteration limit on this problem, so the answer of each continuation
+   stage is scored on the exact loop by its worst settling time relative to the target (≤ 1:
+   every window met its target) plus overshoot penalties; nominal designs also simulate the
+   load window to the end of its 5 s segment and count a steady-state error there above
+   0.45 RPM (target 0.5) as a miss of the same kind (|sse| / 0.45 RPM), because a slow plant's
+   integral tail can sit inside the ±2 % band for seconds.
+4. *Polish.* The best of those — or the start, if IPOPT made it worse there, which on this
+   problem is common — is polished by a few rounds of random multiplicative perturbations
+   scored the same way.
+
+Up to three such rounds run with fresh candidates, stopping once every window meets its target.
 If every nominal round misses, the three best results are polished 16 rounds longer on a
 separate random stream (so the rounds are unchanged), and only a gain over the best of a whole
 sample or of overshoot, not of ITAE alone, changes the pick.
@@ -93,10 +107,10 @@ SSE_SKIP_SCORE = 3.0  # see _scores
 EXTRA_POLISH_STARTS = 3  # nominal, after rounds that all missed: this many best results ...
 EXTRA_POLISH_ROUNDS = 16  # ... polished this many more rounds
 SCENARIOS = ("step", "profile", "load")
-CMA_POPSIZE = 32  # measured: 32 found the slow-lag basin in 5 s, the default 10 did not
+CMA_POPSIZE = 32  # a batch of 32 costs the vectorised loop little more than the textbook 10
 CMA_GENERATIONS_NOMINAL = 150
 CMA_GENERATIONS_ROBUST = 0
-CMA_STOP = 0.9  # a CMA run stops once every window is inside 90 % of its band from its target on
+CMA_STOP = 0.95  # the CMA-ES stops once every window is inside 95 % of its band from its target on
 # The robust targets are on the 200 RPM step; optimising every segment for 27 models would
 # cost ~4x the time. The other segments are still verified and reported for every model.
 ROBUST_EVENTS = ("step",)
@@ -491,10 +505,10 @@ def _cma_search(objective: Callable[[np.ndarray], np.ndarray], to_params: Callab
                 starts: Sequence[np.ndarray], generations: int, rng: np.random.Generator,
                 sigma0: float = 0.5, popsize: int = CMA_POPSIZE) -> list[tuple[np.ndarray, float, int]]:
     """CMA-ES from each start (in lockstep) on ``objective`` of the parameters; (weights, value,
-    evaluations) of each run. A run stops early once its value is ≤ CMA_STOP (every target met
+    evaluations) of each run. All runs stop once one of them is ≤ CMA_STOP (every target met
     with a margin; IPOPT and the polish, which also rank by ITAE, take it from there)."""
     results = cmaes.minimise(lambda x: objective(from_params(x)), [to_params(p) for p in starts], sigma0,
-                             generations, rng, popsize=popsize, f_stop=CMA_STOP)
+                             generations, rng, popsize=popsize, f_stop=CMA_STOP, stop_all=True)
     return [(from_params(r.x)[0], r.f, r.evaluations) for r in results]
 
 
@@ -611,6 +625,8 @@ class Optimisation:
     solve_time_s, presearch_time_s, total_time_s : float
         IPOPT time over all starts and homotopy stages; the numpy pre-search; everything
         including verification [s].
+    cma_time_s : float
+        The CMA-ES global stage, all rounds [s] (0 when it is off).
     iterations : int
         IPOPT iterations of the chosen start, all stages.
     status : str
@@ -643,12 +659,14 @@ class Optimisation:
     verification: Verification
     starts: tuple = field(default=())
     polish: tuple = (math.nan, math.nan)
+    cma_time_s: float = 0.0
 
     def to_dict(self) -> dict:
         """JSON-ready summary (the controller's weights, timings, the model set, verified metrics)."""
         out = {
             "objective": self.objective, "solve_time_s": self.solve_time_s,
-            "presearch_time_s": self.presearch_time_s, "total_time_s": self.total_time_s,
+            "presearch_time_s": self.presearch_time_s, "cma_time_s": self.cma_time_s,
+            "total_time_s": self.total_time_s,
             "iterations": self.iterations, "status": self.status, "start": self.start,
             "start_weights": list(self.start_weights), "robust": self.robust,
             "model_set": [m.to_dict() for m in self.model_set], "candidates": self.candidates,
@@ -988,7 +1006,7 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
     _report(progress, f"done in {total:.1f} s (CMA-ES {cma_s:.1f} s, IPOPT {solve_s:.1f} s)")
     return Optimisation(controller, sol.objective, solve_s, presearch_s, total, sol.iterations,
                         sol.status, label, tuple(w0), robust, tuple(models), n_scored,
-                        verification, tuple(started_from), (score, polished))
+                        verification, tuple(started_from), (score, polished), cma_s)
 
 
 def _random_pid(model: FopdtModel, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -1026,8 +1044,10 @@ def optimise_pid(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: float 
 
     The PID of :mod:`design.pid` with set-point weight b on P, derivative on measurement
     (c = 0) and conditional integration. Conditional integration is a logical switch, so this
-    family is tuned by the global search and exact-loop polish alone (no IPOPT stage): every
-    candidate is scored on the exact loop, which is what the comparison is about.
+    family is tuned by the global search alone (no IPOPT stage): the random pre-search, the
+    same CMA-ES stage as the PIDNN's (nominal only, as there) on (log Kp, log Ki, log Kd, b), and
+    the exact-loop polish; every candidate is scored on the exact loop, which is what the
+    comparison is about.
 
     Returns
     -------
@@ -1060,7 +1080,9 @@ def optimise_pid(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: float 
 
     start, start_score, label = cand[best], float(scores[best]), "kuhn" if best == 0 else "search"
     n_gen = cma_generations if cma_generations is not None else (0 if robust else CMA_GENERATIONS_NOMINAL)
+    cma_s = 0.0
     if n_gen > 0:
+        t_cma = time.perf_counter()
         # The same global stage as the PIDNN's, so that the comparison is between the structures,
         # not between the searches.
         viol_fn = lambda c: _violations(batch, c, windows)  # noqa: E731
@@ -1071,6 +1093,7 @@ def optimise_pid(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: float 
         cma_scores = score_fn(rows)
         j = int(np.argmin(cma_scores))
         cand_count = int(cand.shape[0]) + sum(n for _, _, n in found)
+        cma_s = time.perf_counter() - t_cma
         _report(progress, f"pid CMA-ES: excess over the band {viol[cma_from[j]]:.3g} -> {found[j][1]:.3g}, "
                           f"exact-loop score {cma_scores[j]:.3g}")
         if cma_scores[j] < start_score:
@@ -1087,4 +1110,4 @@ def optimise_pid(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: float 
     total = time.perf_counter() - t_start
     return Optimisation(controller, polished, search_s, presearch_s, total, 0, "global search + polish",
                         label, tuple(start), robust, tuple(models), cand_count, verification, (label,),
-                        (start_score, polished))
+                        (start_score, polished), cma_s)

@@ -52,3 +52,11 @@ def test_infinite_and_nan_values_count_as_worst():
     (res,) = cmaes.minimise(walled, [np.array([2.0, 2.0, 2.0])], 0.5, 500, np.random.default_rng(2))
     assert np.isfinite(res.f) and res.x[0] > 0.0
     assert res.f == pytest.approx(1.0, abs=1e-3)  # (0 − (−1))² at the wall
+
+
+def test_stop_all_ends_every_run_when_one_is_good_enough():
+    starts = [np.zeros(8), np.full(8, 30.0)]  # the second is far away and needs many generations
+    alone = cmaes.minimise(_ellipsoid, starts, 1.0, 400, np.random.default_rng(0), f_stop=1.0)
+    together = cmaes.minimise(_ellipsoid, starts, 1.0, 400, np.random.default_rng(0), f_stop=1.0, stop_all=True)
+    assert together[0].f <= 1.0
+    assert together[1].generations == together[0].generations < alone[1].generations

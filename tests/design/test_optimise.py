@@ -232,11 +232,13 @@ def test_no_delay_plant_meets_the_nominal_targets():
     _assert_nominal_targets(opt.optimise_pidnn(STANDARD_PLANTS["no-delay"]))
 
 
-# Measured misses (see the report / bench/design_opt.py): the decelerate limit is the shortest
-# (−10 V is far from the hold input) and this structure's switch comes a sample or more late.
+# Measured misses (bench/design_opt.py --plants). The time-optimal discrete-time input (an LP over
+# any u in ±10 V) settles fast-lag's decelerate step in 3 samples, and 1.3 × 3 samples still means
+# 3: the target asks for a deadbeat settle, the network settles in 5. On integer-delay, CMA-ES runs
+# from two seeds end at the same excess over the band (1.022), with different weights.
 MEASURED_MISSES = {
     "fast-lag": "decelerate ratio 1.67 (0.05 s vs limit 0.03 s)",
-    "integer-delay": "decelerate ratio 1.43 (0.10 s vs limit 0.07 s)",
+    "integer-delay": "step and accelerate ratio 1.375, decelerate 1.43 (0.10 s vs limit 0.07 s)",
 }
 
 
