@@ -18,7 +18,7 @@ Every number is from the exact (hard-saturation) simulation of ``design.simulate
 ``design.metrics`` on the full 5 s / 15 s scenarios, never from an optimiser's objective. Ratios
 are printed against the limit and against the baseline measured in the same run.
 
-    python3 bench/design_opt.py [--skip-robust] [--plants] [--json OUT.json]
+    python3 bench/design_opt.py [--skip-robust] [--plants] [--robust-cma N] [--json OUT.json]
 
 ``--plants`` also runs the nominal design on the other standard test plants.
 """
@@ -87,6 +87,8 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-robust", action="store_true", help="only the nominal designs")
     ap.add_argument("--plants", action="store_true", help="also the nominal design on the other test plants")
     ap.add_argument("--json", help="write every measured number to this file")
+    ap.add_argument("--robust-cma", type=int, default=0, metavar="N",
+                    help="also the robust design with N CMA-ES generations per round (off by default there)")
     args = ap.parse_args(argv)
     out: dict = {"model": PAPER_MODEL.to_dict()}
     model = PAPER_MODEL
@@ -147,6 +149,16 @@ def main(argv=None) -> int:
         print(f"baseline 2-DOF PID, global search for the grid ({base_wall:.2f} s; Kp {c.kp:.3f}, Ki {c.ki_per_s:.3f}, "
               f"Kd {c.kd_s:.4f}, b {c.setpoint_weight_p:.3f}): worst overshoot {bw['overshoot_percent']:.2f} %, "
               f"worst ratio {bw['settling_ratio']:.3f}, nominal ratio {bn['settling_ratio']:.3f}")
+        if args.robust_cma:
+            t = time.perf_counter()
+            rc = optimise_pidnn(model, robust=True, cma_generations=args.robust_cma)
+            rc_wall = time.perf_counter() - t
+            wc = rc.verification.worst()["step"]
+            print(f"pidnn-opt --robust with CMA-ES ({args.robust_cma} generations): {rc_wall:.2f} s wall "
+                  f"(CMA-ES {rc.cma_time_s:.2f} s, IPOPT {rc.solve_time_s:.2f} s); worst overshoot "
+                  f"{wc['overshoot_percent']:.2f} %, worst ratio {wc['settling_ratio']:.3f}; "
+                  f"without the stage {w['settling_ratio']:.3f}")
+            out["robust_cma"] = {"wall_s": rc_wall, "result": rc.to_dict()}
         kuhn_grid = verify(kuhn, models, models.index(model)).worst()["step"]
         print(f"Kuhn PID on the grid: worst overshoot {kuhn_grid['overshoot_percent']:.2f} %, "
               f"worst ratio {_fmt(kuhn_grid['settling_ratio'], '.3f')}")
@@ -156,7 +168,12 @@ def main(argv=None) -> int:
                          "pid_2dof": {"wall_s": base_wall, "result": base.to_dict()}, "kuhn_worst_step": kuhn_grid}
 
     if args.plants:
-        from sysid.model import FopdtModel
+        from design.scenarios import make_scenario
+        from design.zoh_limit import ratio_target_samples, zoh_settling_limit
+        from sysid.model import RPM_PER_VOLT, FopdtModel
+
+        steps_v = {seg.name: (seg.from_rpm / RPM_PER_VOLT, seg.to_rpm / RPM_PER_VOLT)
+                   for name in ("step", "profile") for seg in make_scenario(name).segments() if seg.kind != "load"}
 
         print("\n== nominal on the other test plants")
         out["plants"] = {}
@@ -171,7 +188,20 @@ def main(argv=None) -> int:
                   + ", ".join(f"{s} {_fmt(nom[s]['settling_ratio'], '.3f')}" for s in SEGMENTS)
                   + f", load recovery {_fmt(nom['load'].get('recovery_time_s'))} s; "
                   + ("targets met" if ok_p else "missed: " + "; ".join(misses_p)))
-            out["plants"][name] = {"wall_s": wall, "nominal": nom, "targets_met": ok_p, "misses": misses_p}
+            # What the sampled loop could do at best (any held input, the step known in advance),
+            # next to what the network did, in samples: the ratio 1.3 target, floored to a sample.
+            limits = {}
+            for s in SEGMENTS:
+                r0, r1 = steps_v[s]
+                lim = zoh_settling_limit(m, r0, r1, 0.02 * abs(r1 - r0), 0.01).samples
+                got = nom[s]["settling_time_s"]
+                limits[s] = {"zoh_limit_samples": lim, "target_samples": ratio_target_samples(lim, 1.3),
+                             "settled_samples": None if got is None else round(got / 0.01)}
+            print("    in samples (held-input limit / 1.3 target / network): "
+                  + ", ".join(f"{s} {v['zoh_limit_samples']}/{v['target_samples']}/{v['settled_samples']}"
+                              for s, v in limits.items()))
+            out["plants"][name] = {"wall_s": wall, "nominal": nom, "targets_met": ok_p, "misses": misses_p,
+                                   "samples": limits}
 
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))

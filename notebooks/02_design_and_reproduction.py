@@ -101,7 +101,8 @@ pd.DataFrame({name: {"Kp": g.kp, "Ki": g.ki, "Kd": g.kd, "form": g.form, "rule":
 # - **PIDNN initialised**: the 2-3-1 network with its weights mapped from the Kuhn PID: equal to the
 #   discrete PID while no neuron saturates.
 # - **PIDNN optimised**: the nine weights optimised by CasADi/IPOPT over the paper's scenarios
-#   (nominal model; a pre-search first, because the problem has poor local optima).
+#   (nominal model; a random pre-search and a CMA-ES stage first, because the problem has poor
+#   local optima).
 
 # %%
 controllers = {

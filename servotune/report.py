@@ -221,9 +221,11 @@ def _controllers(summary: dict) -> list[str]:
         opt = d.get("optimisation")
         if opt:
             n_models = len(opt.get("model_set", []))
+            cma = f"CMA-ES {_f(opt.get('cma_time_s'), 3)} s, " if opt.get("cma_time_s") else ""
             lines += ["", f"Optimised by CasADi/IPOPT ({'robust: worst case over ' + str(n_models) + ' models' if opt.get('robust') else 'nominal model'}) "
-                          f"from the {opt.get('start')} start after a pre-search of {opt.get('candidates')} weight sets: "
-                          f"IPOPT {_f(opt.get('solve_time_s'), 3)} s, total {_f(opt.get('total_time_s'), 3)} s, "
+                          f"from the {opt.get('start')} start, {opt.get('candidates')} weight sets simulated in the "
+                          f"pre-search{' and the CMA-ES stage' if cma else ''}: "
+                          f"{cma}IPOPT {_f(opt.get('solve_time_s'), 3)} s, total {_f(opt.get('total_time_s'), 3)} s, "
                           f"status {opt.get('status')} (the metrics below are from the exact re-simulation "
                           "with hard saturations, whatever IPOPT's status)."]
             worst = (opt.get("verification") or {}).get("worst") or {}

@@ -1,0 +1,104 @@
+"""The sampled loop's own limit: the earliest sample at which *any* zero-order-hold input settles a step.
+
+:mod:`design.bounds` gives T*, the limit for a continuous input, and the first sample at or after
+it. A controller at Ts can change its output only at sample instants, so its true limit can be a
+sample later; and when the limit is only a few samples, "ratio ≤ 1.3" can leave no slack at all
+(1.3 × 3 samples still means sample 3). This module finds, by linear programming (scipy, imported
+here only), the smallest k for which some input sequence within [u_min, u_max] keeps every sampled
+output from instant k on inside the band: an open-loop, fully informed controller that knows the
+plant and the step in advance, so no feedback controller can settle earlier.
+
+The output at the sample instants is affine in the inputs (:mod:`sysid.plant`'s exact
+discretisation, fractional delay included). The horizon runs d + 2 + ``tail`` samples past k; the
+last d + 2 inputs are fixed at the hold input y1/K and the output must also be inside the band at
+the end: from there the plant settles monotonically to y1 under a constant input, so it never
+leaves the band afterwards, and the answer is exact, not a truncation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sysid.model import FopdtModel
+from sysid.plant import discretise
+
+
+@dataclass(frozen=True)
+class ZohLimit:
+    """Earliest settling sample of any held input, and one input sequence that achieves it."""
+
+    samples: int
+    time_s: float
+    inputs_v: tuple  # u[0], u[1], … from the step instant; the hold input after the last one
+
+
+def _affine_outputs(model: FopdtModel, sample_time_s: float, from_v: float, n: int):
+    """(A, c) with y[j] = A[j] @ u + c[j], j = 0..n, for inputs u[0..n−1] from rest at from_v."""
+    p = discretise(model, sample_time_s)
+    u_rest = from_v / model.gain
+    a_mat = np.zeros((n + 1, n))
+    c = np.zeros(n + 1)
+    c[0] = from_v
+    for k in range(n):
+        a_mat[k + 1] = p.a * a_mat[k]
+        c[k + 1] = p.a * c[k]
+        for lag, b in ((p.delay_samples, p.b_new), (p.delay_samples + 1, p.b_old)):
+            j = k - lag
+            if j >= 0:
+                a_mat[k + 1, j] += b
+            else:
+                c[k + 1] += b * u_rest
+    return a_mat, c, p.delay_samples
+
+
+def _inputs_settling_at(model, from_v, to_v, band_v, sample_time_s, u_min_v, u_max_v, k, tail):
+    """An input sequence whose output is in the band from sample k on, or None if there is none."""
+    from scipy.optimize import linprog  # scipy only for this analysis
+
+    d = discretise(model, sample_time_s).delay_samples
+    n = k + d + 2 + tail
+    a_mat, c, _ = _affine_outputs(model, sample_time_s, from_v, n)
+    rows = np.arange(k, n + 1)
+    a_ub = np.vstack([a_mat[rows], -a_mat[rows]])
+    b_ub = np.concatenate([to_v + band_v - c[rows], -(to_v - band_v) + c[rows]])
+    hold = to_v / model.gain
+    bounds = [(u_min_v, u_max_v)] * (n - d - 2) + [(hold, hold)] * (d + 2)
+    res = linprog(np.zeros(n), A_ub=a_ub, b_ub=b_ub, bounds=bounds, method="highs")
+    return res.x[: n - d - 2] if res.status == 0 else None
+
+
+def zoh_settling_limit(model: FopdtModel, from_v: float, to_v: float, band_v: float, sample_time_s: float,
+                       u_min_v: float = -10.0, u_max_v: float = 10.0, max_samples: int = 2000,
+                       tail: int = 20) -> ZohLimit:
+    """The earliest sample k at which some held input in [u_min, u_max] has y inside
+    ``to_v ± band_v`` from k on, starting from rest at ``from_v`` with the step at sample 0.
+
+    Raises ValueError if the hold input is outside the range or nothing settles by ``max_samples``.
+    """
+    hold = to_v / model.gain
+    if not (u_min_v <= hold <= u_max_v) or not band_v > 0.0 or not sample_time_s > 0.0:
+        raise ValueError("the new set-point cannot be held with this input range, or band/Ts <= 0")
+    if abs(to_v - from_v) <= band_v:
+        return ZohLimit(0, 0.0, ())
+    # Settling is monotone in k (a sequence that settles by k also settles by k + 1), so bisect
+    # between an infeasible and a feasible k.
+    lo, hi = 0, 1
+    while _inputs_settling_at(model, from_v, to_v, band_v, sample_time_s, u_min_v, u_max_v, hi, tail) is None:
+        lo, hi = hi, 2 * hi
+        if hi > max_samples:
+            raise ValueError(f"no held input settles by {max_samples} samples")
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        ok = _inputs_settling_at(model, from_v, to_v, band_v, sample_time_s, u_min_v, u_max_v, mid, tail)
+        lo, hi = (lo, mid) if ok is not None else (mid, hi)
+    u = _inputs_settling_at(model, from_v, to_v, band_v, sample_time_s, u_min_v, u_max_v, hi, tail)
+    return ZohLimit(hi, hi * sample_time_s, tuple(float(x) for x in u))
+
+
+def ratio_target_samples(limit_samples: int, ratio: float) -> int:
+    """The last sample a ``ratio`` target allows for a limit of ``limit_samples`` (floor, as the
+    metrics compare settling times at sample instants)."""
+    return int(math.floor(ratio * limit_samples + 1e-9))
