@@ -42,9 +42,10 @@ give nearly the same trajectory), so each round goes:
    settling time it is continuous in the weights, so the search can follow it; the two runs
    stop together once one is ≤ 0.95, or after 150 generations of 32. Measured on the slow-lag
    test plant: decelerate ratio 1.39 without this stage, 1.28 with it (every target met). It is
-   off for ``robust``: there its runs end at an excess of 1.07-1.09 from every start tried (the
-   same P-neuron weights each time), IPOPT and the polish then reach a worst ratio of 4.83 against
-   4.88 without it, and it costs about 80 s against the 60 s target.
+   off for ``robust``: there, with 300 generations, the worst ratio after IPOPT and the polish
+   was 4.83 against 4.88 without it, and the design took 124 s instead of 46 s against the 60 s
+   target (``bench/design_opt.py --robust-cma 300``; its runs ended at an excess of about 1.09,
+   where ≤ 1 is needed).
 3. *IPOPT* (see :mod:`design._casadi`) from each CMA-ES answer (robust: from the pre-search's
    best). It stops at its iteration limit on this problem, so the answer of each continuation
    stage is scored on the exact loop by its worst settling time relative to the target (≤ 1:
