@@ -40,9 +40,13 @@ give nearly the same trajectory), so each round goes:
    its target, and the load segment's |sse| / 0.45 RPM; the worst over windows, ≤ 1 exactly
    when every target is met (a test checks this against the exact judgement). Unlike the
    settling time it is continuous in the weights, so the search can follow it; the two runs
-   stop together once one is ≤ 0.95, or after 150 generations of 32. Measured on the slow-lag
-   test plant: decelerate ratio 1.39 without this stage, 1.28 with it (every target met). It is
-   off for ``robust``: there, with 300 generations, the worst ratio after IPOPT and the polish
+   stop together once one is ≤ 0.95, or after 150 generations of 32. If neither got there, a
+   second CMA-ES searches the *clamped 2-DOF PID* family (:func:`_clamped_pid_weights`: a
+   linear 2-DOF PID whose I neuron saturates just above what it must hold at the most
+   demanding rest point, six parameters) from its 16 best of 4 000 random sets; the best two
+   answers of both searches go on. Measured: slow-lag decelerate ratio 1.39 without this
+   stage, 1.28 with it; integer-delay 1.43 → 1.29, found by the clamped family only (every
+   target met on both). It is off for ``robust``: there, with 300 generations, the worst ratio after IPOPT and the polish
    was 4.83 against 4.88 without it, and the design took 124 s instead of 46 s against the 60 s
    target (``bench/design_opt.py --robust-cma 300``; its runs ended at an excess of about 1.09,
    where ≤ 1 is needed).
@@ -57,7 +61,9 @@ give nearly the same trajectory), so each round goes:
    problem is common — is polished by a few rounds of random multiplicative perturbations
    scored the same way.
 
-Up to three such rounds run with fresh candidates, stopping once every window meets its target.
+Up to three such rounds run with fresh candidates, stopping once a result meets every target
+(by :func:`_violations` ≤ 1, which has no margins). The pick is the result with the fewest
+windows that miss their target, and among those the best exact-loop score.
 If every nominal round misses, the three best results are polished 16 rounds longer on a
 separate random stream (so the rounds are unchanged), and only a gain over the best of a whole
 sample or of overshoot, not of ITAE alone, changes the pick.
@@ -454,7 +460,7 @@ def _scores(batch: Callable, candidates: np.ndarray, windows: list[_WindowSpec],
 
 
 def _violations(batch: Callable, candidates: np.ndarray, windows: list[_WindowSpec], holds: tuple = (),
-                limits: tuple = (10.0, 10.0, -10.0, 10.0)) -> np.ndarray:
+                limits: tuple = (10.0, 10.0, -10.0, 10.0), per_window: bool = False) -> np.ndarray:
     """The CMA-ES objective, one number per candidate: ≤ 1 exactly when every window meets its
     target on the exact loop.
 
@@ -462,10 +468,11 @@ def _violations(batch: Callable, candidates: np.ndarray, windows: list[_WindowSp
     *time* moves in whole samples; this excess moves continuously, so the search can follow
     it), overshoot / its target, and for windows with ``sse_samples`` |sse| / 0.45 RPM at the
     segment's end (run only for candidates already near their targets: it is a long run).
-    The worst over windows is returned; a candidate that cannot rest at a start counts 1e3.
+    The worst over windows is returned (``per_window``: the (candidates, windows) array, the
+    sse run then for every candidate); a candidate that cannot rest at a start counts 1e3.
     """
-    worst = np.zeros(candidates.shape[0])
-    for win in windows:
+    per = np.zeros((candidates.shape[0], len(windows)))
+    for j, win in enumerate(windows):
         y, _, feasible = batch(candidates, win)
         excess = np.abs(win.event.r1_v - y) / (win.scale_v * win.band)
         start = win.target_k if win.target_k is not None else y.shape[1] - 1
@@ -474,14 +481,15 @@ def _violations(batch: Callable, candidates: np.ndarray, windows: list[_WindowSp
             direction = 1.0 if win.event.r1_v > win.event.r0_v else -1.0
             over = np.maximum(0.0, np.max(direction * (y - win.event.r1_v), axis=1)) / win.scale_v
             v = np.maximum(v, over / win.overshoot_target)
-        worst = np.maximum(worst, np.where(feasible, v, 1e3))
-    alive = np.flatnonzero(worst < 1.5)
-    for win in windows:
+        per[:, j] = np.where(feasible, v, 1e3)
+    alive = np.arange(candidates.shape[0]) if per_window else np.flatnonzero(np.max(per, axis=1) < 1.5)
+    for j, win in enumerate(windows):
         if win.sse_samples and alive.size:
             y_long, _, _ = batch(candidates[alive], replace(win, n_samples=win.sse_samples))
-            worst[alive] = np.maximum(worst[alive], _tail_error_v(y_long, win) / SSE_AIM_V)
-    worst = np.where(np.isfinite(worst), worst, 1e3)
-    return np.where(_can_rest(candidates, holds, limits), worst, 1e3)
+            per[alive, j] = np.maximum(per[alive, j], _tail_error_v(y_long, win) / SSE_AIM_V)
+    per = np.where(np.isfinite(per), per, 1e3)
+    per = np.where(_can_rest(candidates, holds, limits)[:, None], per, 1e3)
+    return per if per_window else np.max(per, axis=1)
 
 
 # The CMA-ES works on the eight free weights (w_I,y = −w_I,r) through asinh(w / 0.01): sign-free,
@@ -511,6 +519,59 @@ def _cma_search(objective: Callable[[np.ndarray], np.ndarray], to_params: Callab
     results = cmaes.minimise(lambda x: objective(from_params(x)), [to_params(p) for p in starts], sigma0,
                              generations, rng, popsize=popsize, f_stop=CMA_STOP, stop_all=True)
     return [(from_params(r.x)[0], r.f, r.evaluations) for r in results]
+
+
+# The clamped 2-DOF PID family: a network that is a linear 2-DOF PID (P and D neurons saturating
+# only at the full input span) whose I neuron saturates at (1 + 0.05·|x5|) × what it must hold at
+# the most demanding rest point, i.e. the integral clamped just above the largest steady state.
+# In 8 weights the CMA-ES rarely finds this corner (1 of 4 runs of 64 starts on the integer-delay
+# plant); in these 6 parameters it does from most starts. Parameters, relative to the plant:
+# (log Kp·K, b, log(Kp/(Ki·TΣ)), log(Kd/(Kp·TΣ)), c, x5).
+_CLAMPED_PID_STARTS = 16
+_CLAMPED_PID_PRESEARCH = 4000
+
+
+def _clamped_pid_weights(x: np.ndarray, model: FopdtModel, holds: tuple, limits: tuple,
+                         sample_time_s: float) -> np.ndarray:
+    x = np.atleast_2d(x)
+    span = limits[3] - limits[2]
+    kp = np.exp(x[:, 0]) / model.gain
+    ki = kp / (model.t_sum_s * np.exp(x[:, 2]))
+    kd = kp * model.t_sum_s * np.exp(x[:, 3])
+    full = np.full(x.shape[0], span)
+    w = _interpretable_to_weights(kp, x[:, 1], full, ki, full, kd, x[:, 4], full, limits, sample_time_s)
+    need = np.zeros(x.shape[0])
+    for r_v, u_v in holds:
+        need = np.maximum(need, np.abs(u_v / limits[1] - w[:, 6] * _sat((w[:, 0] + w[:, 1]) * r_v / limits[0])))
+    o_i = np.maximum(need, 1e-3) * (1.0 + 0.05 * np.abs(x[:, 5]))
+    w[:, 2:4] *= (w[:, 7] / o_i)[:, None]  # the same integral gain in the linear region
+    w[:, 7] = o_i
+    return w
+
+
+def _clamped_pid_search(viol_fn: Callable, model: FopdtModel, holds: tuple, limits: tuple,
+                        sample_time_s: float, generations: int, rng: np.random.Generator):
+    """Pre-search and CMA-ES over the clamped 2-DOF PID family; (weights, value, evaluations,
+    start value) of the best two distinct runs."""
+    n = _CLAMPED_PID_PRESEARCH
+    x = np.column_stack([np.log(rng.uniform(0.5, 30.0, n)), rng.uniform(0.5, 1.3, n),
+                         np.log(rng.uniform(0.02, 4.0, n)), np.log(rng.uniform(0.002, 0.4, n)),
+                         rng.uniform(-1.0, 3.0, n), rng.uniform(-1.0, 1.0, n)])
+    to_w = lambda p: _clamped_pid_weights(p, model, holds, limits, sample_time_s)  # noqa: E731
+    v0 = viol_fn(to_w(x))
+    order = np.argsort(v0)[:_CLAMPED_PID_STARTS]
+    res = cmaes.minimise(lambda p: viol_fn(to_w(p)), [x[i] for i in order], 0.3, generations, rng,
+                         popsize=CMA_POPSIZE, f_stop=CMA_STOP, stop_all=True)
+    runs = sorted(zip(res, order), key=lambda t: t[0].f)
+    out, seen = [], []
+    for r, i in runs:
+        w = to_w(r.x)[0]
+        if all(np.max(np.abs(w - s) / (np.abs(s) + 1e-3)) > 0.2 for s in seen):
+            out.append((w, r.f, n + r.evaluations if not out else r.evaluations, float(v0[i])))
+            seen.append(w)
+        if len(out) == 2:
+            break
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -894,6 +955,9 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
     score_windows = windows if robust else _full_segment_load_windows(windows, sample_time_s)
     score_fn = lambda c: _scores(batch, c, score_windows, sample_time_s, robust, holds, limits)  # noqa: E731
     viol_fn = lambda c: _violations(batch, c, score_windows, holds, limits)  # noqa: E731
+
+    def misses_fn(w: np.ndarray) -> int:
+        return int(np.sum(_violations(batch, w[None, :], score_windows, holds, limits, per_window=True) > 1.0))
     n_cma_generations = (cma_generations if cma_generations is not None
                          else (CMA_GENERATIONS_ROBUST if robust else CMA_GENERATIONS_NOMINAL))
     cas_windows = [_casadi.Window(w.event.r0_v, w.event.r1_v, w.event.load0_v, w.event.load1_v, w.n_samples,
@@ -913,6 +977,10 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
         n_scored += cand.shape[0]
         presearch_s += time.perf_counter() - t_round
         # The best random sets start IPOPT; the structured starts (initial, pid) come on top.
+        _report(progress, f"round {round_no + 1}: pre-search of {cand.shape[0]} weight sets in "
+                          f"{time.perf_counter() - t_round:.2f} s; best score {np.min(scores):.3g} "
+                          f"(<= 1: every window met its target)"
+                          + (f", Kuhn {scores[0]:.3g}" if round_no == 0 else ""))
         cma_labels = {}
         if n_cma_generations > 0:
             # The global stage: CMA-ES on the continuous excess over the band (see _violations)
@@ -920,18 +988,26 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
             t_cma = time.perf_counter()
             viol = viol_fn(cand[:first_extra])
             cma_from = _distinct_best(viol, cand[:first_extra], n_starts)
-            found = _cma_search(viol_fn, _pidnn_to_free, _pidnn_from_free, [cand[i] for i in cma_from],
-                                n_cma_generations, rng)
+            found = [(w, v, n, f"CMA-ES #{j + 1}", viol[i0]) for j, ((w, v, n), i0) in enumerate(zip(
+                _cma_search(viol_fn, _pidnn_to_free, _pidnn_from_free, [cand[i] for i in cma_from],
+                            n_cma_generations, rng), cma_from))]
+            if min(f[1] for f in found) > CMA_STOP:
+                # Not met yet: the same search over the clamped 2-DOF PID family (see
+                # _clamped_pid_weights), whose best joins the IPOPT starts.
+                fam = _clamped_pid_search(viol_fn, model, holds, limits, sample_time_s, n_cma_generations, rng)
+                found += [(w, v, n, f"clamped-PID CMA-ES #{j + 1}", v0) for j, (w, v, n, v0) in enumerate(fam)]
             cma_s += time.perf_counter() - t_cma
-            new_rows = np.array([w for w, _, _ in found])
+            order = sorted(range(len(found)), key=lambda i: found[i][1])[:max(1, n_starts)]
+            new_rows = np.array([found[i][0] for i in order])
             new_scores = score_fn(new_rows)
             picked = []
-            for j, ((w_c, v_c, n_eval), i0) in enumerate(zip(found, cma_from)):
-                n_scored += n_eval
-                picked.append(cand.shape[0] + j)
-                cma_labels[cand.shape[0] + j] = f"round {round_no + 1} CMA-ES #{j + 1}"
-                _report(progress, f"  CMA-ES #{j + 1}: excess over the band {viol[i0]:.3g} -> {v_c:.3g} "
+            n_scored += sum(f[2] for f in found)
+            for j, (w_c, v_c, n_eval, name, v_start) in enumerate(found):
+                _report(progress, f"  {name}: excess over the band {v_start:.3g} -> {v_c:.3g} "
                                   f"(<= 1: every target met) in {n_eval} loop sets")
+            for j, i in enumerate(order):
+                picked.append(cand.shape[0] + j)
+                cma_labels[cand.shape[0] + j] = f"round {round_no + 1} {found[i][3]}"
             cand = np.vstack([cand, new_rows])
             scores = np.concatenate([scores, new_scores])
         else:
@@ -940,10 +1016,6 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
             picked += [first_extra + i for i in range(len(extra)) if first_extra + i not in picked]
             if kuhn_start and 0 not in picked:
                 picked.append(0)  # also from the Kuhn mapping itself, however it scored
-        _report(progress, f"round {round_no + 1}: pre-search of {cand.shape[0]} weight sets in "
-                          f"{time.perf_counter() - t_round:.2f} s; best score {np.min(scores):.3g} "
-                          f"(<= 1: every window met its target)"
-                          + (f", Kuhn {scores[0]:.3g}" if round_no == 0 else ""))
         for j, idx in enumerate(picked):
             if idx in cma_labels:
                 label = cma_labels[idx]
@@ -981,11 +1053,11 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
                 base, base_score, base_label = w0, start_score, f"{label} (IPOPT no better)"
             weights, polished = _polish(score_fn, base, base_score, rng, polish_rounds)
             _report(progress, f"  polish on the exact loop: score {base_score:.3g} -> {polished:.3g}")
-            polished_all.append((polished, score, base_label, sol, w0, weights))
+            polished_all.append((polished, score, base_label, sol, w0, weights, misses_fn(weights)))
             started_from.append(base_label)
-        if min(r[0] for r in polished_all) < 1.0 + 1e-3:
+        if any(r[6] == 0 for r in polished_all):
             break  # every window met its target
-    if not robust and min(r[0] for r in polished_all) >= 1.0 + 1e-3 and EXTRA_POLISH_ROUNDS:
+    if not robust and not any(r[6] == 0 for r in polished_all) and EXTRA_POLISH_ROUNDS:
         # Still a miss after every round: polish the best few results much longer, on its own
         # random stream so that the rounds above are the same with or without it; only a real
         # gain over the best changes the pick, so its exact score can only improve. Measured on
@@ -997,8 +1069,11 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
             _report(progress, f"  longer polish of {entry[2]}: score {entry[0]:.3g} -> {s_more:.3g}")
             # Only a real gain over the best (settling or overshoot, not ITAE alone) changes the pick.
             if s_more < best_so_far - 1e-3:
-                polished_all.append((s_more, entry[1], entry[2] + " + longer polish", entry[3], entry[4], w_more))
-    polished, score, label, sol, w0, weights = min(polished_all, key=lambda r: r[0])
+                polished_all.append((s_more, entry[1], entry[2] + " + longer polish", entry[3], entry[4], w_more,
+                                     misses_fn(w_more)))
+    # Fewest windows that miss their target (by the exact excess over the band, which has no
+    # margins) first; then the exact-loop score, whose overshoot margin and ITAE order the rest.
+    polished, score, label, sol, w0, weights, _ = min(polished_all, key=lambda r: (r[6], r[0]))
     controller = PidnnController(weights[:6].reshape(3, 2), weights[6:], sample_time_s, y_scale_v,
                                  u_scale_v, u_min_v, u_max_v)
     _report(progress, f"verifying on the full scenarios for {len(models)} model(s)")

@@ -232,13 +232,11 @@ def test_no_delay_plant_meets_the_nominal_targets():
     _assert_nominal_targets(opt.optimise_pidnn(STANDARD_PLANTS["no-delay"]))
 
 
-# Measured misses (bench/design_opt.py --plants). The time-optimal discrete-time input (an LP over
-# any u in ±10 V) settles fast-lag's decelerate step in 3 samples, and 1.3 × 3 samples still means
-# 3: the target asks for a deadbeat settle, the network settles in 5. On integer-delay, CMA-ES runs
-# from two seeds end at the same excess over the band (1.022), with different weights.
+# Measured miss (bench/design_opt.py --plants). The time-optimal discrete-time input (an LP over
+# any u in ±10 V, design.zoh_limit) settles fast-lag's decelerate step in 3 samples, and 1.3 × 3
+# samples still means 3: the target asks for a deadbeat settle; the network settles in 5.
 MEASURED_MISSES = {
     "fast-lag": "decelerate ratio 1.67 (0.05 s vs limit 0.03 s)",
-    "integer-delay": "step and accelerate ratio 1.375, decelerate 1.43 (0.10 s vs limit 0.07 s)",
 }
 
 
@@ -298,9 +296,33 @@ def test_violation_is_at_most_1_exactly_when_every_window_meets_its_target():
             met &= over <= win.overshoot_target
     assert 0 < met.sum() < met.size  # both kinds are present, so the comparison can fail
     assert np.array_equal(viol <= 1.0, met)
+    per = opt._violations(batch, cand, windows, holds, LIMITS, per_window=True)
+    assert per.shape == (cand.shape[0], len(windows)) and np.array_equal(np.max(per, axis=1), viol)
 
 
 def test_cma_parameters_map_back_to_the_same_weights():
     w = np.array([8.27, -8.85, 0.0221, -0.0221, 19.8, -54.1, 0.989, 11.23, -0.194])
     back = opt._pidnn_from_free(opt._pidnn_to_free(w))[0]
     assert np.allclose(back, w, rtol=1e-12, atol=0.0) and back[3] == -back[2]
+
+
+def test_clamped_pid_family_is_a_2dof_pid_with_the_integral_clamped_at_the_largest_hold():
+    model = STANDARD_PLANTS["integer-delay"]
+    holds = opt._rest_points([model], 0.3)
+    x = np.array([[math.log(7.6), 0.96, math.log(0.55), math.log(0.15), 0.72, 0.0],
+                  [math.log(3.0), 1.10, math.log(1.5), math.log(0.02), -0.5, 2.0]])
+    w = opt._clamped_pid_weights(x, model, holds, LIMITS, TS)
+    for row, xi in zip(w, x):
+        kp = math.exp(xi[0]) / model.gain
+        ki = kp / (model.t_sum_s * math.exp(xi[2]))
+        kd = kp * model.t_sum_s * math.exp(xi[3])
+        pid = PidnnController.from_pid(kp, ki, kd, TS, setpoint_weight_p=xi[1], setpoint_weight_d=xi[4]).weights
+        # The same PID in the linear region: input weight × output weight per neuron.
+        for j in range(3):
+            assert row[2 * j] * row[6 + j] == pytest.approx(pid[2 * j] * pid[6 + j], rel=1e-12)
+            assert row[2 * j + 1] * row[6 + j] == pytest.approx(pid[2 * j + 1] * pid[6 + j], rel=1e-12)
+        # The I neuron must hold z = (u − P part)/w_I,out at each rest point: |z| <= 1 everywhere,
+        # and 1/(1 + 0.05·|x5|) at the most demanding one (its clamp sits just above it).
+        z = [(u / 10.0 - row[6] * opt._sat((row[0] + row[1]) * r / 10.0)) / row[7] for r, u in holds]
+        assert max(abs(v) for v in z) == pytest.approx(1.0 / (1.0 + 0.05 * abs(xi[5])), rel=1e-12)
+    assert np.all(opt._can_rest(w, holds, LIMITS))
