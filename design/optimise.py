@@ -46,10 +46,10 @@ give nearly the same trajectory), so each round goes:
    demanding rest point, six parameters) from its 16 best of 4 000 random sets; the best two
    answers of both searches go on. Measured: slow-lag decelerate ratio 1.39 without this
    stage, 1.28 with it; integer-delay 1.43 → 1.29, found by the clamped family only (every
-   target met on both). It is off for ``robust``: there, with 300 generations, the worst ratio after IPOPT and the polish
-   was 4.83 against 4.88 without it, and the design took 124 s instead of 46 s against the 60 s
-   target (``bench/design_opt.py --robust-cma 300``; its runs ended at an excess of about 1.09,
-   where ≤ 1 is needed).
+   target met on both). It is off for ``robust``: there, with 300 generations, the worst
+   ratio after IPOPT and the polish is the same 4.875 as without it, and the design takes 212 s
+   against the 60 s target (``bench/design_opt.py --robust-cma 300``; its runs end at an excess
+   of about 1.09, where ≤ 1 is needed).
 3. *IPOPT* (see :mod:`design._casadi`) from each CMA-ES answer (robust: from the pre-search's
    best). It stops at its iteration limit on this problem, so the answer of each continuation
    stage is scored on the exact loop by its worst settling time relative to the target (≤ 1:
