@@ -524,8 +524,9 @@ def _cma_search(objective: Callable[[np.ndarray], np.ndarray], to_params: Callab
 # The clamped 2-DOF PID family: a network that is a linear 2-DOF PID (P and D neurons saturating
 # only at the full input span) whose I neuron saturates at (1 + 0.05·|x5|) × what it must hold at
 # the most demanding rest point, i.e. the integral clamped just above the largest steady state.
-# In 8 weights the CMA-ES rarely finds this corner (1 of 4 runs of 64 starts on the integer-delay
-# plant); in these 6 parameters it does from most starts. Parameters, relative to the plant:
+# In 8 weights the CMA-ES rarely finds this corner on the integer-delay plant (one of four batches
+# of 32-64 starts); in these 6 parameters 4 and 7 of 16 starts found it with the two seeds tried.
+# Parameters, relative to the plant:
 # (log Kp·K, b, log(Kp/(Ki·TΣ)), log(Kd/(Kp·TΣ)), c, x5).
 _CLAMPED_PID_STARTS = 16
 _CLAMPED_PID_PRESEARCH = 4000
@@ -551,8 +552,8 @@ def _clamped_pid_weights(x: np.ndarray, model: FopdtModel, holds: tuple, limits:
 
 def _clamped_pid_search(viol_fn: Callable, model: FopdtModel, holds: tuple, limits: tuple,
                         sample_time_s: float, generations: int, rng: np.random.Generator):
-    """Pre-search and CMA-ES over the clamped 2-DOF PID family; (weights, value, evaluations,
-    start value) of the best two distinct runs."""
+    """Pre-search and CMA-ES over the clamped 2-DOF PID family: [(weights, value, start value)]
+    of the best two distinct runs, and how many loop sets were simulated in all."""
     n = _CLAMPED_PID_PRESEARCH
     x = np.column_stack([np.log(rng.uniform(0.5, 30.0, n)), rng.uniform(0.5, 1.3, n),
                          np.log(rng.uniform(0.02, 4.0, n)), np.log(rng.uniform(0.002, 0.4, n)),
@@ -562,16 +563,10 @@ def _clamped_pid_search(viol_fn: Callable, model: FopdtModel, holds: tuple, limi
     order = np.argsort(v0)[:_CLAMPED_PID_STARTS]
     res = cmaes.minimise(lambda p: viol_fn(to_w(p)), [x[i] for i in order], 0.3, generations, rng,
                          popsize=CMA_POPSIZE, f_stop=CMA_STOP, stop_all=True)
-    runs = sorted(zip(res, order), key=lambda t: t[0].f)
-    out, seen = [], []
-    for r, i in runs:
-        w = to_w(r.x)[0]
-        if all(np.max(np.abs(w - s) / (np.abs(s) + 1e-3)) > 0.2 for s in seen):
-            out.append((w, r.f, n + r.evaluations if not out else r.evaluations, float(v0[i])))
-            seen.append(w)
-        if len(out) == 2:
-            break
-    return out
+    weights = to_w(np.array([r.x for r in res]))
+    best = _distinct_best(np.array([r.f for r in res]), weights, 2)
+    return ([(weights[j], res[j].f, float(v0[order[j]])) for j in best],
+            n + sum(r.evaluations for r in res))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -899,8 +894,8 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
     polish_rounds : int
         Rounds of the exact-loop polish after IPOPT (0: none).
     cma_generations : int, optional
-        Generations of each CMA-ES run of the global stage (defaults: 150 nominal, 300 robust;
-        0 skips the stage and starts IPOPT from the pre-search's best, as before it existed).
+        Generations of each CMA-ES run of the global stage (defaults: 150 nominal, 0 robust;
+        0 skips the stage and starts IPOPT from the pre-search's best).
     pid_start : bool
         Also start IPOPT from the network equal to the best 2-DOF PID of a quick
         :func:`optimise_pid` on the same windows. Off by default: measured on the paper's model,
@@ -976,7 +971,8 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
         scores = score_fn(cand)
         n_scored += cand.shape[0]
         presearch_s += time.perf_counter() - t_round
-        # The best random sets start IPOPT; the structured starts (initial, pid) come on top.
+        # The CMA-ES answers (or, with it off, the best random sets) start IPOPT; the structured
+        # starts (initial, pid) come on top.
         _report(progress, f"round {round_no + 1}: pre-search of {cand.shape[0]} weight sets in "
                           f"{time.perf_counter() - t_round:.2f} s; best score {np.min(scores):.3g} "
                           f"(<= 1: every window met its target)"
@@ -988,26 +984,33 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
             t_cma = time.perf_counter()
             viol = viol_fn(cand[:first_extra])
             cma_from = _distinct_best(viol, cand[:first_extra], n_starts)
-            found = [(w, v, n, f"CMA-ES #{j + 1}", viol[i0]) for j, ((w, v, n), i0) in enumerate(zip(
-                _cma_search(viol_fn, _pidnn_to_free, _pidnn_from_free, [cand[i] for i in cma_from],
-                            n_cma_generations, rng), cma_from))]
+            found = []
+            for j, ((w, v, n_eval), i0) in enumerate(zip(_cma_search(
+                    viol_fn, _pidnn_to_free, _pidnn_from_free, [cand[i] for i in cma_from], n_cma_generations,
+                    rng), cma_from)):
+                found.append((w, v, f"CMA-ES #{j + 1}"))
+                n_scored += n_eval
+                _report(progress, f"  CMA-ES #{j + 1}: excess over the band {viol[i0]:.3g} -> {v:.3g} "
+                                  f"(<= 1: every target met) in {n_eval} loop sets")
             if min(f[1] for f in found) > CMA_STOP:
                 # Not met yet: the same search over the clamped 2-DOF PID family (see
-                # _clamped_pid_weights), whose best joins the IPOPT starts.
-                fam = _clamped_pid_search(viol_fn, model, holds, limits, sample_time_s, n_cma_generations, rng)
-                found += [(w, v, n, f"clamped-PID CMA-ES #{j + 1}", v0) for j, (w, v, n, v0) in enumerate(fam)]
+                # _clamped_pid_weights), whose best join the IPOPT starts.
+                fam, n_eval = _clamped_pid_search(viol_fn, model, holds, limits, sample_time_s,
+                                                  n_cma_generations, rng)
+                n_scored += n_eval
+                for j, (w, v, v_start) in enumerate(fam):
+                    found.append((w, v, f"clamped-PID CMA-ES #{j + 1}"))
+                    _report(progress, f"  clamped-PID CMA-ES #{j + 1}: excess over the band {v_start:.3g} -> "
+                                      f"{v:.3g}")
+                _report(progress, f"  clamped-PID family: {n_eval} loop sets")
             cma_s += time.perf_counter() - t_cma
             order = sorted(range(len(found)), key=lambda i: found[i][1])[:max(1, n_starts)]
             new_rows = np.array([found[i][0] for i in order])
             new_scores = score_fn(new_rows)
             picked = []
-            n_scored += sum(f[2] for f in found)
-            for j, (w_c, v_c, n_eval, name, v_start) in enumerate(found):
-                _report(progress, f"  {name}: excess over the band {v_start:.3g} -> {v_c:.3g} "
-                                  f"(<= 1: every target met) in {n_eval} loop sets")
             for j, i in enumerate(order):
                 picked.append(cand.shape[0] + j)
-                cma_labels[cand.shape[0] + j] = f"round {round_no + 1} {found[i][3]}"
+                cma_labels[cand.shape[0] + j] = f"round {round_no + 1} {found[i][2]}"
             cand = np.vstack([cand, new_rows])
             scores = np.concatenate([scores, new_scores])
         else:
@@ -1155,7 +1158,8 @@ def optimise_pid(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: float 
         return trial
 
     start, start_score, label = cand[best], float(scores[best]), "kuhn" if best == 0 else "search"
-    n_gen = cma_generations if cma_generations is not None else (0 if robust else CMA_GENERATIONS_NOMINAL)
+    n_gen = (cma_generations if cma_generations is not None
+             else (CMA_GENERATIONS_ROBUST if robust else CMA_GENERATIONS_NOMINAL))
     cma_s = 0.0
     if n_gen > 0:
         t_cma = time.perf_counter()

@@ -51,7 +51,7 @@ def _affine_outputs(model: FopdtModel, sample_time_s: float, from_v: float, n: i
                 a_mat[k + 1, j] += b
             else:
                 c[k + 1] += b * u_rest
-    return a_mat, c, p.delay_samples
+    return a_mat, c
 
 
 def _inputs_settling_at(model, from_v, to_v, band_v, sample_time_s, u_min_v, u_max_v, k, tail):
@@ -60,7 +60,7 @@ def _inputs_settling_at(model, from_v, to_v, band_v, sample_time_s, u_min_v, u_m
 
     d = discretise(model, sample_time_s).delay_samples
     n = k + d + 2 + tail
-    a_mat, c, _ = _affine_outputs(model, sample_time_s, from_v, n)
+    a_mat, c = _affine_outputs(model, sample_time_s, from_v, n)
     rows = np.arange(k, n + 1)
     a_ub = np.vstack([a_mat[rows], -a_mat[rows]])
     b_ub = np.concatenate([to_v + band_v - c[rows], -(to_v - band_v) + c[rows]])
