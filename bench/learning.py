@@ -62,6 +62,16 @@ def corner_plants() -> list[tuple[str, FopdtModel]]:
     return out
 
 
+def random_plants(n: int = 3, seed: int = 2026) -> list[tuple[str, FopdtModel]]:
+    """n seeded random plants: K 0.5–2, T 0.1–1 s, L 0.005–0.1 s (plants the rule was not tuned on)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        k, t, lag = rng.uniform(0.5, 2.0), rng.uniform(0.1, 1.0), rng.uniform(0.005, 0.1)
+        out.append((f"rnd{i} K{k:.2f} T{t:.2f} L{lag:.3f}", FopdtModel(float(k), float(t), float(lag))))
+    return out
+
+
 def repeated_profile(reps: int) -> Scenario:
     """0 → 200 RPM, then (200 → 400 at +5 s, 400 → 200 at +10 s) in every 15 s repetition."""
     changes = [(0.0, 200.0)]
@@ -116,14 +126,32 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="4 of the 8 plants")
     ap.add_argument("--segment-guard", action="store_true", help="the model rule's segment trust region")
     ap.add_argument("--loss", choices=("iae", "ise", "itse"), default="iae", help="the model rule's loss")
+    ap.add_argument("--step-rule", choices=("nlms", "gauss-newton"), default="nlms",
+                    help="the model rule's step: NLMS per batch, or Gauss-Newton per set-point change")
+    ap.add_argument("--trust", type=float, default=0.25, help="Gauss-Newton trust radius (relative weights)")
+    ap.add_argument("--damping", type=float, default=1e-2, help="Gauss-Newton Marquardt damping")
+    ap.add_argument("--bound-fraction", type=float, default=LearningSettings().bound_fraction,
+                    help="half-width of the model rule's weight box, relative to each weight")
+    ap.add_argument("--plants", choices=("corners", "random", "both"), default="corners",
+                    help="the 8 corners, 3 seeded random plants (K 0.5-2, T 0.1-1 s, L 0.005-0.1 s), or both")
+    ap.add_argument("--only", type=int, default=None, help="run only the plant of this index (development)")
     args = ap.parse_args()
+    if args.reps < 2 or args.noise < 0 or args.rate < 0 or args.trust <= 0 or args.damping < 0 \
+            or args.bound_fraction < 0:
+        print("error: --reps must be >= 2 and --noise, --rate, --damping, --bound-fraction >= 0, --trust > 0",
+              file=sys.stderr)
+        return 2
 
     t0 = time.perf_counter()
     network = optimise_pidnn(PAPER_MODEL).controller
     print(f"design for the paper's model: {time.perf_counter() - t0:.1f} s; weights {np.round(network.weights, 5)}")
     sc = repeated_profile(args.reps)
     plants = corner_plants()[::2] if args.quick else corner_plants()
-    header = (f"{'plant':<22}{'limit ms':>9}{'zoh ms':>8}{'floor':>8}{'frozen IAE':>11}{'ratio':>7}"
+    if args.plants != "corners":
+        plants = (plants if args.plants == "both" else []) + random_plants()
+    if args.only is not None:
+        plants = plants[args.only:args.only + 1]
+    header = (f"{'plant':<26}{'limit ms':>9}{'zoh ms':>8}{'floor':>8}{'frozen IAE':>11}{'ratio':>7}"
               f"{'shu IAE':>9}{'/fz':>7}{'model IAE':>10}{'/fz':>7}{'ratio':>7}{'fl/fz':>8}  model used")
     print(f"\nlast of {args.reps} repetitions, noise {args.noise:g} RPM, model rule rate {args.rate:g}")
     print(header)
@@ -141,8 +169,9 @@ def main() -> int:
             used = fit.model
         else:
             used = PAPER_MODEL
-        learner = ModelLearningPidnn(network, used, LearningSettings(rate=args.rate, error_band_v=0.0),
-                                     loss=args.loss, segment_guard=args.segment_guard)
+        settings = LearningSettings(rate=args.rate, error_band_v=0.0, bound_fraction=args.bound_fraction)
+        learner = ModelLearningPidnn(network, used, settings, loss=args.loss, segment_guard=args.segment_guard,
+                                     step_rule=args.step_rule, damping=args.damping, trust_radius=args.trust)
         model = simulate_closed_loop(learner, plant, sc, noise_rpm=args.noise, seed=seed)
         fz_iae, fz_ratio = last_repetition(frozen, args.reps, plant)
         sh_iae, _ = last_repetition(shu, args.reps, plant)
@@ -153,7 +182,7 @@ def main() -> int:
         up = zoh_settling_limit(plant, 1.0, 2.0, 0.02, TS)
         floor = iae_floor(plant, 1.0, 2.0) + iae_floor(plant, 2.0, 1.0)
         fmt = lambda x: "  none" if x is None else f"{x:7.2f}"  # noqa: E731
-        print(f"{name:<22}{1000 * bound:9.0f}{1000 * up.time_s:8.0f}{floor:8.4f}{fz_iae:11.4f}{fmt(fz_ratio)}"
+        print(f"{name:<26}{1000 * bound:9.0f}{1000 * up.time_s:8.0f}{floor:8.4f}{fz_iae:11.4f}{fmt(fz_ratio)}"
               f"{sh_iae:9.4f}{sh_iae / fz_iae:7.3f}{md_iae:10.4f}{md_iae / fz_iae:7.3f}{fmt(md_ratio)}"
               f"{floor / fz_iae:8.3f}  K {used.gain:.3f} T {used.time_constant_s:.3f} L {used.dead_time_s:.4f}")
         needs = fz_ratio is None or fz_ratio > 1.5

@@ -26,6 +26,20 @@ least-squares fit for rate < 2, whatever the plant's gain. The guard rails are t
 rule and read from the same :class:`servotune.runtime.controllers.LearningSettings`: the weight box, the
 error dead band, the I row tied to (1, −1), and the fall-back to the initial weights on a
 windowed loss above its limits.
+
+``step_rule="gauss-newton"`` replaces the per-batch NLMS step by one step per set-point change,
+in the manner of iterative learning control: every segment between two set-point changes
+accumulates its IRLS-weighted normal matrix H_j = Σ c·s_θ s_θᵀ and gradient g_j = Σ c·e·s_θ at
+its (fixed) weights θ_j; at a set-point change the rule solves the Gauss–Newton problem of the
+last ``segments_per_step`` segments (for the repeated profile: one whole repetition),
+
+    min_θ Σ_j Σ_k c_k·(e_k − s_kᵀ(θ − θ_j))²   ⇒   (Σ H_j)·θ* = Σ (g_j + H_j·θ_j),
+
+damped à la Marquardt (H + λ·diag H), scaled by the rate (1: the full step), cut to a trust
+radius in θ and solved inside the weight box (:func:`gauss_newton_step`). Each segment's
+linearisation is taken about the weights it ran with, so a step stays consistent when the
+segments of one repetition ran with different weights. The weights change only at set-point
+changes; with the rate at 0 they never change.
 """
 
 from __future__ import annotations
@@ -47,6 +61,7 @@ from servotune.runtime.controllers import LearningSettings, LearningWrapper, fal
 # excitation (every s ≈ 0) does not divide by zero.
 _EPS = 1e-12
 LOSSES = ("iae", "ise", "itse")
+STEP_RULES = ("nlms", "gauss-newton")
 # ``iae``: errors below this [V] (1 RPM, the tacho's noise) weigh as this, so that the weights
 # 1/|e| stay bounded at the set-point.
 _IAE_FLOOR_V = 0.005
@@ -62,7 +77,8 @@ class ModelLearningState(NamedTuple):
     ``weights`` the current 9-vector; ``s_y`` ∂y/∂w at this sample [V per weight unit];
     ``s_u_hist`` ∂u/∂w of the last d + 2 samples, oldest first; ``s_xi``, ``s_netd`` the
     sensitivities of the I neuron's output and of the D neuron's previous net input; ``acc_g`` Σ
-    e·s_θ and ``acc_n`` Σ|s_θ|² of the batch, ``n_acc`` its size; the rest as in
+    e·s_θ and ``acc_n`` Σ|s_θ|² of the batch, ``n_acc`` its size; ``acc_h`` Σ s_θ s_θᵀ of the
+    segment and ``gn_memory`` the (H_j, g_j + H_j·θ_j) of the last segments (``gauss-newton``); the rest as in
     :class:`servotune.runtime.controllers.LearningState`.
     """
 
@@ -91,9 +107,73 @@ class ModelLearningState(NamedTuple):
     memory: tuple = ()
     rate_scale: float = 1.0
     rejections: int = 0
+    acc_h: np.ndarray | None = None
+    gn_memory: tuple = ()
 
 
 _EYE = np.eye(9)
+# The I row tied: θ_yI = −θ_rI, so the Gauss–Newton step lives on the 8 columns of this map.
+_TIE = np.delete(_EYE, 3, axis=1)
+_TIE[3, 2] = -1.0
+
+
+def gauss_newton_step(h_sum: np.ndarray, b_sum: np.ndarray, theta: np.ndarray, lower: np.ndarray,
+                      upper: np.ndarray, rate: float = 1.0, damping: float = 1e-2, trust_radius: float = 0.25,
+                      tie_integral: bool = True) -> np.ndarray:
+    """The damped Gauss–Newton step Δθ of the segments' linearised loss, inside a box.
+
+    The linearised loss has its minimiser θ* at H·θ* = b (H = ``h_sum``, b = ``b_sum``). The
+    step solves (H + λ·diag H)·Δ = rate·(b − H·θ), then keeps θ + Δ inside the box and |Δ_i| <=
+    ``trust_radius``: a coordinate that would leave is held at the face it crosses and the
+    others are solved again with it held (an active set, one pass per coordinate at most), so
+    a step along a face is not lost.
+
+    Parameters
+    ----------
+    h_sum : ndarray, shape (9, 9)
+        Σ_j H_j of the segments, in relative weight coordinates θ.
+    b_sum : ndarray, shape (9,)
+        Σ_j (g_j + H_j·θ_j).
+    theta, lower, upper : ndarray, shape (9,)
+        The current θ and the box.
+    rate : float
+        Fraction of the step taken (0: none).
+    damping : float
+        λ, relative to each coordinate's curvature (Marquardt); it also keeps H invertible.
+    trust_radius : float
+        Largest |Δθ_i| of one step.
+    tie_integral : bool
+        Keep Δθ_yI = −Δθ_rI (the I row tied): the step is solved on the 8 tied coordinates.
+
+    Returns
+    -------
+    ndarray, shape (9,)
+        Δθ (exactly zero at rate 0).
+    """
+    p = _TIE if tie_integral else _EYE
+    h = p.T @ h_sum @ p
+    rhs = rate * (p.T @ (b_sum - h_sum @ theta))
+    diag = np.diag(h)
+    a = h + np.diag(damping * np.maximum(diag, 1e-12 * max(float(diag.max(initial=0.0)), 1e-300)))
+    # The step's own box: the weight box (both θ_rI and −θ_rI inside theirs when tied) and the trust radius.
+    lo, hi = lower - theta, upper - theta
+    if tie_integral:
+        lo[2], hi[2] = max(lo[2], -hi[3]), min(hi[2], -lo[3])
+        lo, hi = np.delete(lo, 3), np.delete(hi, 3)
+    lo, hi = np.maximum(lo, -trust_radius), np.minimum(hi, trust_radius)
+    step = np.zeros(p.shape[1])
+    free = np.ones(p.shape[1], dtype=bool)
+    for _ in range(p.shape[1]):
+        if not free.any() or rate == 0.0:
+            break
+        held = ~free
+        step[free] = np.linalg.solve(a[np.ix_(free, free)], rhs[free] - a[np.ix_(free, held)] @ step[held])
+        leaving = free & ((step < lo) | (step > hi))
+        if not leaving.any():
+            break
+        step[leaving] = np.clip(step[leaving], lo[leaving], hi[leaving])
+        free &= ~leaving
+    return p @ np.clip(step, lo, hi)
 
 
 @dataclass(frozen=True)
@@ -117,6 +197,18 @@ class ModelLearningPidnn(LearningWrapper):
         measured loss). Off by default: ``bench/learning.py --segment-guard`` shows it does not
         prevent the harm it is meant for (the loss is already worse when the first comparison
         can be made) and can reject useful steps.
+    step_rule : {"nlms", "gauss-newton"}
+        ``nlms``: a normalised step every ``settings.batch_samples`` learning samples;
+        ``gauss-newton``: a damped Gauss–Newton step at each set-point change over the last
+        ``segments_per_step`` segments (module docstring), the rate its fraction (1: full).
+        It learns from set-point changes only.
+    segments_per_step : int
+        Segments (between set-point changes) one Gauss–Newton step fits: 2 for a profile that
+        steps up and back down.
+    damping : float
+        The Gauss–Newton step's Marquardt λ (relative to the curvature).
+    trust_radius : float
+        Largest change of one relative weight θ in one Gauss–Newton step.
     """
 
     network: PidnnController
@@ -124,6 +216,10 @@ class ModelLearningPidnn(LearningWrapper):
     settings: LearningSettings = LearningSettings(rate=0.1)
     loss: str = "iae"
     segment_guard: bool = False
+    step_rule: str = "nlms"
+    segments_per_step: int = 2
+    damping: float = 1e-2
+    trust_radius: float = 0.25
 
     def __post_init__(self) -> None:
         if not is_learnable(self.network):  # the capability, not the class (servotune.kernel.kinds)
@@ -132,6 +228,16 @@ class ModelLearningPidnn(LearningWrapper):
             raise TypeError("ModelLearningPidnn needs an FopdtModel")
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.step_rule not in STEP_RULES:
+            raise ValueError(f"step_rule must be one of {STEP_RULES}, got {self.step_rule!r}")
+        if not (isinstance(self.segments_per_step, int) and self.segments_per_step >= 1):
+            raise ValueError(f"segments_per_step must be an integer >= 1, got {self.segments_per_step!r}")
+        for name in ("damping", "trust_radius"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if self.step_rule == "gauss-newton" and self.segment_guard:
+            raise ValueError("segment_guard belongs to the nlms step rule")
         w0 = self.network.weights
         half = self.settings.bound_fraction * self._scale
         object.__setattr__(self, "_w0", w0.copy())
@@ -216,8 +322,25 @@ class ModelLearningPidnn(LearningWrapper):
         since = 0.0 if r != state.r_prev else state.since_change_s + net.sample_time_s
         seg_from, seg_iae, seg_weights = state.seg_from, state.seg_iae, state.seg_weights
         memory, rate_scale, rejections = state.memory, state.rate_scale, state.rejections
+        gn = self.step_rule == "gauss-newton"
+        acc_h, gn_memory = state.acc_h, state.gn_memory
         if seg_weights is None:
             seg_weights = weights
+        if gn and state.k > 0 and r != state.r_prev:
+            # A set-point change closes a segment: keep its linearisation about the weights it
+            # ran with, then step on the last segments_per_step of them.
+            if active and n_acc > 0 and acc_h is not None:
+                theta_j = weights / self._scale
+                gn_memory = (gn_memory + ((acc_h, acc_g + acc_h @ theta_j),))[-self.segments_per_step:]
+            acc_g, acc_n, n_acc, acc_h = np.zeros(9), 0.0, 0, None
+            if active and len(gn_memory) == self.segments_per_step:
+                h_sum = sum(m[0] for m in gn_memory)
+                b_sum = sum(m[1] for m in gn_memory)
+                d_theta = gauss_newton_step(h_sum, b_sum, weights / self._scale, self._lower / self._scale,
+                                            self._upper / self._scale, s.rate, self.damping,
+                                            self.trust_radius, s.tie_integral_weights)
+                weights = np.clip(weights + d_theta * self._scale, self._lower, self._upper)
+                updates += 1
         if state.k > 0 and r != state.r_prev:
             # A set-point change closes a segment. Its IAE is compared with that of the last
             # segment of the same step (same from → to): if the weights learned since made it
@@ -248,7 +371,9 @@ class ModelLearningPidnn(LearningWrapper):
             acc_n = acc_n + c * float(s_theta @ s_theta)
             n_acc += 1
             learned = True
-            if n_acc >= s.batch_samples:
+            if gn:
+                acc_h = c * np.outer(s_theta, s_theta) + (0.0 if acc_h is None else acc_h)
+            elif n_acc >= s.batch_samples:
                 d_theta = rate_scale * s.rate * acc_g / (acc_n + _EPS)
                 dw = d_theta * self._scale
                 if s.tie_integral_weights:
@@ -264,7 +389,7 @@ class ModelLearningPidnn(LearningWrapper):
             baseline, fell_back = fall_back_check(s, k, baseline, losses)
             if fell_back is not None and not np.array_equal(weights, self._w0):
                 weights = self._w0.copy()
-                acc_g, acc_n, n_acc = np.zeros(9), 0.0, 0
+                acc_g, acc_n, n_acc, acc_h, gn_memory = np.zeros(9), 0.0, 0, None, ()
                 active = False
                 fallbacks += 1
                 event = fell_back
@@ -297,5 +422,5 @@ class ModelLearningPidnn(LearningWrapper):
         return float(u), ModelLearningState(PidnnState(x_i, net_d), weights, s_y_next, hist, d_x_i, d_net_d,
                                             acc_g, acc_n, n_acc, losses, k, baseline, active, learned,
                                             updates, fallbacks, event, float(r), since, seg_from, seg_iae,
-                                            seg_weights, memory, rate_scale, rejections)
+                                            seg_weights, memory, rate_scale, rejections, acc_h, gn_memory)
 
