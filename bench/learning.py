@@ -117,18 +117,34 @@ def iae_floor(plant: FopdtModel, from_v: float, to_v: float, horizon_s: float = 
     return float(res.fun) * TS
 
 
+class _LastState:
+    """The learner, keeping the state of its last step (updates and fall-backs, for the table)."""
+
+    def __init__(self, learner) -> None:
+        self.learner, self.last = learner, None
+        self.sample_time_s = learner.sample_time_s
+
+    def initial_state(self, r=0.0, y=0.0, u=0.0):
+        return self.learner.initial_state(r, y, u)
+
+    def step(self, state, r, y):
+        u, self.last = self.learner.step(state, r, y)
+        return u, self.last
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--noise", type=float, default=1.0, help="measurement noise [RPM]")
-    ap.add_argument("--rate", type=float, default=0.5, help="NLMS step of the model-based rule")
+    ap.add_argument("--rate", type=float, default=None,
+                    help="the model rule's step: NLMS rate (default 0.5) or Gauss-Newton fraction (default 1)")
     ap.add_argument("--sensitivity", choices=("design", "identified"), default="design")
     ap.add_argument("--quick", action="store_true", help="4 of the 8 plants")
     ap.add_argument("--segment-guard", action="store_true", help="the model rule's segment trust region")
     ap.add_argument("--loss", choices=("iae", "ise", "itse"), default="iae", help="the model rule's loss")
-    ap.add_argument("--step-rule", choices=("nlms", "gauss-newton"), default="nlms",
+    ap.add_argument("--step-rule", choices=("nlms", "gauss-newton"), default="gauss-newton",
                     help="the model rule's step: NLMS per batch, or Gauss-Newton per set-point change")
-    ap.add_argument("--trust", type=float, default=0.25, help="Gauss-Newton trust radius (relative weights)")
+    ap.add_argument("--trust", type=float, default=0.05, help="Gauss-Newton trust radius (relative weights)")
     ap.add_argument("--damping", type=float, default=1e-2, help="Gauss-Newton Marquardt damping")
     ap.add_argument("--bound-fraction", type=float, default=LearningSettings().bound_fraction,
                     help="half-width of the model rule's weight box, relative to each weight")
@@ -136,6 +152,8 @@ def main() -> int:
                     help="the 8 corners, 3 seeded random plants (K 0.5-2, T 0.1-1 s, L 0.005-0.1 s), or both")
     ap.add_argument("--only", type=int, default=None, help="run only the plant of this index (development)")
     args = ap.parse_args()
+    if args.rate is None:
+        args.rate = 0.5 if args.step_rule == "nlms" else 1.0
     if args.reps < 2 or args.noise < 0 or args.rate < 0 or args.trust <= 0 or args.damping < 0 \
             or args.bound_fraction < 0:
         print("error: --reps must be >= 2 and --noise, --rate, --damping, --bound-fraction >= 0, --trust > 0",
@@ -152,8 +170,11 @@ def main() -> int:
     if args.only is not None:
         plants = plants[args.only:args.only + 1]
     header = (f"{'plant':<26}{'limit ms':>9}{'zoh ms':>8}{'floor':>8}{'frozen IAE':>11}{'ratio':>7}"
-              f"{'shu IAE':>9}{'/fz':>7}{'model IAE':>10}{'/fz':>7}{'ratio':>7}{'fl/fz':>8}  model used")
-    print(f"\nlast of {args.reps} repetitions, noise {args.noise:g} RPM, model rule rate {args.rate:g}")
+              f"{'shu IAE':>9}{'/fz':>7}{'model IAE':>10}{'/fz':>7}{'ratio':>7}{'fl/fz':>8}{'up/fb':>7}  model used")
+    rule = (f"{args.step_rule}, rate {args.rate:g}" + (f", trust {args.trust:g}, damping {args.damping:g}"
+                                                      if args.step_rule == "gauss-newton" else "")
+            + f", box ±{args.bound_fraction:g}")
+    print(f"\nlast of {args.reps} repetitions, noise {args.noise:g} RPM, model rule: {rule}")
     print(header)
     verdicts = []
     for i, (name, plant) in enumerate(plants):
@@ -172,7 +193,8 @@ def main() -> int:
         settings = LearningSettings(rate=args.rate, error_band_v=0.0, bound_fraction=args.bound_fraction)
         learner = ModelLearningPidnn(network, used, settings, loss=args.loss, segment_guard=args.segment_guard,
                                      step_rule=args.step_rule, damping=args.damping, trust_radius=args.trust)
-        model = simulate_closed_loop(learner, plant, sc, noise_rpm=args.noise, seed=seed)
+        recorder = _LastState(learner)
+        model = simulate_closed_loop(recorder, plant, sc, noise_rpm=args.noise, seed=seed)
         fz_iae, fz_ratio = last_repetition(frozen, args.reps, plant)
         sh_iae, _ = last_repetition(shu, args.reps, plant)
         md_iae, md_ratio = last_repetition(model, args.reps, plant)
@@ -184,7 +206,7 @@ def main() -> int:
         fmt = lambda x: "  none" if x is None else f"{x:7.2f}"  # noqa: E731
         print(f"{name:<26}{1000 * bound:9.0f}{1000 * up.time_s:8.0f}{floor:8.4f}{fz_iae:11.4f}{fmt(fz_ratio)}"
               f"{sh_iae:9.4f}{sh_iae / fz_iae:7.3f}{md_iae:10.4f}{md_iae / fz_iae:7.3f}{fmt(md_ratio)}"
-              f"{floor / fz_iae:8.3f}  K {used.gain:.3f} T {used.time_constant_s:.3f} L {used.dead_time_s:.4f}")
+              f"{floor / fz_iae:8.3f}{recorder.last.updates:5d}/{recorder.last.fallbacks}  K {used.gain:.3f} T {used.time_constant_s:.3f} L {used.dead_time_s:.4f}")
         needs = fz_ratio is None or fz_ratio > 1.5
         verdicts.append((name, needs, md_iae / fz_iae))
     ok_gain = all(r <= 0.7 for _, needs, r in verdicts if needs)
