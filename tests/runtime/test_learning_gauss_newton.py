@@ -198,3 +198,38 @@ def test_bad_settings_are_refused():
         ModelLearningPidnn(net, PAPER_MODEL, step_rule="gauss-newton", trust_radius=-1.0)
     with pytest.raises(ValueError, match="segment_guard"):
         ModelLearningPidnn(net, PAPER_MODEL, step_rule="gauss-newton", segment_guard=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("factors, most", [((1.2, 0.8, 1.3), 0.70), ((1.2, 1.2, 1.3), 1.02)],
+                         ids=["K+T-L+ at least 30 % below", "K+T+L+ at most 2 % worse"])
+def test_corner_plants_end_to_end(factors, most):
+    # What bench/learning.py measures on two corners: the optimised design for the paper's model,
+    # the Gauss–Newton rule with the paper model's sensitivities (trust 0.05), the IAE of the
+    # last of 5 repetitions of the profile at 1 RPM noise against the frozen network's.
+    from tests.designs import paper_pidnn
+
+    net = paper_pidnn()[0].controller
+    a, b, c = factors
+    plant = FopdtModel(PAPER_MODEL.gain * a, PAPER_MODEL.time_constant_s * b, PAPER_MODEL.dead_time_s * c)
+    changes = [np.full(500, 1.0)]
+    for _ in range(5):
+        changes += [np.full(500, 2.0), np.full(1000, 1.0)]
+    r = np.concatenate(changes)[:7500]
+
+    def last_iae(ctrl):
+        p = discretise(plant, TS)
+        ps = initial_state(p)
+        cs = ctrl.initial_state()
+        rng = np.random.default_rng(21)
+        e = np.empty(r.size)
+        for k in range(r.size):
+            e[k] = r[k] - ps.y
+            u, cs = ctrl.step(cs, float(r[k]), ps.y + 0.005 * rng.standard_normal())
+            ps = step(p, ps, u)
+        return float(np.sum(np.abs(e[-1500:])) * TS)
+
+    learner = ModelLearningPidnn(net, PAPER_MODEL, LearningSettings(rate=1.0, error_band_v=0.0),
+                                 step_rule="gauss-newton", trust_radius=0.05)
+    frozen, learned = last_iae(net), last_iae(learner)
+    assert learned <= most * frozen, (learned, frozen)
