@@ -5,13 +5,16 @@ Run from the repository root::
     python3 bench/learning.py                 # 5 repetitions of the profile, 1 RPM noise
     python3 bench/learning.py --reps 3 --quick   # 4 plants, for a first look
     python3 bench/learning.py --sensitivity identified   # the rule's model from a closed-loop fit
+    python3 bench/learning.py --step-rule nlms    # the per-batch NLMS step instead of Gauss-Newton
+    python3 bench/learning.py --plants random     # 3 seeded random plants the rule was not tuned on
 
 The network is ``servotune.design.optimise.optimise_pidnn`` on the paper's model (computed once, in this
 run). Each corner plant (K ±20 %, T ±20 %, L ±30 % around the paper's model) runs the profile
 scenario (200 → 400 → 200 RPM) repeated ``--reps`` times after the first 0 → 200 RPM step, with
 white measurement noise, three ways: frozen weights, Shu's sign-Jacobian rule
 (``servotune.runtime.controllers.LearningPidnn``, default settings) and the model-based rule
-(``servotune.runtime.learning.ModelLearningPidnn``, IAE loss, no dead band). The model-based
+(``servotune.runtime.learning.ModelLearningPidnn``, IAE loss, no dead band; by default its
+Gauss–Newton step at each set-point change, rate 1, trust radius 0.05). The model-based
 rule's sensitivities run through the paper's model (``--sensitivity design``: what the network
 was designed for, wrong by the corner's error) or through the model identified from the frozen
 network's first repetition by ``servotune.sysid.closed_loop.fit_closed_loop`` (``--sensitivity identified``).
@@ -21,7 +24,9 @@ settling ratio of the last repetition's two steps against that plant's limit
 (``servotune.design.metrics``: settling time / first sample at or after the time-optimal bound of
 ``servotune.design.bounds``) together with the sampled loop's own limit of ``servotune.design.zoh_limit``, and the
 IAE floor: the least IAE any bounded held input reaches on the repetition's two steps (a linear
-program, :func:`iae_floor`), and floor / frozen, the most any learning could take off. Target
+program, :func:`iae_floor`), floor / frozen, the most any learning could take off, and the
+model rule's updates / fall-backs. What any fixed network inside the guard box (or with free
+weights) can reach is ``bench/learning_bound.py``'s. Target
 (issue 14): model-based IAE >= 30 % below frozen on every plant where the frozen network
 settles at > 1.5x its limit, and never more than 2 % worse on any plant.
 """
@@ -206,7 +211,8 @@ def main() -> int:
         fmt = lambda x: "  none" if x is None else f"{x:7.2f}"  # noqa: E731
         print(f"{name:<26}{1000 * bound:9.0f}{1000 * up.time_s:8.0f}{floor:8.4f}{fz_iae:11.4f}{fmt(fz_ratio)}"
               f"{sh_iae:9.4f}{sh_iae / fz_iae:7.3f}{md_iae:10.4f}{md_iae / fz_iae:7.3f}{fmt(md_ratio)}"
-              f"{floor / fz_iae:8.3f}{recorder.last.updates:5d}/{recorder.last.fallbacks}  K {used.gain:.3f} T {used.time_constant_s:.3f} L {used.dead_time_s:.4f}")
+              f"{floor / fz_iae:8.3f}{recorder.last.updates:5d}/{recorder.last.fallbacks}"
+              f"  K {used.gain:.3f} T {used.time_constant_s:.3f} L {used.dead_time_s:.4f}")
         needs = fz_ratio is None or fz_ratio > 1.5
         verdicts.append((name, needs, md_iae / fz_iae))
     ok_gain = all(r <= 0.7 for _, needs, r in verdicts if needs)
