@@ -14,7 +14,7 @@ scenario (200 → 400 → 200 RPM) repeated ``--reps`` times after the first 0 �
 white measurement noise, three ways: frozen weights, Shu's sign-Jacobian rule
 (``servotune.runtime.controllers.LearningPidnn``, default settings) and the model-based rule
 (``servotune.runtime.learning.ModelLearningPidnn``, IAE loss, no dead band; by default its
-Gauss–Newton step at each set-point change, rate 1, trust radius 0.05). The model-based
+Gauss–Newton step at each set-point change, rate 1, trust radius 0.1, damping 0.3). The model-based
 rule's sensitivities run through the paper's model (``--sensitivity design``: what the network
 was designed for, wrong by the corner's error) or through the model identified from the frozen
 network's first repetition by ``servotune.sysid.closed_loop.fit_closed_loop`` (``--sensitivity identified``).
@@ -149,8 +149,8 @@ def main() -> int:
     ap.add_argument("--loss", choices=("iae", "ise", "itse"), default="iae", help="the model rule's loss")
     ap.add_argument("--step-rule", choices=("nlms", "gauss-newton"), default="gauss-newton",
                     help="the model rule's step: NLMS per batch, or Gauss-Newton per set-point change")
-    ap.add_argument("--trust", type=float, default=0.05, help="Gauss-Newton trust radius (relative weights)")
-    ap.add_argument("--damping", type=float, default=1e-2, help="Gauss-Newton Marquardt damping")
+    ap.add_argument("--trust", type=float, default=0.1, help="Gauss-Newton trust radius (relative weights)")
+    ap.add_argument("--damping", type=float, default=0.3, help="Gauss-Newton Marquardt damping")
     ap.add_argument("--bound-fraction", type=float, default=LearningSettings().bound_fraction,
                     help="half-width of the model rule's weight box, relative to each weight")
     ap.add_argument("--plants", choices=("corners", "random", "both"), default="corners",

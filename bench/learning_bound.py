@@ -26,11 +26,15 @@ run checks this numerically: the NLP's own loop at hard saturations against
 How. The closed loop is the design NLP's (``servotune.design._casadi``'s one-sample step: the
 kernel's ``pidnn_forward``, the actuator clip and the exact ZOH plant recursion) unrolled by
 ``mapaccum``; |e| is smoothed as sqrt(e² + δ²) and the saturations by ε, and IPOPT solves a
-continuation (ε, δ) → (1e-5, 1e-4) V from each start, warm-starting each stage from the last. The
+continuation (ε, δ) → (1e-7, 1e-5 V) from each start, warm-starting each stage from the last. The
 variables are the 8 free weights (the I row tied, w_yI = −w_rI, as the learning rules keep it) in
 coordinates relative to the design, w = w0 + max(|w0|, 1e-3)·d. Box (a) is the learning guard
 box, |d| <= 0.5 (``LearningSettings`` defaults); (b) the design's weight bounds. Starts: the
-frozen weights and seeded uniform draws in box (a) (for (b) also box (a)'s best answer).
+frozen weights, the weights the Gauss–Newton rule of ``servotune.runtime.learning`` ends with
+after ``--learned-reps`` noise-free repetitions through the true plant (so the bound is at least
+as good as what the rule found), seeded uniform draws in box (a), and for (b) box (a)'s best answer.
+IPOPT finds local minima: the printed minimum is the least over these starts, not a certificate
+of the global one.
 Every answer is re-simulated on the exact hard-saturation loop by ``simulate_closed_loop``
 over 5 repetitions: that IAE, not the NLP's, is the one printed.
 
@@ -61,18 +65,19 @@ from servotune.design.optimise import optimise_pidnn  # noqa: E402
 from servotune.design.search import WEIGHT_HI, WEIGHT_LO  # noqa: E402
 from servotune.kernel.model import PAPER_MODEL, FopdtModel  # noqa: E402
 from servotune.kernel.pidnn import PidnnController  # noqa: E402
-from servotune.kernel.plant import discretise  # noqa: E402
+from servotune.kernel.plant import delayed_inputs, discretise, fopdt_next  # noqa: E402
 from servotune.kernel.simulate import simulate_closed_loop  # noqa: E402
 from servotune.runtime.controllers import LearningSettings  # noqa: E402
+from servotune.runtime.learning import ModelLearningPidnn  # noqa: E402
 
 NAMES = ("w_rP", "w_yP", "w_rI", "w_yI", "w_rD", "w_yD", "w_P", "w_I", "w_D")
 FREE = (0, 1, 2, 4, 5, 6, 7, 8)  # w_yI = −w_rI
 # (ε of the saturations, δ of |e|): wide first, so that gradients pass saturated neurons and the
-# kinks of |e|; the last stage is close to the hard loop (a smaller one ran into IPOPT's iteration
-# limit in a flat valley without changing the exact IAE by more than 0.3 %).
-CONTINUATION = ((1e-3, 1e-3), (1e-4, 3e-4), (1e-5, 1e-4))
+# kinks of |e|; the last stage is close to the hard loop (IPOPT may stop there at its iteration
+# limit in a flat valley: the status says so, and every stage's answer is judged on the hard loop).
+CONTINUATION = ((1e-3, 1e-3), (1e-4, 3e-4), (1e-5, 1e-4), (1e-7, 1e-5))
 IPOPT = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
-         "ipopt.acceptable_tol": 1e-5, "ipopt.max_iter": 1000, "ipopt.hessian_approximation": "exact",
+         "ipopt.acceptable_tol": 1e-5, "ipopt.max_iter": 600, "ipopt.hessian_approximation": "exact",
          "ipopt.mu_strategy": "adaptive", "expand": True}
 N_FIRST = int(round(5.0 / TS))  # the 0 → 200 RPM step, before the repetition the IAE is taken over
 N_REP = int(round(REP_S / TS))
@@ -140,20 +145,48 @@ class StartResult:
 
 def solve_from(nlp: BoundNlp, network: PidnnController, plant: FopdtModel, start: np.ndarray,
                lbd: np.ndarray, ubd: np.ndarray) -> StartResult:
-    """The continuation from ``start`` (nine weights) inside lbd <= d <= ubd."""
+    """The continuation from ``start`` (nine weights) inside lbd <= d <= ubd.
+
+    Returns the answer of the stage whose weights have the least exact IAE (the smoothing of the
+    earlier stages moves their optimum a little, so the last stage is not always the best on
+    the hard loop), with every stage's IPOPT status.
+    """
     w0 = network.weights
     scale = np.maximum(np.abs(w0), LearningSettings().bound_floor)
     p_plant = discretise(plant, TS)
     d = np.clip(((np.asarray(start) - w0) / scale)[list(FREE)], lbd, ubd)
     statuses = []
+    best: tuple[float, np.ndarray] | None = None
     for eps, delta in CONTINUATION:
         p = np.concatenate([w0, scale, [eps, delta], [p_plant.a, p_plant.b_new, p_plant.b_old]])
         sol = nlp.solver(x0=d, p=p, lbx=lbd, ubx=ubd)
         statuses.append(str(nlp.solver.stats()["return_status"]))
         d = np.asarray(sol["x"], dtype=float).ravel()
-    w = w0 + scale * np.insert(d, 3, -d[2])  # d has no entry for w_yI
-    w[3] = -w[2]
-    return StartResult(w, tuple(statuses), statuses[-1] in CONVERGED, exact_iae(network, w, plant))
+        w = w0 + scale * np.insert(d, 3, -d[2])  # d has no entry for w_yI
+        w[3] = -w[2]
+        iae = exact_iae(network, w, plant)
+        if best is None or iae < best[0]:
+            best = (iae, w)
+    assert best is not None
+    return StartResult(best[1], tuple(statuses), statuses[-1] in CONVERGED, best[0])
+
+
+def learned_weights(network: PidnnController, plant: FopdtModel, reps: int) -> np.ndarray:
+    """The weights the Gauss–Newton rule ends with after ``reps`` noise-free repetitions on ``plant``,
+    its sensitivities through the plant itself (a start that is in the guard box by construction)."""
+    learner = ModelLearningPidnn(network, plant, LearningSettings(rate=1.0, error_band_v=0.0),
+                                 step_rule="gauss-newton")
+    sc = repeated_profile(reps)
+    r = sc.reference_v(TS)
+    p = discretise(plant, TS)
+    # The loop of servotune.kernel.simulate, kept here for the learner's last state.
+    hist = [0.0] * p.buffer_length
+    y, state = 0.0, learner.initial_state()
+    for r_k in r.tolist():
+        u, state = learner.step(state, r_k, y)
+        hist = hist[1:] + [u]
+        y = fopdt_next(p.a, p.b_new, p.b_old, y, *delayed_inputs(hist, p.delay_samples))
+    return np.asarray(state.weights, dtype=float)
 
 
 def at_faces(weights: np.ndarray, w0: np.ndarray, lo_w: np.ndarray, hi_w: np.ndarray) -> str:
@@ -170,14 +203,17 @@ def at_faces(weights: np.ndarray, w0: np.ndarray, lo_w: np.ndarray, hi_w: np.nda
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--starts", type=int, default=4, help="starts per plant and box (the first is the frozen weights)")
+    ap.add_argument("--starts", type=int, default=4,
+                    help="starts per plant and box: the frozen weights, the learned ones, then random draws")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--learned-reps", type=int, default=15,
+                    help="repetitions of the Gauss-Newton rule whose final weights are the second start")
     ap.add_argument("--quick", action="store_true", help="4 of the 8 plants")
     ap.add_argument("--plant", help="one plant K,T,L instead of the corners")
     ap.add_argument("--boxes", default="guard,free", help="comma list of guard (a) and free (b)")
     args = ap.parse_args()
-    if args.starts < 1:
-        print("error: --starts must be >= 1", file=sys.stderr)
+    if args.starts < 2 or args.learned_reps < 1:
+        print("error: --starts must be >= 2 and --learned-reps >= 1", file=sys.stderr)
         return 2
     boxes = args.boxes.split(",")
     if not boxes or any(b not in ("guard", "free") for b in boxes):
@@ -216,11 +252,12 @@ def main() -> int:
         own = float(nlp.iae(w0, 0.0, 0.0, [p_plant.a, p_plant.b_new, p_plant.b_old]))
         floor = iae_floor(plant, 1.0, 2.0) + iae_floor(plant, 2.0, 1.0)
         best_guard = None
+        learned = learned_weights(network, plant, args.learned_reps)
         for box in boxes:
             lo_w, hi_w = box_w[box]
             lbd = ((lo_w - w0) / scale)[list(FREE)]
             ubd = ((hi_w - w0) / scale)[list(FREE)]
-            starts = [w0.copy()]
+            starts = [w0.copy(), learned]
             if box == "free" and best_guard is not None:
                 starts.append(best_guard)
             while len(starts) < args.starts:
@@ -237,6 +274,9 @@ def main() -> int:
             print(f"{name:<22}{box:<6}{frozen:8.4f}{own / frozen - 1:+9.1e}{best.iae_exact:8.4f}"
                   f"{best.iae_exact / frozen:7.3f}{len(ok):>3}/{len(results):<2}{floor / frozen:9.3f}  "
                   f"{dict(counts)}  | {at_faces(best.weights, w0, lo_w, hi_w)}")
+            best_own = float(nlp.iae(best.weights, 0.0, 0.0, [p_plant.a, p_plant.b_new, p_plant.b_old]))
+            print(f"{'':<28}NLP loop (hard, δ 0) / simulated for the best: {best_own / best.iae_exact - 1:+.1e}; "
+                  f"learned start /fz {exact_iae(network, learned, plant) / frozen:.3f}")
             print(f"{'':<28}best weights {np.array2string(best.weights, precision=4, max_line_width=200)}; "
                   f"all starts /fz {[round(r.iae_exact / frozen, 3) for r in results]}")
     print(f"\n({time.perf_counter() - t0:.0f} s)")

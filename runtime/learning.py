@@ -118,7 +118,7 @@ _TIE[3, 2] = -1.0
 
 
 def gauss_newton_step(h_sum: np.ndarray, b_sum: np.ndarray, theta: np.ndarray, lower: np.ndarray,
-                      upper: np.ndarray, rate: float = 1.0, damping: float = 1e-2, trust_radius: float = 0.25,
+                      upper: np.ndarray, rate: float = 1.0, damping: float = 0.3, trust_radius: float = 0.1,
                       tie_integral: bool = True) -> np.ndarray:
     """The damped Gauss–Newton step Δθ of the segments' linearised loss, inside a box.
 
@@ -218,8 +218,8 @@ class ModelLearningPidnn(LearningWrapper):
     segment_guard: bool = False
     step_rule: str = "nlms"
     segments_per_step: int = 2
-    damping: float = 1e-2
-    trust_radius: float = 0.25
+    damping: float = 0.3
+    trust_radius: float = 0.1
 
     def __post_init__(self) -> None:
         if not is_learnable(self.network):  # the capability, not the class (servotune.kernel.kinds)

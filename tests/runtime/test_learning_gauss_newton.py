@@ -205,7 +205,7 @@ def test_bad_settings_are_refused():
                          ids=["K+T-L+ at least 30 % below", "K+T+L+ at most 2 % worse"])
 def test_corner_plants_end_to_end(factors, most):
     # What bench/learning.py measures on two corners: the optimised design for the paper's model,
-    # the Gauss–Newton rule with the paper model's sensitivities (trust 0.05), the IAE of the
+    # the Gauss–Newton rule with the paper model's sensitivities (default trust and damping), the IAE of the
     # last of 5 repetitions of the profile at 1 RPM noise against the frozen network's.
     from tests.designs import paper_pidnn
 
@@ -230,6 +230,6 @@ def test_corner_plants_end_to_end(factors, most):
         return float(np.sum(np.abs(e[-1500:])) * TS)
 
     learner = ModelLearningPidnn(net, PAPER_MODEL, LearningSettings(rate=1.0, error_band_v=0.0),
-                                 step_rule="gauss-newton", trust_radius=0.05)
+                                 step_rule="gauss-newton")
     frozen, learned = last_iae(net), last_iae(learner)
     assert learned <= most * frozen, (learned, frozen)
