@@ -40,7 +40,9 @@ over 5 repetitions: that IAE, not the NLP's, is the one printed.
 
 Printed per plant and box: frozen IAE [V·s] (no noise), least exact IAE / frozen over converged
 starts, the starts that converged of those run, IPOPT's statuses, the weights at a box face of
-the best answer (``lo``/``hi`` and the weight's name), and the LP floor / frozen.
+the best answer (``lo``/``hi`` and the weight's name), and the LP floor / frozen; below, the exact
+IAE along the segment from the rule's learned weights to box (a)'s best answer (flat then
+falling: the rule stopped in another local minimum).
 """
 
 from __future__ import annotations
@@ -277,6 +279,11 @@ def main() -> int:
             best_own = float(nlp.iae(best.weights, 0.0, 0.0, [p_plant.a, p_plant.b_new, p_plant.b_old]))
             print(f"{'':<28}NLP loop (hard, δ 0) / simulated for the best: {best_own / best.iae_exact - 1:+.1e}; "
                   f"learned start /fz {exact_iae(network, learned, plant) / frozen:.3f}")
+            if box == "guard":
+                # Is the rule's answer a separate local minimum? The exact IAE on the segment to the best.
+                line = [exact_iae(network, learned + a * (best.weights - learned), plant) / frozen
+                        for a in np.linspace(0.0, 1.0, 11)]
+                print(f"{'':<28}/fz on the line learned -> best, 11 points: {np.round(line, 4).tolist()}")
             print(f"{'':<28}best weights {np.array2string(best.weights, precision=4, max_line_width=200)}; "
                   f"all starts /fz {[round(r.iae_exact / frozen, 3) for r in results]}")
     print(f"\n({time.perf_counter() - t0:.0f} s)")
