@@ -44,6 +44,8 @@ def bumpless_state(controller: Any, y0_v: float, u0_v: float = 0.0) -> Any:
 
 
 LEARNING_RULES = ("shu", "model")
+# The model-based rule's steps (servotune.runtime.learning.STEP_RULES; that module imports this one).
+MODEL_STEP_RULES = ("nlms", "gauss-newton")
 
 
 @dataclass(frozen=True)
@@ -89,6 +91,10 @@ class LearningSettings:
         Which learning rule :func:`with_learning` builds: Shu's sign-Jacobian rule
         (:class:`LearningPidnn`) or the gradient through the identified plant model
         (:class:`servotune.runtime.learning.ModelLearningPidnn`, which needs the model).
+    model_step_rule : {"nlms", "gauss-newton"}
+        The model-based rule's step (``ModelLearningPidnn.step_rule``): a normalised step per
+        batch, or a Gauss–Newton step per set-point change (then ``rate`` is its fraction, 1
+        for the full step). Ignored by Shu's rule.
     """
 
     rate: float = 0.02
@@ -102,10 +108,13 @@ class LearningSettings:
     baseline_samples: int = 300
     tie_integral_weights: bool = True
     rule: str = "shu"
+    model_step_rule: str = "nlms"
 
     def __post_init__(self) -> None:
         if self.rule not in LEARNING_RULES:
             raise ValueError(f"rule must be one of {LEARNING_RULES}, got {self.rule!r}")
+        if self.model_step_rule not in MODEL_STEP_RULES:
+            raise ValueError(f"model_step_rule must be one of {MODEL_STEP_RULES}, got {self.model_step_rule!r}")
         for name in ("rate", "bound_fraction", "bound_floor", "error_band_v", "loss_limit_v2"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
@@ -401,5 +410,5 @@ def with_learning(controller: Controller, settings: LearningSettings | None = No
 
         if model is None:
             raise InputError("the model-based learning rule needs the plant model (the controller file's)")
-        return ModelLearningPidnn(network, model, settings)
+        return ModelLearningPidnn(network, model, settings, step_rule=settings.model_step_rule)
     return LearningPidnn(network, settings)

@@ -55,13 +55,13 @@ from servotune.kernel.model import FopdtModel
 from servotune.kernel.pidnn import PidnnController, PidnnState, pidnn_forward
 from servotune.kernel.plant import DiscreteFopdt, delayed_inputs, discretise, fopdt_next
 from servotune.kernel.saturation import FLOATS, clip
-from servotune.runtime.controllers import LearningSettings, LearningWrapper, fall_back_check
+from servotune.runtime.controllers import MODEL_STEP_RULES, LearningSettings, LearningWrapper, fall_back_check
 
 # Added to the NLMS denominator, relative to the sensitivities' scale, so that a batch with no
 # excitation (every s ≈ 0) does not divide by zero.
 _EPS = 1e-12
 LOSSES = ("iae", "ise", "itse")
-STEP_RULES = ("nlms", "gauss-newton")
+STEP_RULES = MODEL_STEP_RULES
 # ``iae``: errors below this [V] (1 RPM, the tacho's noise) weigh as this, so that the weights
 # 1/|e| stay bounded at the set-point.
 _IAE_FLOOR_V = 0.005

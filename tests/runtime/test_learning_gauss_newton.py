@@ -7,7 +7,7 @@ from servotune.design.kuhn import kuhn_pid
 from servotune.kernel.model import PAPER_MODEL, FopdtModel
 from servotune.kernel.pidnn import PidnnController
 from servotune.kernel.plant import discretise, initial_state, step
-from servotune.runtime.controllers import LearningSettings
+from servotune.runtime.controllers import LearningSettings, with_learning
 from servotune.runtime.learning import ModelLearningPidnn, gauss_newton_step
 from servotune.sysid.closed_loop import simulate_loop
 
@@ -233,3 +233,12 @@ def test_corner_plants_end_to_end(factors, most):
                                  step_rule="gauss-newton")
     frozen, learned = last_iae(net), last_iae(learner)
     assert learned <= most * frozen, (learned, frozen)
+
+
+def test_settings_choose_the_step_rule():
+    net = _network(PAPER_MODEL)
+    assert with_learning(net, LearningSettings(rule="model"), PAPER_MODEL).step_rule == "nlms"
+    gn = with_learning(net, LearningSettings(rule="model", model_step_rule="gauss-newton"), PAPER_MODEL)
+    assert isinstance(gn, ModelLearningPidnn) and gn.step_rule == "gauss-newton"
+    with pytest.raises(ValueError, match="model_step_rule must be one of"):
+        LearningSettings(model_step_rule="lbfgs")
