@@ -364,6 +364,15 @@ def stage_ipopt(ctx: _Context, cands: list[Candidate]) -> list[Candidate]:
         if rank == 0 and new.margin <= 1.0 and not p.robust:
             new, problem = _descend(ctx, new, problem, ctx.settings.tighten_steps, to_own=True)
         new = _candidates(ctx, new.params, new.origin, new.ipopt)[0]  # judged on the problem's own targets
+        if not p.robust and new.margin > 1.0:
+            # The descent's warm solves at the final ε can stall in the start's basin a level above
+            # the own targets; the full ε continuation at the own targets from the start itself
+            # reaches them where they are reachable (bench/heldout_bound.py solves them this way).
+            direct = _ipopt_from(ctx, c, p, EPS_SCHEDULE, ctx.settings.recentre)
+            ctx.report(f"ipopt at the own targets from {'+'.join(c.origin)}: margin {direct.margin:.3g}, "
+                       f"worst ratio {direct.worst_ratio:.4g}")
+            if direct.key() < new.key():
+                new = direct
         keep = new if new.key() < c.key() else c
         ctx.report(f"ipopt from {'+'.join(c.origin)}: miss {c.miss:.3g} -> {new.miss:.3g}, worst ratio "
                    f"{c.worst_ratio:.4g} -> {new.worst_ratio:.4g} ({new.ipopt[0] if new.ipopt else 'start kept'})"
