@@ -371,7 +371,9 @@ def stage_ipopt(ctx: _Context, cands: list[Candidate]) -> list[Candidate]:
             direct = _ipopt_from(ctx, c, p, EPS_SCHEDULE, ctx.settings.recentre)
             ctx.report(f"ipopt at the own targets from {'+'.join(c.origin)}: margin {direct.margin:.3g}, "
                        f"worst ratio {direct.worst_ratio:.4g}")
-            if direct.key() < new.key():
+            # Taken only if it meets them: between two misses the margin at the own targets can
+            # prefer an answer that settles later than the descent's.
+            if direct.margin <= 1.0 and direct.key() < new.key():
                 new = direct
         keep = new if new.key() < c.key() else c
         ctx.report(f"ipopt from {'+'.join(c.origin)}: miss {c.miss:.3g} -> {new.miss:.3g}, worst ratio "
