@@ -22,7 +22,10 @@ score:
   ±20/20/30 % grid around it (``robust``, the pipeline's recommendation; skipped by --quick).
 
 Targets (issue 14): final ratio <= 1.5 against the plant's limit, overshoot <= 1 %, <= 5
-closed-loop runs, no run above 5 % overshoot.
+closed-loop runs, no run above 5 % overshoot (the raw peak). The final ratio and overshoot are
+the noise-separated ones of ``run_metrics`` (the log's noise peaks would otherwise read as
+overshoot and late band exits); the counts are also printed on the raw log and on the clean
+re-simulation, and the separation's error against the clean one.
 """
 
 from __future__ import annotations
@@ -95,14 +98,17 @@ def bench_plant(name: str, truth: FopdtModel, settings: AutotuneSettings, noise_
     final = next((it for it in its if it.index == result.final_index), None)
     row = {"plant": name, "truth": truth, "runs": len(its), "final_run": result.final_index,
            "stages": "/".join(it.design.stage.split(" ")[0][0] for it in its), "stopped": result.stopped,
-           "max_os": max((it.overshoot_percent for it in its if math.isfinite(it.overshoot_percent)), default=math.nan),
+           # Every run's logged peak as it is (noise included): the safety reading.
+           "max_os": max((it.raw_overshoot_percent for it in its if math.isfinite(it.raw_overshoot_percent)),
+                         default=math.nan),
            "cover": (sum(covered(it, truth) for it in its), sum(1 for it in its if it.fit_model is not None)),
            "times": result.times_s, "wall_s": wall,
            "run_s": sum(it.times_s.get("run_s", 0.0) for it in its),
            "identify_s": sum(it.times_s.get("identify_s", 0.0) for it in its)}
     if final is not None:
-        m = run_metrics(final.signals, truth, settings)
-        row.update(ratio=m.worst_ratio, first=m.first_ratio, os=m.overshoot_percent, mean=m.mean_ratio)
+        m = run_metrics(final.signals, truth, settings, final.fitted_y)
+        row.update(ratio=m.worst_ratio, first=m.first_ratio, os=m.overshoot_percent, mean=m.mean_ratio,
+                   raw_ratio=m.raw_worst_ratio, raw_os=m.raw_overshoot_percent, noise=m.noise_rpm)
         row["clean"] = clean_metrics(final.design.controller, truth, settings)
     for key, ctrl in baselines.items():
         row[key] = clean_metrics(ctrl, truth, settings)
@@ -144,11 +150,15 @@ def main() -> None:
         r = rows[-1]
         print(f"  {name}: {r['runs']} runs, {r['wall_s']:.0f} s, stopped: {r['stopped']}", flush=True)
 
-    print("\nfinal = the final controller's measured run against the plant's own limit (ratio: worst of the 3 "
-          "steps / first step; os: worst overshoot %); clean = the same controller on the true plant without "
-          "noise; nominal/robust = the paper-model designs on this plant, noise-free (worst ratio / os %)\n")
+    print("\nfinal = the final controller's measured run against the plant's own limit, noise-separated "
+          "(servotune.autotune.run_metrics with the closed-loop fit; ratio: worst of the 3 steps / first step / "
+          "mean; os: worst overshoot %); raw = the same log as it is, noise included; σ = the residual's noise "
+          "[RPM]; max os = the largest raw overshoot of any run; clean = the final controller on the true plant "
+          "without noise (what the separation should find); nominal/robust = the paper-model designs on this "
+          "plant, noise-free (worst ratio / os %)\n")
     head = (f"{'plant':10} {'K':>6} {'T s':>6} {'L s':>7} | {'runs':>4} {'final':>5} {'stages':>9} | "
-            f"{'ratio':>5} {'first':>5} {'mean':>5} {'os %':>5} {'max os':>6} | {'clean':>5} {'c os':>5} | "
+            f"{'ratio':>5} {'first':>5} {'mean':>5} {'os %':>5} | {'raw':>5} {'r os':>5} {'σ':>4} {'max os':>6} | "
+            f"{'clean':>5} {'c os':>5} | "
             f"{'cover':>5} | {'nominal':>11} | {'robust':>11} | {'exp s':>5} {'design s':>8} {'runs s':>6} "
             f"{'ident s':>7} {'total':>6}")
     print(head)
@@ -158,8 +168,8 @@ def main() -> None:
         design_s = sum(v for k, v in r["times"].items() if k.startswith("design_"))
         cells = [f"{r['plant']:10} {m.gain:6.3f} {m.time_constant_s:6.3f} {m.dead_time_s:7.4f} |",
                  f"{r['runs']:4d} {str(r['final_run']):>5} {r['stages']:>9} |",
-                 f"{_f(r.get('ratio')):>5} {_f(r.get('first')):>5} {_f(r.get('mean')):>5} {_f(r.get('os')):>5} "
-                 f"{_f(r['max_os']):>6} |",
+                 f"{_f(r.get('ratio')):>5} {_f(r.get('first')):>5} {_f(r.get('mean')):>5} {_f(r.get('os')):>5} |",
+                 f"{_f(r.get('raw_ratio')):>5} {_f(r.get('raw_os')):>5} {_f(r.get('noise')):>4} {_f(r['max_os']):>6} |",
                  f"{_f(r.get('clean', (None,))[0]):>5} {_f(r.get('clean', (None, None, None))[2]):>5} |",
                  f"{r['cover'][0]}/{r['cover'][1]:<3} |"]
         for key in ("nominal", "robust"):
@@ -179,6 +189,19 @@ def main() -> None:
     mean_ok = [r for r in corners if r.get("mean") is not None and r["mean"] <= 1.5 and r["os"] <= 1.0
                and r["max_os"] <= 5.0]
     print(f"the same with the mean ratio over the three steps: {len(mean_ok)}/{len(corners)}")
+    raw_ok = [r for r in corners if r.get("raw_ratio") is not None and r["raw_ratio"] <= 1.5 and r["raw_os"] <= 1.0
+              and r["runs"] <= 5 and r["max_os"] <= 5.0]
+    print(f"the same on the logged output as it is (noise included): {len(raw_ok)}/{len(corners)}")
+    clean_ok = [r for r in corners if r.get("clean") and r["clean"][0] <= 1.5 and r["clean"][2] <= 1.0
+                and r["runs"] <= 5 and r["max_os"] <= 5.0]
+    print(f"the same on the final controller re-simulated on the true plant without noise: "
+          f"{len(clean_ok)}/{len(corners)}")
+    sep = [(r["ratio"] - r["clean"][0], r["os"] - r["clean"][2]) for r in rows if r.get("clean")
+           and r.get("ratio") is not None and math.isfinite(r["ratio"])]
+    if sep:
+        print(f"noise separation against the truth, noise-separated − clean over all plants: worst ratio "
+              f"{min(d[0] for d in sep):+.2f} … {max(d[0] for d in sep):+.2f}, overshoot "
+              f"{min(d[1] for d in sep):+.2f} … {max(d[1] for d in sep):+.2f} percentage points")
     n_cov = sum(r["cover"][0] for r in rows)
     n_fit = sum(r["cover"][1] for r in rows)
     print(f"closed-loop 95 % intervals holding the truth (K, T and L at once): {n_cov}/{n_fit}")

@@ -68,7 +68,8 @@ print("stopped:", result.stopped, "| final controller: run", result.final_index)
 #
 # The design set each run was built for, what the simulation predicted over it, the plant the
 # run's log identifies (closed loop, 95 % intervals), and the measured metrics against that
-# plant's physical limit.
+# plant's physical limit: noise-separated by the closed-loop fit (never below what the log shows
+# beyond 4.5 σ of the noise), and raw, the log as it is, whose noise peaks read as overshoot.
 
 # %%
 rows = []
@@ -80,7 +81,8 @@ for it in result.iterations:
                  "predicted os %": round(it.design.predicted["centre_overshoot_percent"], 2),
                  "closed-loop K": round(m.gain, 4), "T s": round(m.time_constant_s, 4), "L s": round(m.dead_time_s, 5),
                  "measured os %": round(it.overshoot_percent, 2), "mean ratio": round(it.mean_ratio, 2),
-                 "worst ratio": round(it.settling_ratio, 2), "outcome": it.outcome,
+                 "worst ratio": round(it.settling_ratio, 2), "raw os %": round(it.raw_overshoot_percent, 2),
+                 "raw worst ratio": round(it.raw_settling_ratio, 2), "outcome": it.outcome,
                  "design s": round(it.design.time_s, 1)})
 pd.DataFrame(rows).set_index("run")
 
@@ -92,7 +94,7 @@ pd.DataFrame(rows).set_index("run")
 # %%
 truth_rows = []
 for it in result.iterations:
-    m = run_metrics(it.signals, TRUTH, settings)
+    m = run_metrics(it.signals, TRUTH, settings, it.fitted_y)  # noise-separated, as the autotune measures
     truth_rows.append(
         {
             "run": it.index,

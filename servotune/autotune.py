@@ -22,7 +22,10 @@ run at 0 V and the autotune with it):
    identified from that very log by the indirect closed-loop method of
    :func:`servotune.sysid.closed_loop.fit_closed_loop` (the known controller simulated in the loop with the
    candidate model from the recorded set-point alone, fitting y and u; consistent because the
-   set-point does not depend on the noise, see that module).
+   set-point does not depend on the noise, see that module). The settling and overshoot are
+   separated from the sensor noise by that fit (:func:`run_metrics`): a tacho's noise peaks read
+   as overshoot and late band exits in the raw log, by more than a 1 % ceiling at 1 RPM. The
+   overshoot ceiling, a safety limit, is held on the raw peak.
 4. *narrow*: the new box is the previous one intersected with the new intervals widened by
    ``narrow_margin`` (if they do not overlap, the plant has changed: the new box alone). The
    redesign is the nominal design for the closed-loop estimate (``optimise_pidnn`` on one model:
@@ -277,6 +280,12 @@ class Iteration:
     times_s: dict
     signals: tuple = field(default=(), repr=False, compare=False)  # (t, r, y, u) of the control rows
     mean_ratio: float = math.inf  # mean over the set-point steps: what is compared from run to run
+    # The metrics above are noise-separated (run_metrics with the fit's output) when the closed-loop
+    # fit worked; these are the logged output's as it is, and the residual's noise level [RPM].
+    raw_settling_ratio: float = math.inf
+    raw_overshoot_percent: float = math.nan
+    noise_rpm: float | None = None
+    fitted_y: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def to_dict(self) -> dict:
         return {"index": self.index, "stage": self.design.stage, "design_model": self.design.model.to_dict(),
@@ -287,6 +296,8 @@ class Iteration:
                 "segments": list(self.segments), "settling_ratio": _finite(self.settling_ratio),
                 "step_ratio": self.step_ratio, "mean_ratio": _finite(self.mean_ratio),
                 "overshoot_percent": self.overshoot_percent,
+                "raw_settling_ratio": _finite(self.raw_settling_ratio),
+                "raw_overshoot_percent": _finite(self.raw_overshoot_percent), "noise_rpm": self.noise_rpm,
                 "outcome": self.outcome, "times_s": dict(self.times_s)}
 
 
@@ -478,10 +489,14 @@ def _closed_loop_run(backend_factory, index: int, controller: Any, settings: Aut
 class RunMetrics:
     """A profile run's metrics against one plant's physical limit.
 
+    With the closed-loop fit's simulated output (``fitted_y``), the settling and overshoot are the
+    *noise-separated* ones of :func:`run_metrics`; ``raw_*`` are always those of the logged
+    output as it is.
+
     Attributes
     ----------
     segments : tuple of dict
-        ``SegmentMetrics.to_dict()`` of every segment.
+        ``SegmentMetrics.to_dict()`` of every segment of the logged output.
     worst_ratio : float
         Worst settling ratio (settling time / limit) over the set-point steps; inf if one did
         not settle.
@@ -492,6 +507,11 @@ class RunMetrics:
         compares from run to run, less sensitive to one noisy band exit than the worst.
     overshoot_percent : float
         Worst overshoot over the set-point steps [%].
+    raw_worst_ratio, raw_overshoot_percent : float
+        The same of the logged output as it is (noise included).
+    noise_rpm : float or None
+        The noise level the separation used: a robust (MAD) standard deviation of the fit's
+        residual [RPM]; None without a fit.
     """
 
     segments: tuple
@@ -499,10 +519,34 @@ class RunMetrics:
     first_ratio: float | None
     mean_ratio: float
     overshoot_percent: float
+    raw_worst_ratio: float = math.inf
+    raw_overshoot_percent: float = math.nan
+    noise_rpm: float | None = None
 
 
-def run_metrics(signals: tuple, model: FopdtModel, settings: AutotuneSettings) -> RunMetrics:
+# A logged excursion counts as the response's, not the noise's, only beyond this many residual
+# standard deviations: a Gaussian sample passes 4.5 σ with probability 7e-6, so a 15 s run at
+# 10 ms (1 500 samples) shows a spurious one about once in a hundred runs.
+NOISE_SIGMAS = 4.5
+
+
+def run_metrics(signals: tuple, model: FopdtModel, settings: AutotuneSettings,
+                fitted_y: np.ndarray | None = None) -> RunMetrics:
     """A profile run's metrics against the physical limit (:mod:`servotune.design.bounds`) of ``model``.
+
+    Without ``fitted_y`` the metrics are those of the logged output. With it (the closed-loop
+    fit's simulated output: the known controller and the identified model driven by the logged
+    set-point alone, so without the run's noise) each set-point step's metrics are separated
+    from the sensor noise, and never below what the log itself shows beyond the noise:
+
+    * overshoot = max(the fitted output's, the logged one − NOISE_SIGMAS·σ), σ the residual's
+      robust standard deviation;
+    * settling time = max(the fitted output's, the logged output's in the band widened by
+      NOISE_SIGMAS·σ): a sample outside that wider band is the response's, not the noise's.
+
+    A tacho noise of 1 RPM peaks at about 3.3 RPM over a 5 s segment, 1.6 % of a 200 RPM step:
+    the raw peak alone would fail a 1 % overshoot ceiling with a loop that does not overshoot at
+    all. Where the model misses part of the response, the second term of each line keeps it.
 
     Parameters
     ----------
@@ -512,6 +556,8 @@ def run_metrics(signals: tuple, model: FopdtModel, settings: AutotuneSettings) -
         The plant whose limit the settling times are compared with.
     settings : AutotuneSettings
         The profile, band and clamp.
+    fitted_y : numpy.ndarray, optional
+        The closed-loop fit's output at the samples of ``signals`` [V].
 
     Returns
     -------
@@ -521,11 +567,32 @@ def run_metrics(signals: tuple, model: FopdtModel, settings: AutotuneSettings) -
 
     t, r, y, u = signals
     lim = settings.u_limit_v
-    segs = segment_metrics(t, r, y, u, settings.profile(), model, -lim, lim, settings.band_fraction)
+    profile = settings.profile()
+    segs = segment_metrics(t, r, y, u, profile, model, -lim, lim, settings.band_fraction)
     steps = [s for s in segs if s.kind == "setpoint"]
-    ratios = [math.inf if s.settling_ratio is None else s.settling_ratio for s in steps]
-    return RunMetrics(tuple(s.to_dict() for s in segs), max(ratios), steps[0].settling_ratio,
-                      float(np.mean(ratios)), max((s.overshoot_percent or 0.0) for s in steps))
+    raw = [math.inf if s.settling_ratio is None else s.settling_ratio for s in steps]
+    raw_os = max((s.overshoot_percent or 0.0) for s in steps)
+    if fitted_y is None:
+        return RunMetrics(tuple(s.to_dict() for s in segs), max(raw), steps[0].settling_ratio,
+                          float(np.mean(raw)), raw_os, max(raw), raw_os, None)
+    fitted_y = np.asarray(fitted_y, dtype=float)
+    residual = y - fitted_y
+    sigma_v = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
+    allowance_v = NOISE_SIGMAS * sigma_v
+    fitted = [s for s in segment_metrics(t, r, fitted_y, u, profile, model, -lim, lim, settings.band_fraction)
+              if s.kind == "setpoint"]
+    ratios, overshoots = [], []
+    for j, (s_raw, s_fit) in enumerate(zip(steps, fitted, strict=True)):
+        step_v = abs(s_raw.to_rpm - s_raw.from_rpm) / RPM_PER_VOLT
+        wide = min(settings.band_fraction + allowance_v / step_v, 0.5)
+        s_wide = [s for s in segment_metrics(t, r, y, u, profile, model, -lim, lim, wide) if s.kind == "setpoint"][j]
+        overshoots.append(max(s_fit.overshoot_percent or 0.0,
+                              (s_raw.overshoot_percent or 0.0) - 100.0 * allowance_v / step_v, 0.0))
+        times = (s_fit.settling_time_s, s_wide.settling_time_s)
+        bound = s_fit.bound_settling_time_s
+        ratios.append(math.inf if None in times or not bound else max(times) / bound)  # type: ignore[type-var]
+    return RunMetrics(tuple(s.to_dict() for s in segs), max(ratios), ratios[0], float(np.mean(ratios)),
+                      max(overshoots), max(raw), raw_os, sigma_v * RPM_PER_VOLT)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -665,6 +732,7 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
         except ValueError as exc:
             fit_model, fit_ci = None, {}
             say(f"closed-loop identification of run {i} failed ({exc}); the design model is kept")
+        fitted_y = None if fit_model is None else fit.fitted_v
         stage_times["identify_s"] = time.perf_counter() - t_fit
         if fit_model is not None:
             write_model_file(out / f"{name}_model.json",
@@ -673,26 +741,30 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
                               "fit_percent": fit.fit_percent, "source": {"file": f"{name}_run.csv"}})
             files.append(f"{name}_model.json")
         limit_model = fit_model or current.model
-        measured = run_metrics(signals, limit_model, settings)
+        measured = run_metrics(signals, limit_model, settings, fitted_y)
         overshoot = measured.overshoot_percent
-        if overshoot > settings.overshoot_ceiling_percent or not math.isfinite(measured.worst_ratio):
-            outcome = ("unsafe: overshoot above the ceiling" if overshoot > settings.overshoot_ceiling_percent
+        # The ceiling is a safety limit: held on the logged peak as it is, noise included.
+        unsafe_os = measured.raw_overshoot_percent > settings.overshoot_ceiling_percent
+        if unsafe_os or not math.isfinite(measured.worst_ratio):
+            outcome = ("unsafe: overshoot above the ceiling" if unsafe_os
                        else "unsafe: a step did not settle") + (": rolled back" if best else "")
             stopped = f"run {i}: {outcome}"
         elif best is not None and measured.mean_ratio >= (1.0 - settings.improvement) * run_metrics(
-                best.signals, limit_model, settings).mean_ratio:
+                best.signals, limit_model, settings, best.fitted_y).mean_ratio:
             outcome = "no improvement: kept the previous controller"
             stopped = f"run {i}: no improvement"
         else:
             outcome = "accepted"
         it = Iteration(i, current, f"{name}_run.csv", result.ended, result.reason, fit_model, fit_ci,
                        measured.segments, measured.worst_ratio, measured.first_ratio, overshoot, outcome,
-                       stage_times, signals, measured.mean_ratio)
+                       stage_times, signals, measured.mean_ratio, measured.raw_worst_ratio,
+                       measured.raw_overshoot_percent, measured.noise_rpm, fitted_y)
         iterations.append(it)
         if outcome == "accepted":
             best = it
         say(f"run {i}: settling ratio mean {measured.mean_ratio:.3g}, worst {measured.worst_ratio:.3g}, overshoot "
-            f"{overshoot:.3g} %: {outcome}")
+            f"{overshoot:.3g} % (logged as is: worst ratio {measured.raw_worst_ratio:.3g}, overshoot "
+            f"{measured.raw_overshoot_percent:.3g} %): {outcome}")
         if stopped or i == settings.max_iterations:
             stopped = stopped or f"{settings.max_iterations} closed-loop runs (the most)"
             break

@@ -52,11 +52,15 @@ def report_text(result: AutotuneResult) -> str:
         "with the known controller). Ratio = settling time / limit over the set-point steps (the mean is "
         "what the autotune compares from run to run); "
         "'predicted' is the verification in simulation over the design's model set (its centre and "
-        "eight corners).",
+        "eight corners). Overshoot and ratios are noise-separated (`servotune.autotune.run_metrics`: the "
+        "closed-loop fit's output, never below what the log shows beyond 4.5 σ of its residual); 'raw' is "
+        "the log as it is, noise included, and σ the residual's noise. The overshoot ceiling is held on "
+        "the raw peak.",
         "",
         "| run | design | design set (K; T s; L s) | predicted worst overshoot % / ratio | closed-loop K, T s, "
-        "L s (95 %) | measured overshoot % | first-step ratio | mean ratio | worst ratio | outcome |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "L s (95 %) | measured overshoot % | first-step ratio | mean ratio | worst ratio | raw overshoot % / "
+        "worst ratio | σ RPM | outcome |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for it in result.iterations:
         box = "; ".join(_interval(it.design.box.intervals[p]) for p in PARAMETERS)
@@ -67,8 +71,9 @@ def report_text(result: AutotuneResult) -> str:
         lines.append(f"| {it.index} | {it.design.stage} | {box} | {_fmt(pred['worst_overshoot_percent'], 3)} / "
                      f"{_fmt(pred['worst_settling_ratio'], 3)} | {fit} | {_fmt(it.overshoot_percent, 3)} | "
                      f"{_fmt(it.step_ratio, 3)} | {_fmt(it.mean_ratio, 3)} | {_fmt(it.settling_ratio, 3)} | "
-                     f"{it.outcome} |")
-    lines += ["", "Per segment (measured):", "",
+                     f"{_fmt(it.raw_overshoot_percent, 3)} / {_fmt(it.raw_settling_ratio, 3)} | "
+                     f"{_fmt(it.noise_rpm, 2)} | {it.outcome} |")
+    lines += ["", "Per segment (the log as it is):", "",
               "| run | segment | overshoot % | settling s | limit s | ratio |", "|---|---|---|---|---|---|"]
     for it in result.iterations:
         for seg in it.segments:

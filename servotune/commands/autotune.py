@@ -150,7 +150,8 @@ def run(args) -> int:
     else:
         for it in result.iterations:
             sys.stdout.write(f"run {it.index} ({it.design.stage}): overshoot {it.overshoot_percent:.3g} %, "
-                             f"worst settling ratio {it.settling_ratio:.3g}: {it.outcome}\n")
+                             f"worst settling ratio {it.settling_ratio:.3g} (noise-separated; the log as it is: "
+                             f"{it.raw_overshoot_percent:.3g} %, {it.raw_settling_ratio:.3g}): {it.outcome}\n")
         sys.stdout.write(f"stopped: {result.stopped}\n")
         if result.final_index:
             sys.stdout.write(f"final controller: {out / 'controller.json'} (run {result.final_index})\n")

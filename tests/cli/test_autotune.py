@@ -97,6 +97,86 @@ def test_settings_refuse_nonsense():
 
 
 # ---------------------------------------------------------------------------------------------
+# Noise-separated metrics
+
+
+def _pid_run(truth, gains_scale, settings, noise_rpm, seed):
+    """A Kuhn-PID PIDNN (gains scaled) on ``truth`` over the profile: clean and noisy (t, r, y, u)."""
+    from servotune.kernel.simulate import simulate_closed_loop
+
+    g = kuhn_pid(truth)
+    ctrl = PidnnController.from_pid(g.kp * gains_scale, g.ki * gains_scale, g.kd, settings.sample_time_s)
+    clean = simulate_closed_loop(ctrl, truth, settings.profile())
+    noisy = simulate_closed_loop(ctrl, truth, settings.profile(), noise_rpm=noise_rpm, seed=seed)
+    return (clean.t_s, clean.r_v, clean.y_v, clean.u_v), (noisy.t_s, noisy.r_v, noisy.y_v, noisy.u_v), clean.y_v
+
+
+def _noisy_log(clean, sigma_rpm, seed):
+    t, r, y, u = clean
+    return t, r, y + sigma_rpm / 200.0 * np.random.default_rng(seed).standard_normal(y.size), u
+
+
+def test_separated_metrics_equal_the_raw_ones_without_noise():
+    settings = AutotuneSettings(segment_s=3.0)
+    rng = np.random.default_rng(21)
+    for _ in range(4):
+        truth = FopdtModel(*(float(v) for v in rng.uniform((0.6, 0.2, 0.01), (1.8, 0.9, 0.08))))
+        clean, _, y = _pid_run(truth, float(rng.uniform(0.8, 2.0)), settings, 0.0, 0)
+        raw = run_metrics(clean, truth, settings)
+        sep = run_metrics(clean, truth, settings, fitted_y=y)
+        assert sep.noise_rpm == 0.0 and raw.noise_rpm is None
+        assert sep.worst_ratio == raw.worst_ratio and sep.overshoot_percent == pytest.approx(raw.overshoot_percent)
+        assert sep.raw_worst_ratio == raw.worst_ratio
+
+
+def test_separated_metrics_remove_white_noise_and_measure_its_level():
+    """Seeded random plants and gains: the logged output is the clean one plus white noise, and the
+    fit's output is the clean one (a perfect model): the separated metrics are the clean ones, the
+    raw overshoot is inflated by the noise, and the noise level is measured to within 10 %."""
+    settings = AutotuneSettings(segment_s=3.0)
+    rng = np.random.default_rng(22)
+    inflated = 0
+    for i in range(6):
+        truth = FopdtModel(*(float(v) for v in rng.uniform((0.6, 0.2, 0.01), (1.8, 0.9, 0.08))))
+        clean, _, y = _pid_run(truth, float(rng.uniform(0.8, 2.0)), settings, 0.0, 0)
+        sigma = float(rng.uniform(0.3, 1.5))
+        log = _noisy_log(clean, sigma, 100 + i)
+        ref = run_metrics(clean, truth, settings)
+        sep = run_metrics(log, truth, settings, fitted_y=y)
+        assert sep.noise_rpm == pytest.approx(sigma, rel=0.1)
+        assert sep.overshoot_percent == pytest.approx(ref.overshoot_percent, abs=1e-9)
+        assert sep.worst_ratio == pytest.approx(ref.worst_ratio)
+        assert sep.raw_overshoot_percent >= ref.overshoot_percent
+        inflated += sep.raw_overshoot_percent > ref.overshoot_percent + 0.3
+    assert inflated >= 4  # the noise's peaks do read as overshoot in the raw log
+
+
+def test_separated_metrics_keep_a_response_the_model_misses():
+    """A fit that misses the overshoot (its output clipped at the set-point) does not hide it: the
+    separated overshoot is the logged one less the noise allowance, and a late band exit of the
+    logged output beyond that allowance still counts."""
+    from servotune.autotune import NOISE_SIGMAS
+    from servotune.design.metrics import segment_metrics
+
+    settings = AutotuneSettings(segment_s=3.0)
+    truth = PAPER_MODEL
+    clean, _, y = _pid_run(truth, 4.0, settings, 0.0, 0)  # four times Kuhn's gains: it overshoots
+    ref = run_metrics(clean, truth, settings)
+    assert ref.overshoot_percent > 5.0
+    t, r, _, u = clean
+    # The fit's output without any overshoot: past the set-point, in the direction of the last step, cut.
+    change = np.sign(np.diff(r, prepend=0.0))
+    direction = change[np.maximum.accumulate(np.where(change != 0, np.arange(r.size), 0))]
+    fitted = np.where(direction * (y - r) > 0, r, y)
+    assert max(s.overshoot_percent or 0.0 for s in segment_metrics(t, r, fitted, u, settings.profile(), truth)) == 0.0
+    log = _noisy_log(clean, 0.5, 5)
+    sep = run_metrics(log, truth, settings, fitted_y=fitted)
+    allowance = 100 * NOISE_SIGMAS * sep.noise_rpm / settings.setpoint_rpm
+    assert sep.overshoot_percent >= sep.raw_overshoot_percent - allowance - 1e-9
+    assert sep.overshoot_percent > 0.8 * ref.overshoot_percent - allowance
+
+
+# ---------------------------------------------------------------------------------------------
 # The orchestration
 
 
@@ -116,7 +196,7 @@ def test_autotune_improves_then_stops_and_every_run_ends_at_zero(tmp_path):
     accepted = [it for it in its if it.outcome == "accepted"]
     assert accepted and result.final_index == accepted[-1].index
     ref = its[-1].fit_model
-    means = [run_metrics(it.signals, ref, FAST).mean_ratio for it in accepted]
+    means = [run_metrics(it.signals, ref, FAST, it.fitted_y).mean_ratio for it in accepted]
     assert means == sorted(means, reverse=True)
     assert its[-1].outcome.startswith("no improvement") or len(its) == FAST.max_iterations
     # The softened robust stage is slower than the nominal stage's gains: the second run is better.
@@ -164,7 +244,7 @@ def test_an_unsafe_run_rolls_back_to_the_last_verified_controller(tmp_path):
     result = autotune(ChangingPlant(PAPER_MODEL, 3), FAST, tmp_path, designer=kuhn_designer)
     its = result.iterations
     assert len(its) == 2
-    assert its[1].overshoot_percent > FAST.overshoot_ceiling_percent
+    assert its[1].raw_overshoot_percent > FAST.overshoot_ceiling_percent  # the ceiling is held on the raw peak
     assert its[1].outcome.startswith("unsafe") and "rolled back" in its[1].outcome
     assert result.final_index == 1
     _, data = load_controller_file(tmp_path / "controller.json")
@@ -323,9 +403,10 @@ def test_corner_plants_reach_the_targets(tmp_path, index, signs):
     result = autotune(sim_factory(truth, seed=1000 * (index + 1)), settings, tmp_path)
     its = result.iterations
     assert result.final_index is not None and len(its) <= 5
-    assert all(it.overshoot_percent <= 5.0 for it in its)
+    assert all(it.raw_overshoot_percent <= 5.0 for it in its)  # the logged peaks, noise included
     final = next(it for it in its if it.index == result.final_index)
-    measured = run_metrics(final.signals, truth, settings)  # against the plant's own limit
+    # Against the plant's own limit, noise-separated (run_metrics with the closed-loop fit's output).
+    measured = run_metrics(final.signals, truth, settings, final.fitted_y)
     assert measured.overshoot_percent <= 1.0
     assert measured.worst_ratio <= 1.5
 
