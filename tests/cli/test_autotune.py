@@ -373,14 +373,12 @@ def test_ctrl_c_in_the_probe_exits_130_at_zero(tmp_path, plant_file, capsys, mon
 # The targets on the 8 corner plants, with the real designs (minutes)
 
 
-# Measured by bench/autotune.py with the same seeds (the results are deterministic): these corners
-# miss a target. K+T−L+ and K+T−L− miss by the nominal redesign's own result (the same ratio, or
-# 1.71 on the decelerating step even on the exact model, without noise); K+T+L+ by 0.14 % of
-# overshoot that the noise adds.
-MISSED = {"K+T-L-": "worst ratio 1.60 measured, 1.60 without noise too: the nominal design's result",
-          "K+T-L+": "worst ratio 2.50 measured, 1.71 without noise: out of the network's reach at ratio 1.5 "
-                    "and 1 % overshoot (bench/heldout_bound.py: s* 1.35)",
-          "K+T+L+": "overshoot 1.14 % measured (0.48 % without noise)"}
+# Measured by bench/autotune.py with the same seeds (the results are deterministic): this corner
+# misses the ratio target by the network's reach, not by the tuning (its decelerating step settles
+# at 1.71× on the true plant without noise too; bench/heldout_bound.py at ratio 1.5 and 1 %
+# overshoot: min s* 1.35 > 1 over converged starts).
+MISSED = {"K+T-L+": "worst ratio 1.71 (noise-separated and without noise alike): out of the network's reach at "
+                    "ratio 1.5 and 1 % overshoot (bench/heldout_bound.py: s* 1.35)"}
 CORNERS = [(a, b, c) for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)]
 
 
