@@ -22,7 +22,7 @@ box, is the evidence that the targets are out of the network's reach on that pla
 optimality from many starts, not a global certificate).
 
     python3 bench/heldout_bound.py [--plants 0,1,...] [--starts N] [--load-target K] [--json OUT]
-    python3 bench/heldout_bound.py --plant K,T,L [--plant ...] --ratio 1.5 --overshoot 0.01
+    python3 bench/heldout_bound.py --plant K,T,L [--plant ...] --ratio 1.5 --overshoot 0.01 [--no-load]
 """
 
 from __future__ import annotations
@@ -73,9 +73,21 @@ def converge(nlp, problem, masks, start: np.ndarray, margin0: float, overshoot: 
     return {"weights": w, "s": s0, "status": sol.status, "interior": False, "solves": MAX_SOLVES}
 
 
+def setpoint_only(problem):
+    """The problem without its load windows: set-point steps only (the autotune's profile has no
+    load step). The rest states stay those of the scenarios (the I neuron's range is kept)."""
+    keep = [j for j, w in enumerate(problem.windows) if w.event.name != "load"]
+    pick = lambda values: tuple(values[j] for j in keep)  # noqa: E731
+    return replace(problem, windows=pick(problem.windows), limit_k=pick(problem.limit_k),
+                   bound_k=pick(problem.bound_k), own_k=pick(problem.own_k))
+
+
 def plant_bound(model: FopdtModel, starts: int, seed: int = 0, load_k: int | None = None,
-                ratio: float | None = None, overshoot: float | None = None, load_everywhere: bool = False) -> dict:
+                ratio: float | None = None, overshoot: float | None = None, load_everywhere: bool = False,
+                no_load: bool = False) -> dict:
     problem = build_problem([model], 0, TS, LIMITS, DEFAULT_LOAD_V, False)
+    if no_load:
+        problem = setpoint_only(problem)
     if ratio is not None:
         # Other targets: every set-point step settled by ⌊ratio × its sampled continuous bound⌋
         # (the settling ratio's own denominator), e.g. the autotune issue's 1.5.
@@ -87,7 +99,11 @@ def plant_bound(model: FopdtModel, starts: int, seed: int = 0, load_k: int | Non
             replace(w, overshoot_target=overshoot) if w.overshoot_target is not None else w for w in problem.windows))
     if load_k is not None and (load_everywhere or not load_recovery_required(model)):
         # Outside the load target's scope: ask the load window only to recover by sample load_k
-        # (at most its last sample), to see whether the load target is what binds.
+        # (at most its last sample), to see whether the load target is what binds. A target past
+        # the window's end lengthens the window (to at most 200 samples, the design's longest).
+        problem = replace(problem, windows=tuple(
+            replace(w, n_samples=min(200, max(w.n_samples, load_k + 10))) if w.event.name == "load" else w
+            for w in problem.windows))
         problem = problem.with_targets([min(load_k, w.n_samples - 1) if w.event.name == "load" else t
                                         for w, t in zip(problem.windows, problem.target_k, strict=True)])
     ctx = S._Context(problem, PIDNN_SPACE, SearchSettings(starts=starts, candidates=40000, seed=seed),
@@ -128,7 +144,8 @@ def main() -> None:
     ap.add_argument("--starts", type=int, default=8)
     ap.add_argument("--load-target", type=int, default=None, metavar="K",
                     help="on plants outside the 0.3 s load target's scope, let the load window recover by "
-                         "sample K instead (e.g. 69: by the end of its 0.7 s window)")
+                         "sample K instead (e.g. 69: by the end of its 0.7 s window; a later K lengthens the "
+                         "window, to at most 200 samples)")
     ap.add_argument("--load-target-everywhere", action="store_true",
                     help="apply --load-target on every plant (targets without a load recovery, e.g. the autotune's)")
     ap.add_argument("--plant", action="append", default=[], metavar="K,T,L",
@@ -137,6 +154,8 @@ def main() -> None:
                     help="set-point targets at ⌊R × the sampled continuous bound⌋ instead of max(⌊1.3·k*⌋, k* + 2)")
     ap.add_argument("--overshoot", type=float, default=None, metavar="FRACTION",
                     help="overshoot target (default: the nominal 0.005)")
+    ap.add_argument("--no-load", action="store_true",
+                    help="drop the load windows: set-point steps only (the autotune's profile)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.plant:
@@ -150,7 +169,7 @@ def main() -> None:
           f"{'exact':>7}  reachable  binding at the best")
     for i in indices:
         r = plant_bound(plants[i], args.starts, load_k=args.load_target, ratio=args.ratio, overshoot=args.overshoot,
-                        load_everywhere=args.load_target_everywhere)
+                        load_everywhere=args.load_target_everywhere, no_load=args.no_load)
         r["index"] = i
         rows.append(r)
         m = plants[i]
