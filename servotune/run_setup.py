@@ -135,8 +135,9 @@ def learning_controller(controller: Controller, data: dict, where: str, rule: st
         Its controller-file object.
     where : str
         The controller file, for messages.
-    rule : {"shu", "model"}, optional
-        The learning rule (default ``shu``).
+    rule : {"shu", "model", "model-gn"}, optional
+        The learning rule (default ``shu``); ``model-gn`` is the model rule with its Gauss–Newton
+        step at each set-point change (``LearningSettings.model_step_rule``).
     rate : float, optional
         The learning rate; None: the rule's default.
 
@@ -147,7 +148,8 @@ def learning_controller(controller: Controller, data: dict, where: str, rule: st
     """
     from servotune.runtime.controllers import LearningSettings, with_learning
 
-    options: dict = {"rule": rule or "shu"}
+    options: dict = {"rule": "model", "model_step_rule": "gauss-newton"} if rule == "model-gn" else {
+        "rule": rule or "shu"}
     if rate is not None:
         options["rate"] = rate
     try:

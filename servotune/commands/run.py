@@ -231,9 +231,10 @@ def register(subparsers) -> None:
     p.add_argument("--realtime", action="store_true", help="pace the sim backend in real time (daq always is)")
     p.add_argument("--learn", action="store_true", help="PIDNN online learning (Shu's rule) with guard rails")
     p.add_argument("--learning-rate", type=float, default=None, metavar="RATE", help="learning rate (default 0.02)")
-    p.add_argument("--learning-rule", choices=("shu", "model"), default=None,
+    p.add_argument("--learning-rule", choices=("shu", "model", "model-gn"), default=None,
                    help="with --learn: Shu's sign-Jacobian rule (shu, default) or the gradient through the model "
-                        "the controller was designed for (model; runtime/learning.py)")
+                        "the controller was designed for (runtime/learning.py): a normalised step every 10 "
+                        "samples (model) or a Gauss-Newton step at each set-point change (model-gn)")
     p.add_argument("--load", type=float, metavar="V", help="load step of --scenario load [V] (sim only; default 0.3)")
     p.add_argument("--noise", type=float, default=0.0, metavar="RPM", help="sensor noise std [RPM] (sim only)")
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (sim)")
@@ -358,6 +359,7 @@ def handle(args) -> int:
         w = np.array(result.final_state.weights)
         summary["learning"] = {
             "rule": controller_run.settings.rule,
+            "step_rule": getattr(controller_run, "step_rule", None),  # the model rule's step (None: Shu's)
             "updates": result.final_state.updates,
             "fallbacks": result.final_state.fallbacks,
             "active_at_end": result.final_state.active,

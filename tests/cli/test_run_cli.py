@@ -118,16 +118,18 @@ def test_learn_reports_weights_within_bounds(files, tmp_path, capsys):
     assert learning["final_weights"] != learning["initial_weights"]
 
 
-def test_model_learning_rule_runs_on_the_design_model_and_stays_in_its_box(files, tmp_path, capsys):
+@pytest.mark.parametrize("rule", ["model", "model-gn"])
+def test_model_learning_rule_runs_on_the_design_model_and_stays_in_its_box(files, tmp_path, capsys, rule):
     argv = ["run", files["pidnn"], "--backend", "sim", "--model", files["other"], "--scenario", "profile",
             "--json"]
     code, frozen, _ = _json_run(capsys, argv + ["-o", str(tmp_path / "f.csv")])
     code_l, learned, _ = _json_run(
-        capsys, argv + ["--learn", "--learning-rule", "model", "-o", str(tmp_path / "l.csv")]
+        capsys, argv + ["--learn", "--learning-rule", rule, "-o", str(tmp_path / "l.csv")]
     )
     assert code == 0 and code_l == 0
     learning = learned["learning"]
     assert learning["rule"] == "model" and learning["updates"] > 0 and learning["within_bounds"] is True
+    assert learning["step_rule"] == {"model": "nlms", "model-gn": "gauss-newton"}[rule]
     assert learning["final_weights"] != learning["initial_weights"]
     # learning changed the loop (same plant, same set-points): the run is not the frozen one
     assert [m["iae"] for m in learned["segments"]] != [m["iae"] for m in frozen["segments"]]
