@@ -29,7 +29,7 @@ Stages (``SearchSettings.stages``):
 The ``ipopt`` stage also runs the nominal level descent: a start far from its targets is first
 solved at a level (targets = level × k*) a little above where it is, then the level is lowered
 (0.85 × the reached level, else one sample below it) while the exact margin stays ≤ 1, down to
-the problem's own targets. Where that descent ends a sample or two short of them, the margin NLP
+the problem's own targets. Where that descent ends one sample short of them, the margin NLP
 is also solved at the own targets directly from every start, with the full ε continuation; its
 answer is taken only if it meets them.
 ``polish``
@@ -62,7 +62,7 @@ DESCENT_STEP = 0.85  # the level outer loop tries this × the reached level befo
 ROBUST_DESCENT_STEP = 0.95  # robust: the goal (~4.6) is a few steps below the start level
 ROBUST_START_LEVEL = 6.0  # robust: the first IPOPT solves' level (ratio to the sampled bound)
 ROBUST_RAISES = 2  # robust: re-solves at a higher level if the start level is not met
-DIRECT_SAMPLES = 2  # nominal: the direct solve at the own targets where the descent ends this close
+DIRECT_SAMPLES = 1  # nominal: the direct solve at the own targets where the descent ends this close
 
 
 @dataclass(frozen=True)
@@ -376,11 +376,11 @@ def stage_ipopt(ctx: _Context, cands: list[Candidate]) -> list[Candidate]:
             new, problem = _descend(ctx, new, problem, ctx.settings.tighten_steps, to_own=True)
         new = _candidates(ctx, new.params, new.origin, new.ipopt)[0]  # judged on the problem's own targets
         if rank == 0:
-            # The descent's warm solves at the final ε can stall in the start's basin a sample or
-            # two above the own targets; the full ε continuation at the own targets from each
-            # start reaches them where they are reachable (bench/heldout_bound.py solves them this
-            # way). Tried only that close: further off, the misses of the held-out draw are out of
-            # the network's reach (bench/heldout_bound.py) and the solves only cost time.
+            # The descent's warm solves at the final ε can stall in the start's basin one sample
+            # above the own targets; the full ε continuation at the own targets from each start
+            # reaches them where they are reachable (bench/heldout_bound.py solves them this way).
+            # Tried only that close: the held-out draw's misses two samples or more short are out
+            # of the network's reach (bench/heldout_bound.py), and the solves there only cost time.
             direct_from_every_start = (not p.robust and new.margin > 1.0
                                        and _samples_short(ctx, new, p) <= DIRECT_SAMPLES)
         if direct_from_every_start and new.margin > 1.0:
