@@ -3,42 +3,22 @@
 import numpy as np
 import pytest
 
-from servotune.design.kuhn import kuhn_pid
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import PAPER_MODEL, FopdtModel
-from servotune.kernel.pidnn import PidnnController
-from servotune.kernel.plant import discretise, initial_state, step
 from servotune.kernel.scenarios import Scenario
 from servotune.runtime.controllers import LearningPidnn, LearningSettings, with_learning
 from servotune.runtime.learning import ModelLearningPidnn
 from servotune.sysid.closed_loop import simulate_loop
+from tests.runtime.learning_loops import network as _network
+from tests.runtime.learning_loops import random_plant as _random_plant
+from tests.runtime.learning_loops import run_loop
 
 TS = 0.01
 
 
-def _network(model: FopdtModel) -> PidnnController:
-    g = kuhn_pid(model)
-    return PidnnController.from_pid(g.kp, g.ki, g.kd)
-
-
-def _random_plant(seed: int) -> FopdtModel:
-    rng = np.random.default_rng(seed)
-    return FopdtModel(float(rng.uniform(0.5, 2.0)), float(rng.uniform(0.1, 1.0)), float(rng.uniform(0.005, 0.1)))
-
-
 def _run(controller, plant: FopdtModel, r: np.ndarray, noise_v: float = 0.0, seed: int = 0):
     """Closed loop; returns (e = r − y, the states after each step)."""
-    p = discretise(plant, TS)
-    ps = initial_state(p)
-    cs = controller.initial_state()
-    rng = np.random.default_rng(seed)
-    e = np.empty(r.size)
-    states = []
-    for k in range(r.size):
-        e[k] = r[k] - ps.y
-        u, cs = controller.step(cs, float(r[k]), ps.y + noise_v * rng.standard_normal())
-        states.append(cs)
-        ps = step(p, ps, u)
+    e, _, states = run_loop(controller, plant, r, noise_v, seed)
     return e, states
 
 
