@@ -588,9 +588,8 @@ def run_metrics(signals: tuple, model: FopdtModel, settings: AutotuneSettings,
         s_wide = [s for s in segment_metrics(t, r, y, u, profile, model, -lim, lim, wide) if s.kind == "setpoint"][j]
         overshoots.append(max(s_fit.overshoot_percent or 0.0,
                               (s_raw.overshoot_percent or 0.0) - 100.0 * allowance_v / step_v, 0.0))
-        times = (s_fit.settling_time_s, s_wide.settling_time_s)
-        bound = s_fit.bound_settling_time_s
-        ratios.append(math.inf if None in times or not bound else max(times) / bound)  # type: ignore[type-var]
+        t_fit, t_wide, bound = s_fit.settling_time_s, s_wide.settling_time_s, s_fit.bound_settling_time_s
+        ratios.append(math.inf if t_fit is None or t_wide is None or not bound else max(t_fit, t_wide) / bound)
     return RunMetrics(tuple(s.to_dict() for s in segs), max(ratios), ratios[0], float(np.mean(ratios)),
                       max(overshoots), max(raw), raw_os, sigma_v * RPM_PER_VOLT)
 
