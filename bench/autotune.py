@@ -11,9 +11,10 @@ Each is simulated by ``servotune.runtime.backends.SimBackend`` with white tacho 
 ``--noise``); ``servotune.autotune.autotune`` sees only the logs. The truth is used here only to
 score:
 
-- ``final``: the final controller's *measured* run (its log) against the plant's own limit:
-  worst settling ratio over the profile's three set-point steps, the first step's ratio, their
-  mean, the worst overshoot; ``max os``: the largest measured overshoot of any run of the autotune;
+- ``final``: the final controller's *measured* run (its log, noise-separated by
+  ``servotune.autotune.run_metrics``) against the plant's own limit: worst settling ratio over the
+  profile's three set-point steps, the first step's ratio, their mean, the worst overshoot;
+  ``raw``: the same log as it is; ``max os``: the largest raw overshoot of any run of the autotune;
 - ``clean``: the final controller re-simulated on the true plant without noise (the same
   profile), which separates the controller from the noise in one log;
 - ``cover``: closed-loop identifications whose 95 % intervals hold the true K, T and L, of all;

@@ -77,9 +77,8 @@ def setpoint_only(problem):
     """The problem without its load windows: set-point steps only (the autotune's profile has no
     load step). The rest states stay those of the scenarios (the I neuron's range is kept)."""
     keep = [j for j, w in enumerate(problem.windows) if w.event.name != "load"]
-    pick = lambda values: tuple(values[j] for j in keep)  # noqa: E731
-    return replace(problem, windows=pick(problem.windows), limit_k=pick(problem.limit_k),
-                   bound_k=pick(problem.bound_k), own_k=pick(problem.own_k))
+    return replace(problem, **{name: tuple(getattr(problem, name)[j] for j in keep)
+                               for name in ("windows", "limit_k", "bound_k", "own_k")})
 
 
 def plant_bound(model: FopdtModel, starts: int, seed: int = 0, load_k: int | None = None,

@@ -582,10 +582,14 @@ def run_metrics(signals: tuple, model: FopdtModel, settings: AutotuneSettings,
     fitted = [s for s in segment_metrics(t, r, fitted_y, u, profile, model, -lim, lim, settings.band_fraction)
               if s.kind == "setpoint"]
     ratios, overshoots = [], []
+    widened: dict = {}  # band fraction -> the logged output's set-point steps in that band
     for j, (s_raw, s_fit) in enumerate(zip(steps, fitted, strict=True)):
         step_v = abs(s_raw.to_rpm - s_raw.from_rpm) / RPM_PER_VOLT
         wide = min(settings.band_fraction + allowance_v / step_v, 0.5)
-        s_wide = [s for s in segment_metrics(t, r, y, u, profile, model, -lim, lim, wide) if s.kind == "setpoint"][j]
+        if wide not in widened:
+            widened[wide] = [s for s in segment_metrics(t, r, y, u, profile, model, -lim, lim, wide)
+                             if s.kind == "setpoint"]
+        s_wide = widened[wide][j]
         overshoots.append(max(s_fit.overshoot_percent or 0.0,
                               (s_raw.overshoot_percent or 0.0) - 100.0 * allowance_v / step_v, 0.0))
         t_fit, t_wide, bound = s_fit.settling_time_s, s_wide.settling_time_s, s_fit.bound_settling_time_s

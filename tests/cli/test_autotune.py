@@ -100,15 +100,14 @@ def test_settings_refuse_nonsense():
 # Noise-separated metrics
 
 
-def _pid_run(truth, gains_scale, settings, noise_rpm, seed):
-    """A Kuhn-PID PIDNN (gains scaled) on ``truth`` over the profile: clean and noisy (t, r, y, u)."""
+def _pid_run(truth, gains_scale, settings):
+    """A Kuhn-PID PIDNN (gains scaled) on ``truth`` over the profile, noise-free: (t, r, y, u), y."""
     from servotune.kernel.simulate import simulate_closed_loop
 
     g = kuhn_pid(truth)
     ctrl = PidnnController.from_pid(g.kp * gains_scale, g.ki * gains_scale, g.kd, settings.sample_time_s)
     clean = simulate_closed_loop(ctrl, truth, settings.profile())
-    noisy = simulate_closed_loop(ctrl, truth, settings.profile(), noise_rpm=noise_rpm, seed=seed)
-    return (clean.t_s, clean.r_v, clean.y_v, clean.u_v), (noisy.t_s, noisy.r_v, noisy.y_v, noisy.u_v), clean.y_v
+    return (clean.t_s, clean.r_v, clean.y_v, clean.u_v), clean.y_v
 
 
 def _noisy_log(clean, sigma_rpm, seed):
@@ -121,7 +120,7 @@ def test_separated_metrics_equal_the_raw_ones_without_noise():
     rng = np.random.default_rng(21)
     for _ in range(4):
         truth = FopdtModel(*(float(v) for v in rng.uniform((0.6, 0.2, 0.01), (1.8, 0.9, 0.08))))
-        clean, _, y = _pid_run(truth, float(rng.uniform(0.8, 2.0)), settings, 0.0, 0)
+        clean, y = _pid_run(truth, float(rng.uniform(0.8, 2.0)), settings)
         raw = run_metrics(clean, truth, settings)
         sep = run_metrics(clean, truth, settings, fitted_y=y)
         assert sep.noise_rpm == 0.0 and raw.noise_rpm is None
@@ -138,7 +137,7 @@ def test_separated_metrics_remove_white_noise_and_measure_its_level():
     inflated = 0
     for i in range(6):
         truth = FopdtModel(*(float(v) for v in rng.uniform((0.6, 0.2, 0.01), (1.8, 0.9, 0.08))))
-        clean, _, y = _pid_run(truth, float(rng.uniform(0.8, 2.0)), settings, 0.0, 0)
+        clean, y = _pid_run(truth, float(rng.uniform(0.8, 2.0)), settings)
         sigma = float(rng.uniform(0.3, 1.5))
         log = _noisy_log(clean, sigma, 100 + i)
         ref = run_metrics(clean, truth, settings)
@@ -153,14 +152,13 @@ def test_separated_metrics_remove_white_noise_and_measure_its_level():
 
 def test_separated_metrics_keep_a_response_the_model_misses():
     """A fit that misses the overshoot (its output clipped at the set-point) does not hide it: the
-    separated overshoot is the logged one less the noise allowance, and a late band exit of the
-    logged output beyond that allowance still counts."""
+    separated overshoot is the logged one less the noise allowance."""
     from servotune.autotune import NOISE_SIGMAS
     from servotune.design.metrics import segment_metrics
 
     settings = AutotuneSettings(segment_s=3.0)
     truth = PAPER_MODEL
-    clean, _, y = _pid_run(truth, 4.0, settings, 0.0, 0)  # four times Kuhn's gains: it overshoots
+    clean, y = _pid_run(truth, 4.0, settings)  # four times Kuhn's gains: it overshoots
     ref = run_metrics(clean, truth, settings)
     assert ref.overshoot_percent > 5.0
     t, r, _, u = clean
@@ -175,6 +173,25 @@ def test_separated_metrics_keep_a_response_the_model_misses():
     assert sep.overshoot_percent >= sep.raw_overshoot_percent - allowance - 1e-9
     assert sep.overshoot_percent > 0.8 * ref.overshoot_percent - allowance
 
+
+
+def test_separated_settling_keeps_a_late_band_exit_the_model_misses():
+    """The fit's output settles early, but the log leaves the band (by more than the noise
+    allowance) 2.4 s into the second step: that step's separated settling time runs to the end of
+    the excursion, as the log's does without noise."""
+    settings = AutotuneSettings(segment_s=3.0)
+    truth = PAPER_MODEL
+    clean, y = _pid_run(truth, 1.5, settings)
+    t, r, y_log, u = _noisy_log(clean, 0.5, 6)
+    t0 = settings.segment_s  # the second (accelerating) step
+    bump = (t >= t0 + 2.4) & (t < t0 + 2.5)
+    y_log = y_log + np.where(bump, 0.05 * settings.setpoint_v, 0.0)  # 5 % of the step, 0.1 s
+    ref = run_metrics(clean, truth, settings)
+    sep = run_metrics((t, r, y_log, u), truth, settings, fitted_y=y)
+    second = [s for s in ref.segments if s["kind"] == "setpoint"][1]
+    assert second["settling_time_s"] < 2.0  # without the excursion the step settles well before it
+    assert sep.worst_ratio >= 2.5 / second["bound_settling_time_s"] - 1e-9
+    assert sep.noise_rpm == pytest.approx(0.5, rel=0.15)
 
 # ---------------------------------------------------------------------------------------------
 # The orchestration

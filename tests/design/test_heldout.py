@@ -70,3 +70,12 @@ def test_nominal_targets_on_the_first_held_out_plant():
     model = PLANTS[0]
     assert_nominal_targets(golden("pidnn-heldout-0"), model,
                            load_recovery=model.dead_time_s <= 0.05 and model.time_constant_s <= 0.5)
+
+
+@pytest.mark.slow
+def test_a_descent_one_sample_short_is_finished_by_the_direct_solve():
+    """K+20 % T−20 % L−30 % around the paper's model, as the autotune identifies it: the level descent
+    stops at 8/8/8 for targets 8/8/7; the direct solve at the own targets from every start
+    (design/search.py) meets them all (bench/heldout_bound.py: s* 0.906 there)."""
+    model = FopdtModel(1.1352, 0.354, 0.02278)
+    _check(model)
