@@ -15,7 +15,6 @@ written unless the identification succeeded, and files are replaced atomically.
 from __future__ import annotations
 
 import json
-import math
 import sys
 
 from servotune.arg_types import real
@@ -70,10 +69,10 @@ def run(args) -> int:
     from servotune.kernel.errors import InputError
     from servotune.sysid.identify import identify
 
-    if args.rpm_per_volt is not None and not (math.isfinite(args.rpm_per_volt) and args.rpm_per_volt > 0):
-        raise InputError(f"--rpm-per-volt must be a positive number, got {args.rpm_per_volt:g}")
-    if args.plot and not args.plot.lower().endswith(".png"):
-        raise InputError(f"{args.plot}: plots are written as PNG; give a file name ending in .png")
+    if args.plot:
+        from servotune.plots.style import require_png
+
+        require_png(args.plot)
     if args.method != "lsq" and (args.max_delay is not None or args.initial != "auto"):
         raise InputError(f"--max-delay and --initial apply to --method lsq only, not {args.method}")
     from servotune.outputs import guard_outputs

@@ -84,8 +84,6 @@ def _check_args(args) -> Path:
         raise InputError("--robust-set applies with --robust only")
     if not math.isfinite(args.range_v):
         raise InputError("--range-v must be a finite number")
-    if args.rpm_per_volt is not None and not (math.isfinite(args.rpm_per_volt) and args.rpm_per_volt > 0):
-        raise InputError(f"--rpm-per-volt must be a positive number, got {args.rpm_per_volt:g}")
     if args.nominal and (args.robust or args.uncertainty is not None or args.robust_set != "grid"):
         raise InputError("--nominal designs for the identified model only: drop --robust/--uncertainty/--robust-set")
     if args.nominal and args.trade_off:

@@ -63,8 +63,10 @@ def run(args) -> int:
         raise InputError("--load must be a finite number")
     if args.load is not None and args.scenario != "load":
         raise InputError("--load applies to --scenario load only")
-    if args.plot and not args.plot.lower().endswith(".png"):
-        raise InputError(f"{args.plot}: plots are written as PNG; give a file name ending in .png")
+    if args.plot:
+        from servotune.plots.style import require_png
+
+        require_png(args.plot)
     if args.zoom is not None and not (math.isfinite(args.zoom) and args.zoom > 0.0):
         raise InputError("--zoom must be a number of seconds > 0")
     if args.seed is not None and not args.noise:

@@ -18,7 +18,6 @@ thresholds. ``--json`` prints the report as one object. Exit status 0 also when 
 from __future__ import annotations
 
 import json
-import math
 import sys
 
 from servotune.arg_types import real
@@ -52,10 +51,10 @@ def run(args) -> int:
     from servotune.kernel.model_file import load_model_file
     from servotune.runtime.controllers import load_controller
 
-    if args.rpm_per_volt is not None and not (math.isfinite(args.rpm_per_volt) and args.rpm_per_volt > 0):
-        raise InputError(f"--rpm-per-volt must be a positive number, got {args.rpm_per_volt:g}")
-    if args.plot and not args.plot.lower().endswith(".png"):
-        raise InputError(f"{args.plot}: plots are written as PNG; give a file name ending in .png")
+    if args.plot:
+        from servotune.plots.style import require_png
+
+        require_png(args.plot)
     from servotune.outputs import guard_outputs
 
     guard_outputs([args.model, args.controller, args.log], [args.plot])

@@ -45,13 +45,25 @@ def pyplot():
     return plt
 
 
+def require_png(path: str | os.PathLike) -> None:
+    """Refuse a plot path that does not end in .png (``InputError``): the commands call it before
+    any work, :func:`save_figure` again before writing.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The plot's file name.
+    """
+    if not str(path).lower().endswith(".png"):
+        raise InputError(f"{path}: plots are written as PNG; give a file name ending in .png")
+
+
 def save_figure(fig, path: str | os.PathLike) -> None:
     """Save ``fig`` as PNG atomically (an existing file is replaced only by a complete one)."""
     import io
 
     try:
-        if not str(path).lower().endswith(".png"):
-            raise InputError(f"{path}: plots are written as PNG; give a file name ending in .png")
+        require_png(path)
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
     finally:
