@@ -50,7 +50,7 @@ CASADI = Ops(ca.fmin, ca.fmax, ca.sqrt)
 
 
 @functools.cache
-def _step_function(delay_samples: int) -> ca.Function:
+def _step_function(delay_samples: int, tracking: bool = False) -> ca.Function:
     """One closed-loop sample: (x, r, load, w, plant, limits, eps) -> (x_next, y, u).
 
     The kernel's definitions on CasADi symbols: the forward pass
@@ -74,12 +74,14 @@ def _step_function(delay_samples: int) -> ca.Function:
     load = ca.SX.sym("load")
     w = ca.SX.sym("w", N_WEIGHTS)
     plant = ca.SX.sym("plant", 3)
-    limits = ca.SX.sym("limits", 4)
+    limits = ca.SX.sym("limits", 5 if tracking else 4)
     eps = ca.SX.sym("eps")
     y, hist, x_i_prev, net_d_prev = x[0], x[1 : 1 + n_hist], x[1 + n_hist], x[2 + n_hist]
     y_scale, u_scale, u_min, u_max = limits[0], limits[1], limits[2], limits[3]
+    # The I neuron's back-calculation (beta = limits[4]), smoothed by eps like every saturation.
+    aw = (limits[4], u_min / u_scale, u_max / u_scale) if tracking else None
     net, hidden, v = pidnn_forward([w[j] for j in range(N_WEIGHTS)], r / y_scale, y / y_scale, x_i_prev,
-                                   net_d_prev, eps, CASADI)
+                                   net_d_prev, eps, CASADI, tracking=aw)
     u = clip(u_scale * v, u_min, u_max, eps, CASADI)
     hist_next = ca.vertcat(hist[1:], u + load)
     h = [hist_next[j] for j in range(n_hist)]
@@ -126,6 +128,9 @@ class MarginWindow:
     band: float
     overshoot: bool
     model_index: int = 0
+    overshoot_scale: float = 1.0  # the problem's overshoot target over this window's own
+    tail_band: float = 0.0  # > 0: |e| <= s·tail_band from sample tail_k on (the steady-state error)
+    tail_k: int = 0
 
 
 def _integral_rest(u_v, r_v, w, y_scale: float, u_scale: float, eps):
@@ -142,14 +147,27 @@ def _window_rows(win: MarginWindow, w, limits, eps):
     z = _integral_rest(u_in0 - win.load0_v, win.r0_v, w, y_scale, u_scale, eps)
     start = state_before(rest_nets(w, win.r0_v, y_scale), z)
     x = ca.vertcat(win.r0_v, ca.DM.ones(p.buffer_length) * u_in0, start.x_i, start.net_d_prev)
-    step = _step_function(p.delay_samples)
-    plant, lim = ca.DM([p.a, p.b_new, p.b_old]), ca.DM(list(limits))
+    tracking = len(limits) > 4 and bool(limits[4])
+    step = _step_function(p.delay_samples, tracking)
+    plant, lim = ca.DM([p.a, p.b_new, p.b_old]), ca.DM(list(limits[:5] if tracking else limits[:4]))
     ys, us = [], []
     for _ in range(win.n_samples):
         x, y, u = step(x, win.r1_v, win.load1_v, w, plant, lim, eps)
         ys.append(y)
         us.append(u)
     return ca.vertcat(*ys), ca.vertcat(*us), z
+
+
+def _return_difference_sq(model, w, sample_time_s: float, u_scale: float, y_scale: float):
+    """|1 + C·G|² on :func:`servotune.design.margins.frequency_grid`, symbolic in the weights."""
+    from servotune.design.margins import frequency_grid, pidnn_pid_terms, plant_response, return_difference
+
+    omega = frequency_grid(sample_time_s)
+    gw = plant_response(model, sample_time_s, omega)
+    p, i, d = pidnn_pid_terms(w, u_scale, y_scale)
+    re, im = return_difference(p, i, d, ca.DM(gw.real), ca.DM(gw.imag), ca.DM(np.cos(omega * sample_time_s)),
+                               ca.DM(np.sin(omega * sample_time_s)))
+    return re * re + im * im
 
 
 def simulate_window(win: MarginWindow, weights: np.ndarray, limits: np.ndarray,
@@ -192,7 +210,8 @@ class MarginNlp:
     once per problem and re-solved from any start.
     """
 
-    def __init__(self, windows: list[MarginWindow], limits, sample_time_s: float, holds: tuple = ()) -> None:
+    def __init__(self, windows: list[MarginWindow], limits, sample_time_s: float, holds: tuple = (),
+                 ms_bounds: tuple = ()) -> None:
         self.windows = list(windows)
         self.limits = np.asarray(limits, dtype=float)
         self.n_mask = sum(w.n_samples for w in self.windows)
@@ -222,9 +241,14 @@ class MarginNlp:
             g += [m * e - s * win.band, -m * e - s * win.band]
             self.lbg += [-np.inf] * (2 * n)
             self.ubg += [0.0] * (2 * n)
+            if win.tail_band > 0.0:
+                tail = e[win.tail_k:]
+                g += [tail - s * win.tail_band, -tail - s * win.tail_band]
+                self.lbg += [-np.inf] * (2 * (n - win.tail_k))
+                self.ubg += [0.0] * (2 * (n - win.tail_k))
             if win.overshoot:
                 direction = 1.0 if win.r1_v >= win.r0_v else -1.0
-                g.append(direction * (y - win.r1_v) / win.scale_v - over_ab[0] * s - over_ab[1])
+                g.append(direction * (y - win.r1_v) / win.scale_v * win.overshoot_scale - over_ab[0] * s - over_ab[1])
                 self.lbg += [-np.inf] * n
                 self.ubg += [0.0] * n
             g.append(z)
@@ -236,6 +260,12 @@ class MarginNlp:
             g.append(_integral_rest(u_v, r_v, w, y_scale, u_scale, eps))
             self.lbg.append(-0.98)
             self.ubg.append(0.98)
+        # The small-signal loop's sensitivity peak: |1 + L(e^{jωTs})| >= 1/Ms on a grid, per model.
+        for model, ms_max in ms_bounds:
+            g.append(_return_difference_sq(model, w, sample_time_s, u_scale, y_scale))
+            n_grid = g[-1].shape[0]
+            self.lbg += [1.0 / ms_max ** 2] * n_grid
+            self.ubg += [np.inf] * n_grid
         p = ca.vertcat(w0, wscale, eps, masks, over_ab)
         f = s + ITAE_WEIGHT * itae_total / len(self.windows)
         x = ca.vertcat(d, s)

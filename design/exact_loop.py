@@ -30,13 +30,21 @@ from servotune.kernel.saturation import clip
 SSE_AIM_V = 0.45 / RPM_PER_VOLT
 
 
+def _tracking(limits: tuple) -> tuple | None:
+    """The I neuron's back-calculation of a problem's ``limits`` (a fifth entry beta > 0), or None."""
+    if len(limits) < 5 or not limits[4]:
+        return None
+    return (float(limits[4]), limits[2] / limits[1], limits[3] / limits[1])
+
+
 def pidnn_batch(weights: np.ndarray, win: WindowSpec, limits: tuple, n_samples: int | None = None):
     """y, u (n_cand, N) of the PIDNN loop over one window, and which candidates can rest at its start.
 
     The kernel's forward pass and plant recursion, as ``PidnnController.step`` +
     ``servotune.kernel.plant.step`` run them (the tests check it).
     """
-    y_scale, u_scale, u_min, u_max = limits
+    y_scale, u_scale, u_min, u_max = limits[:4]
+    tracking = _tracking(limits)
     w = np.asarray(weights, dtype=float)
     cols = np.ascontiguousarray(w.T)  # cols[j]: weight j of every candidate
     n_cand = w.shape[0]
@@ -56,7 +64,7 @@ def pidnn_batch(weights: np.ndarray, win: WindowSpec, limits: tuple, n_samples: 
     u_out = np.empty((n_cand, n))
     for k in range(n):
         y_out[:, k] = y
-        net, hidden, v = pidnn_forward(cols, r1_n, y / y_scale, x_i, net_d_prev)
+        net, hidden, v = pidnn_forward(cols, r1_n, y / y_scale, x_i, net_d_prev, tracking=tracking)
         x_i, net_d_prev = hidden[1], net[2]
         u = clip(u_scale * v, u_min, u_max)
         u_out[:, k] = u
@@ -162,6 +170,10 @@ def judge(batch: Callable, candidates: np.ndarray, windows, holds: tuple, limits
             over = np.maximum(0.0, np.max(direction * (y - win.event.r1_v), axis=1)) / win.scale_v
             v = np.maximum(v, over / win.overshoot_target)
             other[:, j] = over / win.overshoot_target
+        if win.tail_band > 0.0:
+            tail = np.max(np.abs(win.event.r1_v - y[:, win.tail_k:]), axis=1) / (win.scale_v * win.tail_band)
+            v = np.maximum(v, tail)
+            other[:, j] = np.maximum(other[:, j], tail)
         per[:, j] = np.where(feasible, v, 1e3)
         outside = excess > 1.0 + 1e-12
         last_out = np.where(outside.any(axis=1), y.shape[1] - np.argmax(outside[:, ::-1], axis=1), 0)

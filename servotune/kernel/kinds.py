@@ -23,6 +23,7 @@ import numpy as np
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
 from servotune.kernel.pid import ANTI_WINDUP, FORMS, PidController
+from servotune.kernel.pidnn import ANTI_WINDUP as PIDNN_ANTI_WINDUP
 from servotune.kernel.pidnn import PidnnController
 
 __all__ = ["MAGNITUDE_MAX", "PID", "PIDNN", "Common", "ControllerKind", "file_number", "is_learnable", "kind_named",
@@ -311,17 +312,27 @@ def _pidnn_from_dict(data: dict, where: str, common: Common) -> PidnnController:
                 or abs(value) > MAGNITUDE_MAX):
             raise InputError(f"{where}: weights must be finite JSON numbers of magnitude <= "
                              f"{MAGNITUDE_MAX:g}, got {value!r}")
+    anti_windup = data.get("anti_windup", "clamp")
+    if anti_windup not in PIDNN_ANTI_WINDUP:
+        raise InputError(f"{where}: 'anti_windup' must be one of {', '.join(PIDNN_ANTI_WINDUP)}, got {anti_windup!r}")
+    beta = file_number(data, "tracking_gain", where, 0.0)
+    if (anti_windup == "back-calculation") != (beta != 0.0) or not 0.0 <= beta <= 1.0:
+        raise InputError(f"{where}: 'tracking_gain' must be in (0, 1] with back-calculation and absent with "
+                         f"'clamp', got {beta!r}")
     return PidnnController(
         tuple(tuple(row) for row in w_in), tuple(w_out), common.sample_time_s,
         file_number(data, "y_scale_v", where, 10.0), file_number(data, "u_scale_v", where, 10.0),
-        common.u_min_v, common.u_max_v,
+        common.u_min_v, common.u_max_v, anti_windup, beta,
     )
 
 
 def _pidnn_to_dict(controller: PidnnController, form: str) -> dict:
-    return dict(kind="pidnn", input_weights=[list(row) for row in controller.input_weights],
-                output_weights=list(controller.output_weights),
-                y_scale_v=controller.y_scale_v, u_scale_v=controller.u_scale_v)
+    out = dict(kind="pidnn", input_weights=[list(row) for row in controller.input_weights],
+               output_weights=list(controller.output_weights),
+               y_scale_v=controller.y_scale_v, u_scale_v=controller.u_scale_v)
+    if controller.anti_windup != "clamp":  # the paper's network keeps the files it always had
+        out.update(anti_windup=controller.anti_windup, tracking_gain=controller.tracking_gain)
+    return out
 
 
 def _pidnn_parameters(controller: PidnnController) -> dict:
@@ -349,6 +360,6 @@ def _pidnn_scaling(controller: PidnnController) -> dict:
 
 PIDNN = register_kind(ControllerKind(
     name="pidnn", type=PidnnController, from_dict=_pidnn_from_dict, to_dict=_pidnn_to_dict,
-    file_keys=("kind", "input_weights", "output_weights", "y_scale_v", "u_scale_v"),
+    file_keys=("kind", "input_weights", "output_weights", "y_scale_v", "u_scale_v", "anti_windup", "tracking_gain"),
     parameters_key="weights", parameters=_pidnn_parameters, mat_variables=_pidnn_mat,
     inverted=_pidnn_inverted, scaling_note=_pidnn_scaling, learnable=True, has_form=False))

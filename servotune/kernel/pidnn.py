@@ -30,6 +30,10 @@ import numpy as np
 
 from servotune.kernel.saturation import FLOATS, NUMPY, Ops, clip, sat
 
+# The I neuron's anti-windup: "clamp", the paper's network (the neuron's own saturation is its
+# only anti-windup), or "back-calculation" (:func:`pidnn_forward`'s ``tracking``).
+ANTI_WINDUP = ("clamp", "back-calculation")
+
 # The nine weights w_rP, w_yP, w_rI, w_yI, w_rD, w_yD, w_P, w_I, w_D: floats, CasADi symbols or an array.
 Weights = Sequence[Any] | np.ndarray
 
@@ -73,7 +77,7 @@ def pidnn_nets(w: Weights, r_n: Any, y_n: Any) -> tuple:
 
 
 def pidnn_forward(w: Weights, r_n: Any, y_n: Any, x_i_prev: Any, net_d_prev: Any, eps: Any = None,
-                  ops: Ops = NUMPY) -> tuple:
+                  ops: Ops = NUMPY, tracking: tuple | None = None) -> tuple:
     """The PIDNN forward pass, the one definition every evaluator of the network uses.
 
     x_P = sat(net_P), x_I = sat(x_I[k−1] + net_I), x_D = sat(net_D − net_D[k−1]),
@@ -91,6 +95,13 @@ def pidnn_forward(w: Weights, r_n: Any, y_n: Any, x_i_prev: Any, net_d_prev: Any
         Smoothing of the saturations (:func:`servotune.kernel.saturation.sat`); None: hard.
     ops : Ops
         The elementwise functions for the kind of number (floats, numpy, CasADi).
+    tracking : (beta, v_lo, v_hi), optional
+        Back-calculation anti-windup of the I neuron (:data:`ANTI_WINDUP`): where the output v
+        lies beyond the actuator's normalised range [v_lo, v_hi], the I neuron's output is moved
+        by beta·(clip(v) − v)/w_I and v formed again. With beta in (0, 1] the command this sample
+        is unchanged (v moves towards the limit, never past it); what changes is the state the
+        neuron keeps, so it does not wind up while the actuator is saturated. None: the paper's
+        network, whose only anti-windup is the I neuron's own saturation.
 
     Returns
     -------
@@ -102,7 +113,13 @@ def pidnn_forward(w: Weights, r_n: Any, y_n: Any, x_i_prev: Any, net_d_prev: Any
     x_p = sat(net_p, eps, ops)
     x_i = sat(x_i_prev + net_i, eps, ops)
     x_d = sat(net_d - net_d_prev, eps, ops)
-    return (net_p, net_i, net_d), (x_p, x_i, x_d), w[6] * x_p + w[7] * x_i + w[8] * x_d
+    v = w[6] * x_p + w[7] * x_i + w[8] * x_d
+    if tracking is not None:
+        beta, v_lo, v_hi = tracking
+        excess = clip(v, v_lo, v_hi, eps, ops) - v
+        x_i = sat(x_i + beta * excess / w[7], eps, ops)
+        v = w[6] * x_p + w[7] * x_i + w[8] * x_d
+    return (net_p, net_i, net_d), (x_p, x_i, x_d), v
 
 
 def rest_nets(w: Weights, r_v: Any, y_scale_v: float) -> tuple:
@@ -192,6 +209,12 @@ class PidnnController:
         Normalisation of the measurement and of the output [V].
     u_min_v, u_max_v : float
         Actuator range [V].
+    anti_windup : {"clamp", "back-calculation"}
+        The I neuron's anti-windup: "clamp" is the paper's network (its saturation alone);
+        "back-calculation" moves its output back by ``tracking_gain`` of the excess over the
+        actuator range every sample the output is saturated (:func:`pidnn_forward`).
+    tracking_gain : float
+        beta in (0, 1] of back-calculation (ignored, and 0, for "clamp").
     """
 
     input_weights: tuple
@@ -201,6 +224,8 @@ class PidnnController:
     u_scale_v: float = 10.0
     u_min_v: float = -10.0
     u_max_v: float = 10.0
+    anti_windup: str = "clamp"
+    tracking_gain: float = 0.0
 
     def __post_init__(self) -> None:
         w_in = np.asarray(self.input_weights, dtype=float)
@@ -217,6 +242,18 @@ class PidnnController:
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
         if not self.u_min_v < self.u_max_v:
             raise ValueError(f"u_min_v ({self.u_min_v}) must be < u_max_v ({self.u_max_v})")
+        if self.anti_windup not in ANTI_WINDUP:
+            raise ValueError(f"anti_windup must be one of {ANTI_WINDUP}, got {self.anti_windup!r}")
+        beta = self.tracking_gain
+        if not (isinstance(beta, (int, float)) and math.isfinite(beta)):
+            raise ValueError(f"tracking_gain must be a finite number, got {beta!r}")
+        if self.anti_windup == "back-calculation":
+            if not 0.0 < beta <= 1.0:
+                raise ValueError(f"back-calculation needs a tracking_gain in (0, 1], got {beta!r}")
+            if w_out[1] == 0.0:
+                raise ValueError("back-calculation needs a non-zero I output weight")
+        elif beta != 0.0:
+            raise ValueError(f"tracking_gain applies to back-calculation only, got {beta!r} with 'clamp'")
         # Store as nested tuples so the object stays immutable and hashable.
         object.__setattr__(self, "input_weights", tuple(tuple(float(v) for v in row) for row in w_in))
         object.__setattr__(self, "output_weights", tuple(float(v) for v in w_out))
@@ -264,6 +301,13 @@ class PidnnController:
         )
         return cls(w_in, (1.0, 1.0, 1.0), sample_time_s, y_scale_v, u_scale_v, u_min_v, u_max_v)
 
+    @cached_property
+    def tracking(self) -> tuple | None:
+        """The ``tracking`` argument of :func:`pidnn_forward`: (beta, v_lo, v_hi), or None."""
+        if self.anti_windup != "back-calculation":
+            return None
+        return (float(self.tracking_gain), self.u_min_v / self.u_scale_v, self.u_max_v / self.u_scale_v)
+
     @property
     def weights(self) -> np.ndarray:
         """All nine weights as one vector: W row-major (6), then w_out (3)."""
@@ -275,7 +319,7 @@ class PidnnController:
         if w.shape != (9,):
             raise ValueError(f"expected 9 weights, got shape {w.shape}")
         return PidnnController(tuple(map(tuple, w[:6].reshape(3, 2))), tuple(w[6:]), self.sample_time_s, self.y_scale_v,
-                               self.u_scale_v, self.u_min_v, self.u_max_v)
+                               self.u_scale_v, self.u_min_v, self.u_max_v, self.anti_windup, self.tracking_gain)
 
     def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> PidnnState:
         """State whose first step at (r, y) outputs ``u`` where the network can (bumpless start).
@@ -322,7 +366,8 @@ class PidnnController:
         """
         r_n = r / self.y_scale_v
         y_n = y / self.y_scale_v
-        net, hidden, v = pidnn_forward(self._flat, r_n, y_n, state.x_i, state.net_d_prev, ops=FLOATS)
+        net, hidden, v = pidnn_forward(self._flat, r_n, y_n, state.x_i, state.net_d_prev, ops=FLOATS,
+                                       tracking=self.tracking)
         u = clip(self.u_scale_v * v, self.u_min_v, self.u_max_v, ops=FLOATS)
         signals = PidnnSignals(np.array([r_n, y_n]), np.array(net), np.array(hidden), float(v), float(u))
         return signals, PidnnState(float(hidden[1]), float(net[2]))
@@ -344,7 +389,7 @@ class PidnnController:
         """
         r_n = r / self.y_scale_v
         y_n = y / self.y_scale_v
-        net, hidden, v = pidnn_forward(self._flat, r_n, y_n, state.x_i, state.net_d_prev)
+        net, hidden, v = pidnn_forward(self._flat, r_n, y_n, state.x_i, state.net_d_prev, tracking=self.tracking)
         u = clip(self.u_scale_v * v, self.u_min_v, self.u_max_v)
         return _scalar(u), PidnnState(_scalar(hidden[1]), _scalar(net[2]))
 
