@@ -22,7 +22,16 @@ from servotune.kernel.exports import lazy_exports
 
 if TYPE_CHECKING:  # for static tools; at run time each name is imported on first use
     from servotune.design.bounds import load_step_bound_s, sampled_bound_s, setpoint_step_bound_s
+    from servotune.design.envelope import (
+        Envelope,
+        EnvelopeCheck,
+        EnvelopeTargets,
+        check_envelope,
+        default_envelope,
+        simulate_steps,
+    )
     from servotune.design.kuhn import PidGains, kuhn_pi, kuhn_pid
+    from servotune.design.margins import LoopMargins, loop_margins
     from servotune.design.metrics import SegmentMetrics, response_metrics, segment_metrics, simulated_metrics
     from servotune.design.optimise import Optimisation, Verification, optimise_pid, optimise_pidnn, verify
     from servotune.design.reproduce import Reproduction, format_tables, reproduce_tables
@@ -60,13 +69,22 @@ _EXPORTS = {
     "reproduce_tables": "servotune.design.reproduce",
     "ValidationResult": "servotune.design.validation",
     "validate_run": "servotune.design.validation",
+    "Envelope": "servotune.design.envelope",
+    "EnvelopeCheck": "servotune.design.envelope",
+    "EnvelopeTargets": "servotune.design.envelope",
+    "check_envelope": "servotune.design.envelope",
+    "default_envelope": "servotune.design.envelope",
+    "simulate_steps": "servotune.design.envelope",
+    "LoopMargins": "servotune.design.margins",
+    "loop_margins": "servotune.design.margins",
 }
 __all__ = [
-    "Optimisation", "PidGains", "Reproduction", "SearchSettings", "SegmentMetrics", "ValidationResult",
-    "Verification", "ZohLimit", "format_tables", "kuhn_pi", "kuhn_pid", "load_step_bound_s", "optimise_pid",
+    "Envelope", "EnvelopeCheck", "EnvelopeTargets", "LoopMargins", "Optimisation", "PidGains", "Reproduction",
+    "SearchSettings", "SegmentMetrics", "ValidationResult", "Verification", "ZohLimit", "check_envelope",
+    "default_envelope", "format_tables", "kuhn_pi", "kuhn_pid", "load_step_bound_s", "loop_margins", "optimise_pid",
     "optimise_pidnn", "reproduce_tables", "response_metrics", "robust_model_set", "sampled_bound_s",
-    "segment_metrics", "setpoint_step_bound_s", "simulated_metrics", "tune", "validate_run", "verify",
-    "zoh_settling_limit",
+    "segment_metrics", "setpoint_step_bound_s", "simulate_steps", "simulated_metrics", "tune", "validate_run",
+    "verify", "zoh_settling_limit",
 ]
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
 
