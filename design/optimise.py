@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from servotune.design.envelope import Envelope
 from servotune.design.exact_loop import judge
 from servotune.design.problem import TuningProblem, build_problem
 from servotune.design.search import PID_SPACE, PIDNN_SPACE, SearchSettings, run_search
@@ -286,12 +287,13 @@ def _targets_table(problem: TuningProblem, settle_k: np.ndarray) -> tuple:
 
 def _design(space, model: FopdtModel, sample_time_s: float, u_min_v: float, u_max_v: float, robust: bool,
             model_set, ci95, load_v: float, settings: SearchSettings, progress: Progress, limits: tuple,
-            to_controller: Callable, extra: tuple = (), verify_result: bool = True) -> Optimisation:
+            to_controller: Callable, extra: tuple = (), verify_result: bool = True,
+            envelope: Envelope | None = None) -> Optimisation:
     t_start = time.perf_counter()
     _check_inputs(model, sample_time_s, u_min_v, u_max_v)
     robust = robust or model_set is not None
     models, nominal_index = _model_set(model, robust, model_set, ci95)
-    problem = build_problem(models, nominal_index, sample_time_s, limits, load_v, robust)
+    problem = build_problem(models, nominal_index, sample_time_s, limits, load_v, robust, envelope)
     if not any(problem.is_setpoint(j) for j in range(len(problem.windows))):
         raise InputError("no scenario step can be settled with this input range: nothing to optimise")
     result = run_search(problem, space, settings, progress, extra)
@@ -323,7 +325,8 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
                    progress: Progress = None, initial: np.ndarray | PidnnController | None = None,
                    ci95: dict | None = None, load_v: float = DEFAULT_LOAD_V,
                    settings: SearchSettings | None = None, seed: int | None = None, y_scale_v: float = 10.0,
-                   u_scale_v: float = 10.0) -> PidnnOptimisation:
+                   u_scale_v: float = 10.0, envelope: Envelope | None = None,
+                   tracking_gain: float = 0.0) -> PidnnOptimisation:
     """Optimise the nine PIDNN weights for ``model`` (or the worst model of a set); see module doc.
 
     Parameters
@@ -353,6 +356,12 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
         Overrides ``settings.seed`` (the result is reproducible for a given seed).
     y_scale_v, u_scale_v : float
         The network's input and output scales [V].
+    envelope : Envelope, optional
+        Also hold the operating envelope's steps and steady states
+        (:func:`servotune.design.problem.envelope_windows`, :func:`~servotune.design.problem.envelope_holds`).
+    tracking_gain : float
+        > 0: the network with the I neuron's back-calculation anti-windup of this gain
+        (:class:`servotune.kernel.pidnn.PidnnController`); 0: the paper's network.
 
     Returns
     -------
@@ -362,7 +371,12 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
     settings = settings or SearchSettings()
     if seed is not None:
         settings = dataclasses.replace(settings, seed=int(seed))
-    limits = (float(y_scale_v), float(u_scale_v), float(u_min_v), float(u_max_v))
+    if not (math.isfinite(tracking_gain) and 0.0 <= tracking_gain <= 1.0):
+        raise InputError(f"tracking_gain must be in [0, 1], got {tracking_gain!r}")
+    limits: tuple = (float(y_scale_v), float(u_scale_v), float(u_min_v), float(u_max_v))
+    if tracking_gain:
+        limits += (float(tracking_gain),)
+    aw = ("back-calculation", float(tracking_gain)) if tracking_gain else ("clamp", 0.0)
     extra: tuple[tuple[str, np.ndarray], ...] = ()
     if initial is not None:
         w_init = np.asarray(initial.weights if is_learnable(initial) else initial, dtype=float)
@@ -374,10 +388,10 @@ def optimise_pidnn(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: floa
 
     def to_controller(w: np.ndarray) -> PidnnController:
         return PidnnController(tuple(map(tuple, w[:6].reshape(3, 2))), tuple(w[6:]), sample_time_s, y_scale_v,
-                               u_scale_v, u_min_v, u_max_v)
+                               u_scale_v, u_min_v, u_max_v, *aw)
 
     return _design(PIDNN_SPACE, model, sample_time_s, u_min_v, u_max_v, robust, model_set, ci95, load_v,
-                   settings, progress, limits, to_controller, extra)
+                   settings, progress, limits, to_controller, extra, envelope=envelope)
 
 
 def optimise_pid(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: float = -10.0,

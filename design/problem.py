@@ -23,9 +23,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 from servotune.design.bounds import load_step_bound_s, sampled_bound_s, setpoint_step_bound_s
+from servotune.design.envelope import Envelope, EnvelopeTargets
 from servotune.design.windows import BAND_FRACTION, ScenarioEvent, WindowSpec, _events, rest_points
 from servotune.design.zoh_limit import zoh_settling_limit
-from servotune.kernel.model import FopdtModel
+from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.plant import discretise
 
 NOMINAL_OVERSHOOT_TARGET = 0.005
@@ -45,7 +46,11 @@ ROBUST_LOAD_RATIO = 4.0
 # targets sit there, so that its margin measures overshoot first and the search's outer loop
 # lowers the level from where a start is.
 ROBUST_TOP_RATIO = 11.0
-ROBUST_EVENTS = ("step",)  # other models: the 200 RPM step only (the rest is verified, not optimised)
+ROBUST_EVENTS = ("step",)
+# An envelope design bounds the small-signal loop's sensitivity peak: on the nominal model (the
+# usual 2.0: GM >= 2, PM >= 29°) and, robustly, on every corner of the box.
+MS_MAX_NOMINAL = 2.0
+MS_MAX_CORNER = 3.0  # other models: the 200 RPM step only (the rest is verified, not optimised)
 
 
 def load_recovery_required(model: FopdtModel) -> bool:
@@ -98,6 +103,10 @@ class TuningProblem:
     holds: tuple
     ratio_level: float | None = None
     own_k: tuple = ()  # the targets the problem was built with (with_targets leaves them)
+    envelope: Envelope | None = None
+    # (model index, largest sensitivity peak Ms) of the small-signal loop: a hard constraint of
+    # an envelope design (servotune.design.margins), empty otherwise.
+    ms_bounds: tuple = ()
 
     @property
     def overshoot_target(self) -> float:
@@ -119,8 +128,8 @@ class TuningProblem:
     def level_base(self, j: int) -> int | None:
         """What window ``j``'s level multiplies: k* (nominal) or the sampled bound (robust);
         None for a load window (its target does not move with the level)."""
-        if not self.is_setpoint(j):
-            return None
+        if not self.is_setpoint(j) or self.windows[j].event.role == "envelope":
+            return None  # load and envelope windows keep their targets
         return self.bound_k[j] if self.robust else self.limit_k[j]
 
     def level_of(self, settle_k) -> float:
@@ -168,9 +177,76 @@ def _bound_samples(model: FopdtModel, ev: ScenarioEvent, sample_time_s: float, u
     return int(round(sampled_bound_s(bound, sample_time_s) / sample_time_s))
 
 
+def _is_corner(m: FopdtModel, models: Sequence[FopdtModel]) -> bool:
+    """Whether ``m`` sits at an extreme of K, T and L at once among ``models`` (a corner of the box)."""
+    for attr in ("gain", "time_constant_s", "dead_time_s"):
+        values = [getattr(x, attr) for x in models]
+        if getattr(m, attr) not in (min(values), max(values)) or min(values) == max(values):
+            return False
+    return True
+
+
+def envelope_windows(models: Sequence[FopdtModel], nominal_index: int, sample_time_s: float, limits: tuple,
+                     envelope: Envelope, robust: bool) -> list[WindowSpec]:
+    """The envelope's steps as fixed-target windows (:mod:`servotune.design.envelope`'s targets).
+
+    The nominal model sees the smallest step from the bottom and at the top, the largest step up
+    and down, and a middle step in motion, at the nominal targets (2 % overshoot, settled by
+    max(2 × the held-input limit, 0.3 s)). A robust design also sees, on each corner of the model
+    box, the largest step up and the smallest at the top, at the robust targets (5 %, 5 ×, 0.6 s).
+    """
+    u_min_v, u_max_v = limits[2], limits[3]
+    lo, hi = envelope.setpoint_min_rpm / RPM_PER_VOLT, envelope.top_v
+    small, large = envelope.step_min_rpm / RPM_PER_VOLT, envelope.step_max_rpm / RPM_PER_VOLT
+    mid, mid_step = 0.5 * (lo + hi), min(large, 200.0 / RPM_PER_VOLT)
+    sizes = sorted({small, min(large, 50.0 / RPM_PER_VOLT), min(large, 400.0 / RPM_PER_VOLT)})
+    nominal_steps = [(lo, lo + s) for s in sizes] + [(hi - small, hi), (lo, lo + large), (lo + large, lo),
+                                                     (mid - 0.5 * mid_step, mid + 0.5 * mid_step)]
+    corner_steps = [(lo, lo + large), (hi - small, hi)]
+    out = []
+    for i, m in enumerate(models):
+        if i == nominal_index:
+            steps, targets = nominal_steps, EnvelopeTargets()
+        elif robust and _is_corner(m, models):
+            steps, targets = corner_steps, EnvelopeTargets.robust()
+        else:
+            continue
+        for r0, r1 in steps:
+            band_v = BAND_FRACTION * abs(r1 - r0)
+            try:
+                k_star = zoh_settling_limit(m, r0, r1, band_v, sample_time_s, u_min_v, u_max_v).samples
+            except ValueError:
+                continue  # the step cannot be held: the envelope's check reports it
+            target = int(math.floor(targets.settle_by_s(k_star * sample_time_s) / sample_time_s + 1e-9))
+            # Long enough to see the band held a while past the target and the steady state; the
+            # envelope check (servotune.design.envelope) verifies the rest of each step.
+            n = int(min(200 if i != nominal_index else 240, max(60, target + 40)))
+            # The steady-state error allowed at the new set-point, held over the window's last 20 %.
+            tail_band = (targets.sse_allowed_rpm(r1 * RPM_PER_VOLT) / RPM_PER_VOLT) / abs(r1 - r0)
+            ev = ScenarioEvent(f"envelope {r0 * RPM_PER_VOLT:g}->{r1 * RPM_PER_VOLT:g} RPM", r0, r1, 0.0, 0.0,
+                               0.0, "envelope")
+            over = targets.overshoot_percent / 100.0
+            out.append(WindowSpec(ev, i, discretise(m, sample_time_s), m.gain, n, target, band_v / abs(r1 - r0),
+                                  abs(r1 - r0), over, 1.0, target, over, 0,
+                                  tail_band if tail_band < BAND_FRACTION else 0.0, n - n // 5))
+    return out
+
+
+def envelope_holds(models: Sequence[FopdtModel], envelope: Envelope) -> tuple:
+    """The (r [V], u [V]) steady states at the envelope's bottom and top, under its smallest and
+    largest load, for every model: the I neuron must be able to hold each (a hard constraint)."""
+    points = set()
+    for m in models:
+        for r_v in (envelope.setpoint_min_rpm / RPM_PER_VOLT, envelope.top_v):
+            for load in (envelope.load_min_v, envelope.load_max_v):
+                points.add((r_v, r_v / m.gain + load))
+    return tuple(sorted(points))
+
+
 def build_problem(models: Sequence[FopdtModel], nominal_index: int, sample_time_s: float, limits: tuple,
-                  load_v: float, robust: bool) -> TuningProblem:
-    """The windows and targets of a design over ``models`` (see the module docstring)."""
+                  load_v: float, robust: bool, envelope: Envelope | None = None) -> TuningProblem:
+    """The windows and targets of a design over ``models`` (see the module docstring); with an
+    ``envelope``, also its steps (:func:`envelope_windows`) and its steady states (:func:`envelope_holds`)."""
     u_min_v, u_max_v = limits[2], limits[3]
     over = ROBUST_OVERSHOOT_TARGET if robust else NOMINAL_OVERSHOOT_TARGET
     windows, limit_k, bound_k = [], [], []
@@ -209,9 +285,20 @@ def build_problem(models: Sequence[FopdtModel], nominal_index: int, sample_time_
                                        None if is_load else over, sse))
             limit_k.append(k_star)
             bound_k.append(b)
+    holds = rest_points(models, load_v)
+    if envelope is not None:
+        extra = envelope_windows(models, nominal_index, sample_time_s, limits, envelope, robust)
+        windows += extra
+        limit_k += [None] * len(extra)
+        bound_k += [None] * len(extra)
+        holds = tuple(sorted(set(holds) | set(envelope_holds(models, envelope))))
+    ms_bounds: tuple = ()
+    if envelope is not None:
+        ms_bounds = ((nominal_index, MS_MAX_NOMINAL),) + tuple(
+            (i, MS_MAX_CORNER) for i, m in enumerate(models) if robust and i != nominal_index and _is_corner(m, models))
     problem = TuningProblem(tuple(models), nominal_index, float(sample_time_s), tuple(float(v) for v in limits),
                             float(load_v), bool(robust), tuple(windows), tuple(limit_k), tuple(bound_k),
-                            rest_points(models, load_v), ROBUST_TOP_RATIO if robust else None,
-                            tuple(w.target_k for w in windows))
+                            holds, ROBUST_TOP_RATIO if robust else None,
+                            tuple(w.target_k for w in windows), envelope, ms_bounds)
     return problem
 

@@ -38,6 +38,7 @@ answer is taken only if it meets them.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -46,7 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from servotune.design.exact_loop import judge
-from servotune.design.problem import ROBUST_OVERSHOOT_HARD, TuningProblem
+from servotune.design.problem import ROBUST_OVERSHOOT_HARD, ROBUST_OVERSHOOT_TARGET, TuningProblem
 from servotune.design.spaces import _distinct_best
 
 Progress = Callable[[str], None] | None
@@ -170,10 +171,29 @@ def _judge(ctx: _Context, params: np.ndarray, problem: TuningProblem | None = No
     holds = problem.holds if ctx.space.has_nlp else ()
     j = judge(lambda c, w: ctx.space.batch(c, w, problem), params, problem.windows, holds,
               problem.limits, problem.sample_time_s)
+    if problem.ms_bounds and ctx.space.has_nlp:
+        j = _with_ms(j, params, problem)
     bounds = np.array([b if (b and problem.is_setpoint(i)) else np.nan for i, b in enumerate(problem.bound_k)])
     sp = np.isfinite(bounds)
     ratio = np.max(j.settle_k[:, sp] / bounds[sp], axis=1) if sp.any() else np.zeros(params.shape[0])
     return j, ratio
+
+
+def _with_ms(j, params: np.ndarray, problem: TuningProblem):
+    """The judgement with each candidate's sensitivity peaks over their bounds folded into its
+    margin (and, for the miss, into every window's non-settling part); only candidates still in
+    the running (margin < 1.5) are computed, the rest keep their margin."""
+    from servotune.design.margins import pidnn_ms
+
+    alive = np.flatnonzero(j.margin < 1.5)
+    ratio = np.zeros(params.shape[0])
+    for i, ms_max in problem.ms_bounds:
+        if alive.size:
+            ms = pidnn_ms(params[alive], [problem.models[i]], problem.sample_time_s, problem.limits[1],
+                          problem.limits[0])
+            ratio[alive] = np.maximum(ratio[alive], ms / ms_max)
+    ratio = np.where(np.isfinite(ratio), ratio, 1e3)
+    return dataclasses.replace(j, margin=np.maximum(j.margin, ratio), other=np.maximum(j.other, ratio[:, None]))
 
 
 def _miss(j, problem: TuningProblem) -> np.ndarray:
@@ -247,10 +267,14 @@ def _nlp(ctx: _Context):
 
         t0 = time.perf_counter()
         p = ctx.problem
+        base = ROBUST_OVERSHOOT_TARGET if p.robust else p.overshoot_target
         wins = [_casadi.MarginWindow(w.event.r0_v, w.event.r1_v, w.event.load0_v, w.event.load1_v, w.n_samples,
                                      w.plant, w.gain, w.scale_v, w.band, w.overshoot_target is not None,
-                                     w.model_index) for w in p.windows]
-        ctx.nlp = _casadi.MarginNlp(wins, p.limits, p.sample_time_s, p.holds)
+                                     w.model_index, base / w.overshoot_target if w.overshoot_target else 1.0,
+                                     w.tail_band, w.tail_k)
+                for w in p.windows]
+        ms = tuple((p.models[i], m) for i, m in p.ms_bounds)
+        ctx.nlp = _casadi.MarginNlp(wins, p.limits, p.sample_time_s, p.holds, ms)
         ctx.nlp_build_s = time.perf_counter() - t0
         ctx.report(f"margin NLP built once in {ctx.nlp_build_s:.2f} s ({len(wins)} windows)")
     return ctx.nlp
@@ -553,7 +577,7 @@ def _pidnn_space() -> SearchSpace:
 
     def random(problem, n, rng):
         m = problem.models[problem.nominal_index]
-        w = spaces._random_pidnn(m, n, problem.sample_time_s, problem.limits, rng)
+        w = spaces._random_pidnn(m, n, problem.sample_time_s, problem.limits, rng, wide=problem.envelope is not None)
         return fix(w)
 
     return SearchSpace("pidnn", random, lambda c, w, p: pidnn_batch(c, w, p.limits), spaces.pidnn_to_free,

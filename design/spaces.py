@@ -130,13 +130,42 @@ def _interpretable_to_weights(kp, b, sat_p, ki, sat_i, kd, c, sat_d, limits, sam
     ])
 
 
+def envelope_starts(model: FopdtModel, sample_time_s: float, limits: tuple) -> np.ndarray:
+    """Starts for an envelope design: the AMIGO PID (Åström & Hägglund), a 2-DOF PID fast enough
+    for the envelope's small steps, mapped onto the network with its P and I paths spanning twice
+    the actuator range (so the I path holds the top speed whatever the set-point weight) and a
+    few set-point weights b on P and c on D. Small steps decide b and c; the back-calculation
+    anti-windup lets the I path be this wide without winding up on the large steps."""
+    from servotune.design.rules import amigo_pid
+
+    g = amigo_pid(model)
+    kp, ki, kd = g.kp, g.kp * g.ki, g.kp * g.kd  # ideal form -> parallel
+    span = limits[3] - limits[2]
+    rows = [(kp, b, 2.0 * span, ki, 2.0 * span, kd, c, span) for b in (0.3, 0.5, 0.7) for c in (0.0, 0.05)]
+    return _interpretable_to_weights(*np.array(rows).T, limits, sample_time_s)
+
+
 def _random_pidnn(model: FopdtModel, n: int, sample_time_s: float, limits: tuple,
-                  rng: np.random.Generator) -> np.ndarray:
+                  rng: np.random.Generator, wide: bool = False) -> np.ndarray:
     """``n`` random weight sets (row 0: the Kuhn mapping), log-uniform around PID-like gains.
 
     Ranges are relative to the plant (K, TΣ) so that the same search serves any model.
+    ``wide`` (an envelope design): set-point weights below 1 too, neuron ranges up to twice the
+    actuator range, and the :func:`envelope_starts` rows after the Kuhn mapping.
     """
     span = limits[3] - limits[2]
+    if wide:
+        starts = envelope_starts(model, sample_time_s, limits)
+        rest = _random_pidnn(model, n - starts.shape[0], sample_time_s, limits, rng)
+        m = rest.shape[0] - 1
+        kp = np.exp(rng.uniform(math.log(0.5), math.log(40.0), m)) / abs(model.gain) * np.sign(model.gain)
+        ki = kp / (model.t_sum_s * np.exp(rng.uniform(math.log(0.05), math.log(2.0), m)))
+        kd = kp * model.t_sum_s * np.exp(rng.uniform(math.log(0.01), math.log(0.4), m))
+        sats = np.exp(rng.uniform(math.log(0.25), math.log(2.0), (3, m))) * span
+        w = _interpretable_to_weights(kp, rng.uniform(0.2, 1.2, m), sats[0], ki, sats[1], kd,
+                                      rng.uniform(-0.1, 0.5, m), sats[2], limits, sample_time_s)
+        half = m // 2  # half the narrow space (the paper's designs), half the wide one
+        return np.vstack([rest[:1], starts, rest[1:1 + half], w[half:]])
 
     def lu(lo, hi, size):
         return np.exp(rng.uniform(math.log(lo), math.log(hi), size))

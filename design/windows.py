@@ -91,6 +91,9 @@ class ScenarioEvent:
     load0_v: float
     load1_v: float
     duration_s: float = 0.0  # of the scenario segment that starts with this event
+    # "scenario": one of the paper's events (its target moves with the search's level);
+    # "envelope": a step of the operating envelope, held to a fixed target (servotune.design.envelope).
+    role: str = "scenario"
 
 
 def _events(load_v: float) -> list[ScenarioEvent]:
@@ -153,4 +156,8 @@ class WindowSpec:
     target_k: int | None = None  # the target the exact-loop score measures against
     overshoot_target: float | None = None
     sse_samples: int = 0  # > 0: also simulate this many samples (the whole segment) and score its sse
+    # > 0: from sample tail_k on, |e| must also stay within tail_band (in the window's scale): the
+    # envelope's steady-state error, tighter than the settling band on large steps.
+    tail_band: float = 0.0
+    tail_k: int = 0
 
