@@ -17,6 +17,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING, Any, cast
 
+from servotune.design.envelope import Envelope
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import FopdtModel
@@ -44,12 +45,17 @@ class DesignLoop:
         Actuator range [V].
     load_v : float or None
         Input-referred load step of the ``load`` scenario [V]; None: the scenarios' default.
+    envelope : Envelope or None
+        The operating envelope the controller file's check covers
+        (:mod:`servotune.design.envelope`); None: the default envelope of the K ±20 %, T ±20 %,
+        L ±30 % box around the model.
     """
 
     sample_time_s: float = 0.01
     u_min_v: float = -10.0
     u_max_v: float = 10.0
     load_v: float | None = None
+    envelope: Envelope | None = None
 
 
 def _check_controller(controller: str | None) -> None:
@@ -173,12 +179,21 @@ class PidnnOptOptions:
         The models of the worst case (the nominal model is added when missing).
     settings : SearchSettings or None
         Budgets and stages of the search (``servotune.design.search``); None: the defaults.
+    envelope : Envelope or None
+        Also hold this operating envelope's steps and steady states; None: the paper's scenarios only.
+    tracking_gain : float
+        > 0: the network with the I neuron's back-calculation anti-windup of this gain; 0: the paper's.
+    initial : PidnnController or None
+        An extra start of the search (e.g. the nominal envelope design for the robust one).
     """
 
     robust: bool = False
     ci95: Mapping[str, Sequence[float]] | None = None
     model_set: tuple[FopdtModel, ...] | None = None
     settings: SearchSettings | None = None
+    envelope: Envelope | None = None
+    tracking_gain: float = 0.0
+    initial: Any = None
 
     def __post_init__(self) -> None:
         if self.model_set is not None:
@@ -320,8 +335,13 @@ def _build_pidnn_opt(model: FopdtModel, loop: DesignLoop, options: PidnnOptOptio
     result = optimise_pidnn(model, sample_time_s=loop.sample_time_s, u_min_v=loop.u_min_v, u_max_v=loop.u_max_v,
                             robust=options.robust, model_set=options.model_set, progress=progress,
                             ci95=None if options.ci95 is None else dict(options.ci95), settings=options.settings,
-                            load_v=DEFAULT_LOAD_V if loop.load_v is None else loop.load_v)
-    return Designed(result.controller, "parallel", {"optimisation": result.to_dict()})
+                            load_v=DEFAULT_LOAD_V if loop.load_v is None else loop.load_v,
+                            envelope=options.envelope, tracking_gain=options.tracking_gain,
+                            initial=options.initial)
+    extra: dict = {"optimisation": result.to_dict()}
+    if options.envelope is not None:
+        extra["envelope"] = options.envelope.to_dict()
+    return Designed(result.controller, "parallel", extra)
 
 
 _KUHN = 'U. Kuhn, "Eine praxisnahe Einstellregel für PID-Regler: Die T-Summen-Regel", atp 37 (1995) 5, 10–16'
@@ -439,7 +459,47 @@ def _file(ctrl: Controller, method: str, model: FopdtModel, form: str, extra: di
 
     extra = {**extra, "scaling": kind_of(ctrl).scaling_note(ctrl)}
     extra["metrics"] = simulated_metrics(ctrl, model, u_min_v=loop.u_min_v, u_max_v=loop.u_max_v, load_v=loop.load_v)
+    extra.update(robustness_summary(ctrl, model, loop.envelope if "envelope" not in extra else
+                                    Envelope.from_dict(extra["envelope"])))
     return controller_to_dict(ctrl, method, model, form, **extra)
+
+
+def robustness_summary(ctrl: Controller, model: FopdtModel, envelope: Envelope | None = None) -> dict:
+    """What a controller file records of the small-signal loop and the envelope (``margins``,
+    ``envelope_check``): the gain and phase margins, Ms and Mt on the model and on the corners of
+    the K ±20 %, T ±20 %, L ±30 % box (:mod:`servotune.design.margins`), and, for a design made
+    for an ``envelope``, the nominal envelope check (:func:`servotune.design.envelope.check_envelope`;
+    ``servotune simulate --steps`` and the pipeline's report check any controller).
+
+    Parameters
+    ----------
+    ctrl : Controller
+    model : FopdtModel
+        The design model (K > 0).
+    envelope : Envelope, optional
+        The envelope the controller was designed for; None: no envelope check.
+
+    Returns
+    -------
+    dict
+        ``margins`` (absent for a kind without a small-signal form) and, with an envelope,
+        ``envelope_check``.
+    """
+    from servotune.design.envelope import box_corners, check_envelope
+    from servotune.design.margins import margins_over
+
+    out: dict = {}
+    if model.gain <= 0.0:
+        return out  # a reverse-acting design is checked on its mirrored plant
+    try:
+        out["margins"] = margins_over(ctrl, [model, *box_corners(model)])
+    except (TypeError, ValueError) as exc:
+        out["margins"] = {"not_computed": str(exc)}  # a kind with no small-signal form, or a huge delay
+    if envelope is not None:
+        check = check_envelope(ctrl, model, envelope)
+        out["envelope_check"] = {"envelope": envelope.to_dict(), "ok": check.ok, "worst": check.worst(),
+                                 "by_size": check.by_size()}
+    return out
 
 
 def _reverse_acting_file(model: FopdtModel, spec: DesignMethod, loop: DesignLoop, options: MethodOptions,

@@ -100,6 +100,12 @@ class AutotuneSettings:
         Pre-search size of the nominal redesigns (None: the design's default).
     closed_loop_noise_draws : int
         Noise sequences of the closed-loop covariance (``servotune.sysid.closed_loop``).
+    envelope : bool
+        Design for the operating envelope of the model set (``servotune.design.envelope``: every
+        set-point and step size up to what the box holds with 10 % headroom), with the I neuron's
+        back-calculation, so that ``setpoint_rpm`` only places the experiments; and predict the
+        envelope check on the box's centre. False (the library default, and the tests' cheap
+        designers): the paper's scenarios only. ``servotune autotune`` sets it.
     """
 
     setpoint_rpm: float = 200.0
@@ -121,6 +127,7 @@ class AutotuneSettings:
     robust_tighten_steps: int | None = None
     nominal_candidates: int | None = None
     closed_loop_noise_draws: int = 32
+    envelope: bool = False
 
     def __post_init__(self) -> None:
         def positive(name: str, hi: float | None = None) -> None:
@@ -371,24 +378,28 @@ def design_pidnn(model: FopdtModel, box: ModelBox, robust: bool, settings: Autot
     (controller, data) : PidnnController, dict
         The controller and its controller-file object (``servotune design``'s schema).
     """
+    from servotune.design.envelope import TRACKING_GAIN, default_envelope
     from servotune.design.metrics import simulated_metrics
     from servotune.design.optimise import optimise_pidnn
     from servotune.design.search import SearchSettings
     from servotune.kernel.controller_file import controller_to_dict
 
     u = settings.u_limit_v
+    env = default_envelope(box.models() if robust else [model], u) if settings.envelope else None
+    shape = dict(envelope=env, tracking_gain=TRACKING_GAIN if env is not None else 0.0)
     if robust:
         tighten = settings.robust_tighten_steps
         search = SearchSettings(candidates=settings.robust_candidates,  # None: the search's default
                                 tighten_steps=SearchSettings.tighten_steps if tighten is None else tighten)
         result = optimise_pidnn(model, settings.sample_time_s, -u, u, robust=True, model_set=box.models(),
-                                progress=progress, settings=search)
+                                progress=progress, settings=search, **shape)
     else:
         search = SearchSettings(candidates=settings.nominal_candidates)
-        result = optimise_pidnn(model, settings.sample_time_s, -u, u, progress=progress, settings=search)
+        result = optimise_pidnn(model, settings.sample_time_s, -u, u, progress=progress, settings=search, **shape)
     ctrl = result.controller
+    extra = {} if env is None else {"envelope": env.to_dict()}
     data = controller_to_dict(ctrl, "pidnn-opt", model, "parallel", optimisation=result.to_dict(),
-                              metrics=simulated_metrics(ctrl, model, u_min_v=-u, u_max_v=u))
+                              metrics=simulated_metrics(ctrl, model, u_min_v=-u, u_max_v=u), **extra)
     return ctrl, data
 
 
@@ -423,8 +434,16 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
                 centre_os = max(centre_os, os_)
     ceiling = settings.overshoot_ceiling_percent
     ok = first_os <= ceiling and centre_os <= ceiling and math.isfinite(worst_ratio)
-    return {"models": len(models), "worst_overshoot_percent": worst_os, "first_step_overshoot_percent": first_os,
-            "centre_overshoot_percent": centre_os, "worst_settling_ratio": _finite(worst_ratio), "ok": bool(ok)}
+    out = {"models": len(models), "worst_overshoot_percent": worst_os, "first_step_overshoot_percent": first_os,
+           "centre_overshoot_percent": centre_os, "worst_settling_ratio": _finite(worst_ratio), "ok": bool(ok)}
+    if settings.envelope:
+        # The whole envelope on the box's centre at the nominal targets: what the written
+        # controller promises beyond the run's own profile (reported; the profile decides ok).
+        from servotune.design.envelope import check_envelope, default_envelope
+
+        check = check_envelope(controller, box.centre, default_envelope(models, u))
+        out["envelope"] = {"ok": check.ok, **check.worst()}
+    return out
 
 
 def _interrupt_signal(exc: KeyboardInterrupt) -> int:

@@ -26,6 +26,7 @@ refused unless ``force`` (which replaces only the files above and leaves any oth
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -37,11 +38,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from servotune.design.envelope import TRACKING_GAIN, Envelope, build_envelope
 from servotune.design.methods import DesignLoop, PidnnOptOptions, design_controller_file
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
 from servotune.kernel.jsonfile import json_safe
 from servotune.kernel.model import FopdtModel
+from servotune.plots.envelope import save_envelope_figure
 
 if TYPE_CHECKING:
     from servotune.design.search import SearchSettings
@@ -117,6 +120,13 @@ class PipelineOptions:
         Accept an identified K < 0 (the controllers are inverted).
     search : SearchSettings or None
         Budgets of every PIDNN optimisation (``servotune.design.search``); None: the defaults.
+    envelope : bool
+        Design the optimised PIDNNs for the operating envelope too (``servotune.design.envelope``:
+        every set-point, step size and load a user will ask for), with the I neuron's
+        back-calculation anti-windup; False: the paper's scenarios only, the paper's network.
+    envelope_spec : mapping or None
+        The envelope (keyword arguments of ``Envelope``, e.g. from ``parse_envelope``); None or a
+        missing top: the whole range each design set holds with 10 % headroom.
     """
 
     time_column: str | None = None
@@ -134,6 +144,8 @@ class PipelineOptions:
     trade_off: bool = False
     allow_negative_gain: bool = False
     search: SearchSettings | None = None
+    envelope: bool = True
+    envelope_spec: Mapping | None = None
 
     def __post_init__(self) -> None:
         for name in ("sample_time_s", "u_min_v", "u_max_v", "converter_range_v"):
@@ -381,23 +393,37 @@ def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineO
     load_v = DEFAULT_LOAD_V if options.load_v is None else options.load_v
     loop = DesignLoop(options.sample_time_s, options.u_min_v, options.u_max_v, load_v)
     designs: dict[str, dict] = {}
+    from servotune.design.optimise import robust_model_set
+
+    model_set = robust_model_set(model, ident.get("ci95") if options.spreads is None else None, options.spreads)
+    env_nominal = env_robust = None
+    if options.envelope and model.gain > 0.0:
+        env_nominal = build_envelope(options.envelope_spec, [model], options.u_max_v)
+        env_robust = build_envelope(options.envelope_spec, model_set, options.u_max_v)
+        say(f"operating envelope: 0..{env_robust.setpoint_max_rpm:g} RPM robust "
+            f"({env_nominal.setpoint_max_rpm:g} RPM nominal), steps from {env_robust.step_min_rpm:g} RPM, "
+            f"loads {env_robust.load_min_v:g}..{env_robust.load_max_v:g} V")
     for key, method in DESIGNED.items():
         t1 = time.perf_counter()
         say(f"designing {method}")
-        data = design_controller_file(model, method, loop, _design_options(method, options), progress=progress)
+        data = design_controller_file(model, method, loop, _design_options(method, options, env_nominal),
+                                      progress=progress)
         write_mat(folder / f"{key}.mat", data)
         write_controller_file(folder / f"{key}.json", data)
         designs[key] = data
         timing[f"design_{key}_s"] = time.perf_counter() - t1
     robust_keys = []
     if not options.nominal:
-        from servotune.design.optimise import robust_model_set
-
         t1 = time.perf_counter()
         say(f"designing pidnn-opt robust over {uncertainty_label(options.spreads)}")
-        model_set = robust_model_set(model, ident.get("ci95") if options.spreads is None else None, options.spreads)
         data = design_controller_file(model, "pidnn-opt", loop,
-                                      PidnnOptOptions(robust=True, model_set=tuple(model_set), settings=options.search),
+                                      PidnnOptOptions(robust=True, model_set=tuple(model_set), settings=options.search,
+                                                      envelope=env_robust,
+                                                      tracking_gain=TRACKING_GAIN if env_robust else 0.0,
+                                                      # The nominal envelope design starts the robust
+                                                      # one: it already holds the envelope's steps.
+                                                      initial=controller_from_dict(designs["pidnn_opt"])
+                                                      if env_robust else None),
                                       progress=progress)
         data["uncertainty"] = uncertainty_label(options.spreads)
         write_mat(folder / "pidnn_robust.mat", data)
@@ -434,6 +460,20 @@ def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineO
     robustness = robustness_check(ctrls, model, options.u_min_v, options.u_max_v, load_v)
     classical = classical_methods(record, options.converter_range_v)
     timing["robustness_and_classical_s"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    env_report = env_robust or build_envelope(None, model_set, options.u_max_v) if model.gain > 0.0 else None
+    envelope = None
+    if env_report is not None:
+        say("checking every controller over the operating envelope")
+        envelope = envelope_summary({k: ctrls[k] for k in ("kuhn", "pidnn_opt", *robust_keys)}, model, env_report,
+                                    options.spreads or {})
+        save_envelope_figure(folder / "envelope.png",
+                             {CONTROLLERS[k][0]: {**v, "key": _COLOR_KEYS.get(k, "")}
+                              for k, v in envelope["controllers"].items()},
+                             {"nominal": envelope["targets"]["nominal"]["overshoot_percent"],
+                              "corners": envelope["targets"]["corners"]["overshoot_percent"]})
+        envelope["figure"] = "envelope.png"
+    timing["envelope_check_s"] = time.perf_counter() - t1
     trade_off = None
     if options.trade_off:
         t1 = time.perf_counter()
@@ -468,6 +508,7 @@ def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineO
         "paper": paper,
         "robustness": robustness,
         "classical_methods": classical,
+        "envelope": envelope,
         "files": {"model": "model.json", "fit": "fit.png", "summary": "pipeline.json", "report": "report.md"},
     }
     timing["total_s"] = time.perf_counter() - t0
@@ -478,11 +519,56 @@ def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineO
     return summary
 
 
-def _design_options(method: str, options: PipelineOptions) -> Any:
-    """The design options of ``method`` in the pipeline (its search budget for the optimised PIDNN)."""
+def _design_options(method: str, options: PipelineOptions, envelope: Envelope | None = None) -> Any:
+    """The design options of ``method`` in the pipeline (its search budget and envelope for the optimised PIDNN)."""
     if method == "pidnn-opt":
-        return PidnnOptOptions(settings=options.search)
+        return PidnnOptOptions(settings=options.search, envelope=envelope,
+                               tracking_gain=TRACKING_GAIN if envelope is not None else 0.0)
     return None  # the method's defaults
+
+
+_COLOR_KEYS = {"kuhn": "kuhn", "pidnn_opt": "pidnn", "pidnn_robust": "pid111"}
+
+
+def envelope_summary(ctrls: Mapping[str, Controller], model: FopdtModel, env: Envelope, spreads: Mapping) -> dict:
+    """Every controller of ``ctrls`` over the envelope: on the model at the nominal targets and on
+    the eight corners of the box (``spreads``, default ±20/±20/±30 %) at the robust targets, with
+    the small-signal margins on the model and the worst over the corners.
+
+    Parameters
+    ----------
+    ctrls : mapping of str to Controller
+    model : FopdtModel
+    env : Envelope
+    spreads : mapping
+        Relative spreads {"K", "T", "L"} of the box.
+
+    Returns
+    -------
+    dict
+        ``envelope``, ``targets`` and, per controller, ``nominal`` and ``corners`` rows by step size,
+        ``worst`` of each, ``ok`` of each and ``margins``.
+    """
+    from servotune.design.envelope import EnvelopeTargets, box_corners, check_envelope
+    from servotune.design.margins import margins_over
+
+    corners = box_corners(model, dict(spreads))
+    out: dict = {"envelope": env.to_dict(),
+                 "targets": {"nominal": dataclasses.asdict(EnvelopeTargets()),
+                             "corners": dataclasses.asdict(EnvelopeTargets.robust())},
+                 "corner_models": [m.to_dict() for m in corners], "controllers": {}}
+    for key, ctrl in ctrls.items():
+        nom = check_envelope(ctrl, model, env)
+        rob = check_envelope(ctrl, corners, env, EnvelopeTargets.robust())
+        try:
+            margins = margins_over(ctrl, [model, *corners])
+        except (TypeError, ValueError):
+            margins = None
+        out["controllers"][key] = {"nominal": nom.by_size(), "corners": rob.by_size(),
+                                   "worst": {"nominal": nom.worst(), "corners": rob.worst()},
+                                   "ok": {"nominal": nom.ok, "corners": rob.ok}, "margins": margins,
+                                   "failures": [dataclasses.asdict(s) for s in (nom.failures + rob.failures)[:10]]}
+    return out
 
 
 def simulate_all(ctrls: Mapping[str, Controller], model: FopdtModel, u_min_v: float, u_max_v: float,

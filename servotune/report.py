@@ -250,6 +250,61 @@ def _robustness(summary: dict) -> list[str]:
     return lines + [""]
 
 
+def _envelope(summary: dict) -> list[str]:
+    env = summary.get("envelope")
+    if not env:
+        return []
+    e, tn, tc = env["envelope"], env["targets"]["nominal"], env["targets"]["corners"]
+    lines = [
+        "## 4b. Over the operating envelope",
+        "",
+        f"Every step of the envelope — set-points {e['setpoint_min_rpm']:g}…{e['setpoint_max_rpm']:g} RPM (the "
+        "speed every plant of the robust set holds with 10 % actuator headroom under the largest load), steps "
+        f"{e['step_min_rpm']:g}…{e['step_max_rpm']:g} RPM up and down, from rest, in motion and at the top — "
+        "from the steady state before it (`servotune.design.envelope`). Targets on the identified model: overshoot "
+        f"≤ {tn['overshoot_percent']:g} %, settled into ±2 % by max({tn['limit_ratio']:g} × the held-input limit, "
+        f"{tn['settle_floor_s']:g} s), steady-state error ≤ {tn['sse_fraction']:.1%} of the set-point + "
+        f"{tn['sse_rpm']:g} RPM; on the 8 corners of the box: {tc['overshoot_percent']:g} %, "
+        f"max({tc['limit_ratio']:g} ×, {tc['settle_floor_s']:g} s), the same error. "
+        "Each figure is the worst over the steps of that size; “settling/allowed” and “sse/allowed” ≤ 1 meet it.",
+        "",
+    ]
+    rows = []
+    for key, res in env["controllers"].items():
+        for which in ("nominal", "corners"):
+            w = res["worst"][which]
+            rows.append([_label(summary, key), "identified model" if which == "nominal" else "8 corners",
+                         _f(w["overshoot_percent"]), _f(w["settle_over_allowed"]), _f(w["sse_over_allowed"]),
+                         f"{w['steps'] - w['misses']} of {w['steps']}"])
+    lines += _table(["controller", "plants", "worst overshoot %", "settling/allowed", "sse/allowed", "steps met"],
+                    rows, "llrrrr")
+    lines += ["", "By step size on the identified model (worst over directions and positions):", ""]
+    rows = []
+    for key, res in env["controllers"].items():
+        for r in res["nominal"]:
+            rows.append([_label(summary, key), f"{r['step_rpm']:g}", _f(r["overshoot_percent"]),
+                         _f(r.get("worst_settling_s")), _f(r.get("settle_by_s")), _f(r["sse_over_allowed"]),
+                         "yes" if r["ok"] else "no"])
+    lines += _table(["controller", "step RPM", "overshoot %", "settling s", "allowed s", "sse/allowed", "met"],
+                    rows, "lrrrrrl")
+    lines += ["", "Small-signal loop (every neuron linear; python-control, `servotune.design.margins`): gain "
+                  "margin, phase margin, sensitivity peak Ms and complementary peak Mt, on the identified model and "
+                  "the worst over the 8 corners:", ""]
+    rows = []
+    for key, res in env["controllers"].items():
+        m = res.get("margins")
+        if not m:
+            continue
+        n, w = m["nominal"], m["worst"]
+        rows.append([_label(summary, key), _f(n["gain_margin"]), _f(n["phase_margin_deg"]), _f(n["ms"]), _f(n["mt"]),
+                     _f(w["gain_margin"]), _f(w["phase_margin_deg"]), _f(w["ms"]), _f(w["mt"])])
+    lines += _table(["controller", "GM", "PM °", "Ms", "Mt", "worst GM", "worst PM °", "worst Ms", "worst Mt"],
+                    rows, "lrrrrrrrr")
+    if env.get("figure"):
+        lines += ["", f"![the envelope against step size]({env['figure']})"]
+    return lines + [""]
+
+
 def _weights_table(data: dict) -> list[str]:
     rows = []
     for name, (w_r, w_y), w_out in zip(("P", "I", "D"), data["input_weights"], data["output_weights"]):
@@ -403,6 +458,8 @@ def _files(summary: dict) -> list[str]:
     if summary.get("trade_off"):
         items.append(("tradeoff.png", "design margin trade-off"))
     items.append((summary["files"]["fit"], "identification figure"))
+    if (summary.get("envelope") or {}).get("figure"):
+        items.append((summary["envelope"]["figure"], "the operating envelope against step size"))
     for scenario, fig in summary["figures"].items():
         items.append((fig["overview"], f"responses, scenario {scenario}"))
         items.append((fig["zoom"], f"responses, scenario {scenario}, zoomed on the first {0.4:g} s"))
@@ -436,6 +493,7 @@ def render_report(summary: dict) -> str:
         + _controllers(summary)
         + _metrics(summary)
         + _robustness(summary)
+        + _envelope(summary)
         + _paper(summary)
         + _files(summary)
     )

@@ -55,6 +55,10 @@ def register(subparsers) -> None:
     p.add_argument("--tau-c", dest="tau_c_s", metavar="S", type=float, default=None,
                    help="simc: closed-loop time constant τc [s] (default L, Skogestad 2003's tight control)")
     add_loop_options(p)
+    p.add_argument("--envelope", metavar="MIN:MAX[,step=A:B][,load=A:B]", default=None,
+                   help="pidnn-opt: also hold this operating envelope [RPM, RPM, V] (MAX may be auto: the "
+                        "whole range the design set holds with 10 %% headroom), with the I neuron's "
+                        "back-calculation anti-windup")
     p.add_argument("-o", "--out", metavar="CTRL.json", help="write the controller file")
     p.add_argument("--mat", metavar="CTRL.mat", help="also write the controller as a .mat for Simulink")
     p.add_argument("--json", action="store_true", help="print the controller file as JSON")
@@ -71,6 +75,9 @@ def _check_args(args) -> None:
         raise InputError("--paper-table1 applies to --method kuhn only")
     if args.robust and args.method != "pidnn-opt":
         raise InputError("--robust applies to --method pidnn-opt only")
+    if args.envelope is not None and args.method != "pidnn-opt":
+        raise InputError("--envelope applies to --method pidnn-opt only (every design's file reports the "
+                         "default envelope's check)")
     if args.robust_set != "grid" and not args.robust:
         raise InputError("--robust-set applies with --robust only")
     if args.form is not None and not kind_named(REGISTRY[args.method].kind).has_form:
@@ -102,7 +109,7 @@ def _check_rule_flags(args) -> None:
             raise InputError(f"{option} must be a positive number of seconds, got {value:g}")
 
 
-def _options(args, model_data: dict):
+def _options(args, model_data: dict, model=None):
     """The method's options dataclass from the command line."""
     from servotune.design.methods import METHODS as REGISTRY
 
@@ -110,6 +117,13 @@ def _options(args, model_data: dict):
     given = {"controller": args.controller, "lambda_s": args.lambda_s, "tau_c_s": args.tau_c_s,
              "paper_table1": args.paper_table1, "robust": args.robust,
              "ci95": model_data.get("ci95") if args.robust_set == "ci95" else None}
+    if args.envelope is not None:
+        from servotune.design.envelope import TRACKING_GAIN, build_envelope, parse_envelope
+        from servotune.design.windows import robust_model_set
+
+        models = robust_model_set(model, given["ci95"]) if args.robust else [model]
+        given["envelope"] = build_envelope(parse_envelope(args.envelope), models, args.u_max)
+        given["tracking_gain"] = TRACKING_GAIN
     return spec.options_type(**{k: v for k, v in given.items() if k in spec.option_names()})
 
 
@@ -136,7 +150,7 @@ def run(args) -> int:
     from servotune.design.methods import DesignLoop, design_controller_file
 
     data = design_controller_file(model, args.method, DesignLoop(args.ts, args.u_min, args.u_max, args.load),
-                                  _options(args, model_data), args.form, progress)
+                                  _options(args, model_data, model), args.form, progress)
     if model_data.get("structure") == "p2d":
         data["model_structure"] = {"structure": "p2d", "p2d": {k: model_data["p2d"][k] for k in ("K", "T1", "T2", "L")},
                                    "designed_on": "FOPDT equivalent by the half rule: T = T1 + T2/2, "

@@ -65,6 +65,12 @@ def register(subparsers) -> None:
                    help="kept for scripts: --robust-set ci95 is --uncertainty ci95")
     p.add_argument("--allow-negative-gain", action="store_true",
                    help="accept an identified K < 0 (reverse-acting plant): the controllers are inverted")
+    p.add_argument("--envelope", metavar="MIN:MAX[,step=A:B][,load=A:B]", default=None,
+                   help="the operating envelope the optimised PIDNNs must hold [RPM, RPM, V]; MAX may be auto "
+                        "(default: 0:auto, steps from 10 RPM, loads 0..0.3 V: the whole range each design set "
+                        "holds with 10 %% actuator headroom)")
+    p.add_argument("--no-envelope", action="store_true",
+                   help="design for the paper's three scenarios only, with the paper's network (no anti-windup)")
     p.add_argument("--json", action="store_true", help="print pipeline.json on stdout")
     p.set_defaults(func=run)
 
@@ -122,7 +128,19 @@ def _options(args):
         dead_time_max_s=args.max_delay, converter_range_v=args.range_v, sample_time_s=args.ts,
         u_min_v=args.u_min, u_max_v=args.u_max, load_v=args.load, nominal=args.nominal,
         uncertainty=None if args.spreads is None else tuple(args.spreads[k] for k in "KTL"),
-        trade_off=args.trade_off, allow_negative_gain=args.allow_negative_gain)
+        trade_off=args.trade_off, allow_negative_gain=args.allow_negative_gain,
+        envelope=not args.no_envelope, envelope_spec=_envelope_spec(args))
+
+
+def _envelope_spec(args) -> dict | None:
+    from servotune.design.envelope import parse_envelope
+    from servotune.kernel.errors import InputError
+
+    if args.envelope is None:
+        return None
+    if args.no_envelope:
+        raise InputError("give --envelope or --no-envelope, not both")
+    return parse_envelope(args.envelope)
 
 
 def run(args) -> int:

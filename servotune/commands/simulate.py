@@ -2,13 +2,16 @@
 
 Contract (other tools and tests rely on it)::
 
-    servotune simulate MODEL.json CTRL.json [--scenario step|profile|load] [--load V] [--noise RPM]
-                       [--seed N] [--plot F.png] [--zoom S] [--json]
+    servotune simulate MODEL.json CTRL.json [--scenario step|profile|load | --reference REF.csv |
+                       --steps FROM:TO,...] [--load V] [--noise RPM] [--seed N] [--plot F.png] [--zoom S] [--json]
 
 ``--json`` prints one object: ``scenario``, ``model`` (K, T, L), ``method``, ``kind``,
 ``sample_time_s``, ``u_min_v``, ``u_max_v``, ``noise_rpm``, ``load_v`` and ``segments`` (the
 segment metrics of ``servotune.design.metrics``: ``overshoot_percent``, ``settling_time_s``,
-``steady_state_error_rpm``, ``bound_settling_time_s``, ``settling_ratio`` …). The simulation
+``steady_state_error_rpm``, ``bound_settling_time_s``, ``settling_ratio`` …), ``margins`` (gain and
+phase margin, Ms, Mt of the small-signal loop on this model, ``servotune.design.margins``) and, with
+``--steps``, ``steps``: each step from the steady state at its FROM, with the held-input limit and
+the envelope's nominal targets (``servotune.design.envelope``). The simulation
 follows ``servotune.kernel.simulate`` (the order the runtime's simulated backend uses too), from rest, with
 the controller file's actuator range.
 """
@@ -35,6 +38,14 @@ def register(subparsers) -> None:
     p.add_argument("--scenario", choices=SCENARIO_NAMES, default="step",
                    help="step: 0 → 200 RPM; profile: 200, 400 at 5 s, 200 at 10 s; load: 200 RPM "
                         "and a load step at 10 s (default step)")
+    p.add_argument("--reference", metavar="REF.csv", default=None,
+                   help="simulate this set-point file instead of a scenario (columns t and r or r_rpm, "
+                        "as servotune run --reference)")
+    p.add_argument("--steps", metavar="FROM:TO,...", default=None,
+                   help="simulate each step FROM:TO [RPM] from the steady state at FROM, judged against the "
+                        "envelope's targets (e.g. 0:50,50:800,800:790)")
+    p.add_argument("--duration", metavar="S", type=real(0.05, 3600.0, unit="s"), default=None,
+                   help="with --reference: how long to run [s] (default: the last row's t + 3 s)")
     p.add_argument("--load", metavar="V", type=real(-10.0, 10.0, unit="V"), default=None,
                    help="input-referred load step of the load scenario [V, added to the motor input] (default 0.3)")
     p.add_argument("--noise", metavar="RPM", type=real(*NOISE_RANGE_RPM, unit="RPM"), default=0.0,
@@ -61,6 +72,15 @@ def run(args) -> int:
         raise InputError(f"--noise must be a number >= 0, got {args.noise:g}")
     if args.load is not None and not math.isfinite(args.load):
         raise InputError("--load must be a finite number")
+    if args.reference is not None and args.steps is not None:
+        raise InputError("give --reference or --steps, not both")
+    if (args.reference is not None or args.steps is not None) and args.scenario != "step":
+        raise InputError("--scenario cannot be combined with --reference or --steps")
+    if args.duration is not None and args.reference is None:
+        raise InputError("--duration applies to --reference only")
+    if args.steps is not None and (args.plot or args.noise or args.load is not None):
+        raise InputError("--steps reports figures per step; --plot, --noise and --load apply to a scenario "
+                         "or a --reference run")
     if args.load is not None and args.scenario != "load":
         raise InputError("--load applies to --scenario load only")
     if args.plot:
@@ -75,12 +95,18 @@ def run(args) -> int:
         raise InputError("--zoom applies to the figure: give --plot F.png with it")
     from servotune.outputs import guard_outputs
 
-    guard_outputs([args.model, args.controller], [args.plot])
+    guard_outputs([args.model, args.controller, args.reference], [args.plot])
     ctrl, data = load_controller_file(args.controller)
     model = load_model(args.model, ctrl.sample_time_s, args.allow_negative_gain,
                        warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
+    if args.steps is not None:
+        return _run_steps(args, ctrl, data, model)
     load_v = DEFAULT_LOAD_V if args.load is None else args.load
-    scenario = make_scenario(args.scenario, load_v=load_v)
+    if args.reference is not None:
+        scenario = _reference_signals(args.reference, ctrl.sample_time_s, args.duration)
+        args.scenario = "reference"
+    else:
+        scenario = make_scenario(args.scenario, load_v=load_v)
     res = simulate_closed_loop(ctrl, model, scenario, u_min_v=ctrl.u_min_v, u_max_v=ctrl.u_max_v,
                                noise_rpm=args.noise, seed=args.seed or 0)
     segments = response_metrics(res, scenario, model, ctrl.u_min_v, ctrl.u_max_v)
@@ -90,6 +116,7 @@ def run(args) -> int:
         "u_max_v": ctrl.u_max_v, "noise_rpm": args.noise,
         "load_v": load_v if args.scenario == "load" else 0.0,
         "segments": [m.to_dict() for m in segments],
+        "margins": _margins(ctrl, model),
     }
     if data.get("model") and data["model"] != model.to_dict():
         out["note"] = (f"the controller was designed for K {data['model'].get('K')}, T {data['model'].get('T')}, "
@@ -120,6 +147,74 @@ def run(args) -> int:
         print(summary({"method": out["method"], "model": out["model"], "sample_time_s": out["sample_time_s"],
                        "u_min_v": out["u_min_v"], "u_max_v": out["u_max_v"], **_gains(data),
                        "metrics": {args.scenario: out["segments"]}}))
+    return 0
+
+
+def _margins(ctrl, model) -> dict | None:
+    from servotune.design.margins import loop_margins
+
+    if model.gain <= 0.0:
+        return None
+    try:
+        return loop_margins(ctrl, model).to_dict()
+    except (TypeError, ValueError):
+        return None  # a controller kind without a small-signal form, or a delay beyond the margins' limit
+
+
+def _reference_signals(path: str, sample_time_s: float, duration_s: float | None):
+    from servotune.kernel.errors import InputError
+    from servotune.runtime.reference import load_reference, reference_scenario, sample_reference
+
+    t, r = load_reference(path)
+    duration = float(t[-1]) + 3.0 if duration_s is None else duration_s
+    r_k = sample_reference(t, r, sample_time_s, duration)
+    scenario = reference_scenario(r_k, sample_time_s)
+    if scenario is None:
+        raise InputError(f"{path}: more than 20 set-point changes; simulate takes a set of steps "
+                         "(use servotune run --backend sim for a trajectory)")
+    return scenario
+
+
+def _run_steps(args, ctrl, data: dict, model) -> int:
+    from servotune.design.envelope import EnvelopeTargets, parse_steps, simulate_steps
+    from servotune.kernel.errors import InputError
+    from servotune.kernel.model import RPM_PER_VOLT
+
+    steps = parse_steps(args.steps)
+    for a, b in steps:
+        for v in (a, b):
+            if not ctrl.u_min_v <= v / RPM_PER_VOLT / model.gain <= ctrl.u_max_v:
+                raise InputError(f"--steps: {v:g} RPM cannot be held with u in [{ctrl.u_min_v:g}, {ctrl.u_max_v:g}] V "
+                                 f"on this model (K {model.gain:g})")
+    targets = EnvelopeTargets()
+    results = simulate_steps(ctrl, model, steps, targets)
+    rows = [{"from_rpm": s.from_rpm, "to_rpm": s.to_rpm, "overshoot_percent": s.overshoot_percent,
+             "settling_time_s": s.settling_time_s, "held_input_limit_s": s.limit_s, "settle_by_s": s.settle_by_s,
+             "steady_state_error_rpm": s.steady_state_error_rpm, "sse_allowed_rpm": s.sse_allowed_rpm,
+             "ok": s.ok} for s in results]
+    out = {"steps": rows, "targets": {"overshoot_percent": targets.overshoot_percent,
+                                      "settle_by": f"max({targets.limit_ratio:g} x held-input limit, "
+                                                   f"{targets.settle_floor_s:g} s)",
+                                      "steady_state_error": f"{targets.sse_fraction:.1%} of the set-point + "
+                                                            f"{targets.sse_rpm:g} RPM"},
+           "model": model.to_dict(), "method": data.get("method"), "kind": data.get("kind"),
+           "margins": _margins(ctrl, model)}
+    if args.json:
+        from servotune.kernel.jsonfile import json_safe
+
+        print(json.dumps(json_safe(out), indent=2, allow_nan=False))
+        return 0
+    print(f"{data.get('method')} on K {model.gain:g}, T {model.time_constant_s:g} s, L {model.dead_time_s:g} s")
+    print(f"{'step [RPM]':>16} {'overshoot':>10} {'settling':>9} {'allowed':>8} {'sse [RPM]':>10} {'allowed':>8}  ok")
+    for s in results:
+        settle = "never" if s.settling_time_s is None else f"{s.settling_time_s:.2f} s"
+        allowed = "-" if s.settle_by_s is None else f"{s.settle_by_s:.2f} s"
+        print(f"{s.from_rpm:>7g} → {s.to_rpm:<6g} {s.overshoot_percent:>9.2f}% {settle:>9} {allowed:>8} "
+              f"{s.steady_state_error_rpm:>10.2f} {s.sse_allowed_rpm:>8.2f}  {'yes' if s.ok else 'NO'}")
+    m = out["margins"]
+    if m:
+        print(f"margins: GM {m['gain_margin']:.2f} ({m['gain_margin_db']:.1f} dB), PM {m['phase_margin_deg']:.1f}°, "
+              f"Ms {m['ms']:.2f}, Mt {m['mt']:.2f}")
     return 0
 
 
