@@ -77,7 +77,8 @@ def _file_names() -> list[str]:
         out += [f"{key}.json", f"{key}.mat"]
     for name in SCENARIOS:
         out += [f"response_{name}.png", f"response_{name}_zoom.png"]
-    return out + list(ROBUST_FILES) + ["recommended.json", "tradeoff.png", "pipeline.json", "report.md"]
+    return out + list(ROBUST_FILES) + ["recommended.json", "tradeoff.png", "envelope.png", "pipeline.json",
+                                       "report.md"]
 
 
 ROBUST_FILES = ("pidnn_robust.json", "pidnn_robust.mat")

@@ -47,8 +47,9 @@ class _Called(Exception):
 
 @functools.cache
 def _pipeline_call() -> tuple:
-    """(model, keyword arguments) of the ``optimise_pidnn`` call ``servotune pipeline --nominal``
-    makes on the bundled step record: recorded by running the pipeline up to that call."""
+    """(model, keyword arguments) of the ``optimise_pidnn`` call ``servotune pipeline --nominal
+    --no-envelope`` makes on the bundled step record: recorded by running the pipeline up to that
+    call (the paper-only design; the envelope designs are tested in tests/cli/test_library.py)."""
     import contextlib
     import io
     import tempfile
@@ -68,7 +69,7 @@ def _pipeline_call() -> tuple:
         mp.setattr(servotune.design.optimise, "optimise_pidnn", stop)
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()), \
                 contextlib.suppress(_Called):
-            main(["pipeline", str(PIPELINE_RECORD), "--out", str(Path(tmp) / "out"), "--nominal"])
+            main(["pipeline", str(PIPELINE_RECORD), "--out", str(Path(tmp) / "out"), "--nominal", "--no-envelope"])
     assert len(seen) == 1, "the pipeline no longer calls servotune.design.optimise.optimise_pidnn once"
     return seen[0]
 

@@ -28,7 +28,7 @@ SMALL = SearchSettings(stages=("presearch",), candidates=200)
 def robust_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("lib") / "run"
     lines = []
-    options = PipelineOptions(uncertainty=(0.1, 0.1, 0.15), search=SMALL)
+    options = PipelineOptions(uncertainty=(0.1, 0.1, 0.15), search=SMALL, envelope=False)
     return run_pipeline(DATA / "ce110_step.csv", out, options, progress=lines.append), lines
 
 
@@ -149,3 +149,45 @@ def test_learning_controller_needs_a_network_and_for_the_model_rule_a_model():
     pid_file = design_controller_file(PAPER_MODEL, "kuhn")
     with pytest.raises(InputError, match="--learn needs a PIDNN"):
         learning_controller(controller_from_dict(pid_file), pid_file, "k.json")
+
+
+@pytest.fixture(scope="module")
+def envelope_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lib") / "env"
+    lines = []
+    # The envelope is the pipeline's default; nominal with the small budget keeps this fast.
+    return run_pipeline(DATA / "ce110_step.csv", out, PipelineOptions(nominal=True, search=SMALL),
+                        progress=lines.append), lines
+
+
+def test_the_envelope_pipeline_designs_for_it_and_reports_it(envelope_run):
+    from servotune.design.envelope import Envelope, EnvelopeTargets, box_corners, check_envelope
+    from servotune.design.problem import envelope_holds
+    from servotune.design.windows import can_rest
+
+    result, lines = envelope_run
+    assert any(line.startswith("operating envelope: 0..") for line in lines)
+    assert (result.folder / "envelope.png").read_bytes()[:4] == b"\x89PNG"
+    report = result.report_path.read_text(encoding="utf-8")
+    assert "Over the operating envelope" in report and "(envelope.png)" in report
+    ctrl, data = load_controller_file(result.folder / "pidnn_opt.json")
+    assert data["anti_windup"] == "back-calculation" and data["tracking_gain"] == pytest.approx(0.1)
+    env = Envelope.from_dict(data["envelope"])
+    model = identify(*(lambda r: (r.t_s, r.u_v, r.y_v))(read_step_record(str(DATA / "ce110_step.csv")))).model
+    # The nominal design's envelope is what the identified model holds with 10 % headroom.
+    assert env.setpoint_max_rpm == pytest.approx(np.floor(model.gain * 8.7 * 200.0 / 10.0) * 10.0)
+    # Its I path holds the top under the largest load (the design's hard constraint), even with
+    # the pre-search's small budget.
+    w = ctrl.weights
+    assert can_rest(w[None, :], envelope_holds([model], env), (10.0, 10.0, -10.0, 10.0))[0]
+    # The file's check and the report's figures are the check of the file's controller.
+    assert data["envelope_check"]["worst"] == check_envelope(ctrl, model, env).worst()
+    summary = result.summary["envelope"]
+    report_env = Envelope.from_dict(summary["envelope"])
+    assert set(summary["controllers"]) == {"kuhn", "pidnn_opt"}
+    kuhn, _ = load_controller_file(result.folder / "kuhn.json")
+    corners = box_corners(model)
+    kuhn_rows = summary["controllers"]["kuhn"]
+    assert kuhn_rows["worst"]["corners"] == json.loads(json.dumps(
+        check_envelope(kuhn, corners, report_env, EnvelopeTargets.robust()).worst()))
+    assert kuhn_rows["margins"]["nominal"]["ms"] > 1.0 and "margins" in data

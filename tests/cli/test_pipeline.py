@@ -41,7 +41,7 @@ def run_dir(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(servotune.design.optimise, "optimise_pidnn", replay)
         code, stdout, stderr = _run(["pipeline", str(DATA / "ce110_step.csv"), "--out", str(out), "--json",
-                                     "--nominal"])
+                                     "--nominal", "--no-envelope"])
     assert code == 0, stderr
     assert replay.used == 1, "the pipeline's optimisation is not the stored one: python -m tests.designs"
     return out, json.loads(stdout), stderr
