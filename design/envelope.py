@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -101,6 +101,12 @@ class Envelope:
     @property
     def top_v(self) -> float:
         return self.setpoint_max_rpm / RPM_PER_VOLT
+
+    @property
+    def largest_step_rpm(self) -> float:
+        """The largest step [RPM] (``step_max_rpm``, set to the whole range when not given)."""
+        return float(self.setpoint_max_rpm - self.setpoint_min_rpm if self.step_max_rpm is None
+                     else self.step_max_rpm)
 
     def to_dict(self) -> dict:
         """The file form (``schema`` 1), as the controller file records it."""
@@ -192,7 +198,7 @@ def parse_envelope(text: str) -> dict:
         bits = s.split(":")
         if len(bits) != 2:
             raise InputError(f"--envelope: {what} must be MIN:MAX, got {s!r}")
-        vals = []
+        vals: list[float | None] = []
         for b in bits:
             if allow_auto and b.strip() == "auto" and b is bits[1]:
                 vals.append(None)
@@ -219,7 +225,7 @@ def parse_envelope(text: str) -> dict:
     return out
 
 
-def build_envelope(spec: dict | None, models: Sequence[FopdtModel], u_max_v: float) -> Envelope:
+def build_envelope(spec: Mapping | None, models: Sequence[FopdtModel], u_max_v: float) -> Envelope:
     """The envelope a design uses: ``spec`` (from :func:`parse_envelope`) completed by the defaults.
 
     Parameters
@@ -285,9 +291,10 @@ def envelope_steps(env: Envelope, extra_sizes_rpm: Sequence[float] = ()) -> list
         Distinct steps, smallest first.
     """
     lo, hi = env.setpoint_min_rpm, env.setpoint_max_rpm
-    sizes = {s for s in STEP_SIZES_RPM if env.step_min_rpm <= s <= env.step_max_rpm}
-    sizes |= {float(env.step_min_rpm), float(env.step_max_rpm)}
-    sizes |= {float(s) for s in extra_sizes_rpm if env.step_min_rpm <= s <= env.step_max_rpm}
+    largest = env.largest_step_rpm
+    sizes = {s for s in STEP_SIZES_RPM if env.step_min_rpm <= s <= largest}
+    sizes |= {float(env.step_min_rpm), largest}
+    sizes |= {float(s) for s in extra_sizes_rpm if env.step_min_rpm <= s <= largest}
     out: list[EnvelopeStep] = []
     seen = set()
 

@@ -48,9 +48,10 @@ ROBUST_LOAD_RATIO = 4.0
 ROBUST_TOP_RATIO = 11.0
 ROBUST_EVENTS = ("step",)
 # An envelope design bounds the small-signal loop's sensitivity peak: on the nominal model (the
-# usual 2.0: GM >= 2, PM >= 29°) and, robustly, on every corner of the box.
+# usual 2.0: GM >= 2, PM >= 29°) and, robustly, on every corner of the box (4.0: GM >= 1.33, PM >= 14°,
+# a guard against a loop that only the saturations keep tame; the corners' steps set the rest).
 MS_MAX_NOMINAL = 2.0
-MS_MAX_CORNER = 3.0  # other models: the 200 RPM step only (the rest is verified, not optimised)
+MS_MAX_CORNER = 4.0  # other models: the 200 RPM step only (the rest is verified, not optimised)
 
 
 def load_recovery_required(model: FopdtModel) -> bool:
@@ -197,7 +198,7 @@ def envelope_windows(models: Sequence[FopdtModel], nominal_index: int, sample_ti
     """
     u_min_v, u_max_v = limits[2], limits[3]
     lo, hi = envelope.setpoint_min_rpm / RPM_PER_VOLT, envelope.top_v
-    small, large = envelope.step_min_rpm / RPM_PER_VOLT, envelope.step_max_rpm / RPM_PER_VOLT
+    small, large = envelope.step_min_rpm / RPM_PER_VOLT, envelope.largest_step_rpm / RPM_PER_VOLT
     mid, mid_step = 0.5 * (lo + hi), min(large, 200.0 / RPM_PER_VOLT)
     sizes = sorted({small, min(large, 50.0 / RPM_PER_VOLT), min(large, 400.0 / RPM_PER_VOLT)})
     nominal_steps = [(lo, lo + s) for s in sizes] + [(hi - small, hi), (lo, lo + large), (lo + large, lo),
@@ -251,6 +252,11 @@ def build_problem(models: Sequence[FopdtModel], nominal_index: int, sample_time_
     over = ROBUST_OVERSHOOT_TARGET if robust else NOMINAL_OVERSHOOT_TARGET
     windows, limit_k, bound_k = [], [], []
     for i, m in enumerate(models):
+        if envelope is not None and robust and i != nominal_index and not _is_corner(m, models):
+            # An envelope design optimises the paper's step on the corners only (the grid's other
+            # models lie between them, and the verification still judges all 27): the envelope's
+            # windows nearly double the NLP, and these 18 windows cost as much and bind least.
+            continue
         for ev in _events(load_v):
             if robust and i != nominal_index and ev.name not in ROBUST_EVENTS:
                 continue

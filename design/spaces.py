@@ -141,8 +141,10 @@ def envelope_starts(model: FopdtModel, sample_time_s: float, limits: tuple) -> n
     g = amigo_pid(model)
     kp, ki, kd = g.kp, g.kp * g.ki, g.kp * g.kd  # ideal form -> parallel
     span = limits[3] - limits[2]
-    rows = [(kp, b, 2.0 * span, ki, 2.0 * span, kd, c, span) for b in (0.3, 0.5, 0.7) for c in (0.0, 0.05)]
-    return _interpretable_to_weights(*np.array(rows).T, limits, sample_time_s)
+    b, c = (np.array(v) for v in zip(*[(b, c) for b in (0.3, 0.5, 0.7) for c in (0.0, 0.05)]))
+    one = np.ones(b.size)
+    return _interpretable_to_weights(kp * one, b, 2.0 * span * one, ki * one, 2.0 * span * one, kd * one, c,
+                                     span * one, limits, sample_time_s)
 
 
 def _random_pidnn(model: FopdtModel, n: int, sample_time_s: float, limits: tuple,

@@ -386,16 +386,17 @@ def design_pidnn(model: FopdtModel, box: ModelBox, robust: bool, settings: Autot
 
     u = settings.u_limit_v
     env = default_envelope(box.models() if robust else [model], u) if settings.envelope else None
-    shape = dict(envelope=env, tracking_gain=TRACKING_GAIN if env is not None else 0.0)
+    beta = TRACKING_GAIN if env is not None else 0.0
     if robust:
         tighten = settings.robust_tighten_steps
         search = SearchSettings(candidates=settings.robust_candidates,  # None: the search's default
                                 tighten_steps=SearchSettings.tighten_steps if tighten is None else tighten)
         result = optimise_pidnn(model, settings.sample_time_s, -u, u, robust=True, model_set=box.models(),
-                                progress=progress, settings=search, **shape)
+                                progress=progress, settings=search, envelope=env, tracking_gain=beta)
     else:
         search = SearchSettings(candidates=settings.nominal_candidates)
-        result = optimise_pidnn(model, settings.sample_time_s, -u, u, progress=progress, settings=search, **shape)
+        result = optimise_pidnn(model, settings.sample_time_s, -u, u, progress=progress, settings=search,
+                                envelope=env, tracking_gain=beta)
     ctrl = result.controller
     extra = {} if env is None else {"envelope": env.to_dict()}
     data = controller_to_dict(ctrl, "pidnn-opt", model, "parallel", optimisation=result.to_dict(),
@@ -434,8 +435,9 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
                 centre_os = max(centre_os, os_)
     ceiling = settings.overshoot_ceiling_percent
     ok = first_os <= ceiling and centre_os <= ceiling and math.isfinite(worst_ratio)
-    out = {"models": len(models), "worst_overshoot_percent": worst_os, "first_step_overshoot_percent": first_os,
-           "centre_overshoot_percent": centre_os, "worst_settling_ratio": _finite(worst_ratio), "ok": bool(ok)}
+    out: dict[str, Any] = {"models": len(models), "worst_overshoot_percent": worst_os,
+                           "first_step_overshoot_percent": first_os, "centre_overshoot_percent": centre_os,
+                           "worst_settling_ratio": _finite(worst_ratio), "ok": bool(ok)}
     if settings.envelope:
         # The whole envelope on the box's centre at the nominal targets: what the written
         # controller promises beyond the run's own profile (reported; the profile decides ok).

@@ -165,3 +165,26 @@ def test_random_plants_and_step_sizes_the_holds_match_the_steady_states(seed):
     k_min = min(m.gain for m in models)
     assert top / RPM_PER_VOLT / k_min + load <= 9.0 + 1e-9
     assert (top + 10.0) / RPM_PER_VOLT / k_min + load > 9.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [11, 12])
+def test_an_envelope_design_on_a_random_plant_holds_the_top_the_bottom_and_small_steps(seed):
+    """A nominal envelope design on a seeded random plant, checked on step sizes drawn at random
+    (none of them named anywhere): the steady state at the envelope's top and bottom, and the
+    overshoot of small steps."""
+    from servotune.design.envelope import TRACKING_GAIN
+    from servotune.design.optimise import optimise_pidnn
+
+    rng = np.random.default_rng(seed)
+    model = FopdtModel(rng.uniform(0.7, 1.3), rng.uniform(0.25, 0.7), rng.uniform(0.015, 0.05))
+    env = default_envelope([model])
+    ctrl = optimise_pidnn(model, envelope=env, tracking_gain=TRACKING_GAIN).controller
+    top, targets = env.setpoint_max_rpm, EnvelopeTargets()
+    sizes = np.exp(rng.uniform(np.log(10.0), np.log(top), 6))
+    small = rng.uniform(10.0, 40.0, 3)
+    steps = [(0.0, top), (top, 0.0)] + [(top - s, top) for s in sizes] + [(s, 0.0) for s in sizes]
+    for r in simulate_steps(ctrl, model, steps, targets):
+        assert r.ok_sse, r  # the steady state holds at the top and at rest
+    for r in simulate_steps(ctrl, model, [(0.0, s) for s in small] + [(top, top - s) for s in small], targets):
+        assert r.overshoot_percent <= targets.overshoot_percent, r
