@@ -405,7 +405,8 @@ def _corner_id(signs):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("index, signs", [
-    pytest.param(i, s, id=_corner_id(s), marks=[pytest.mark.xfail(strict=True, reason=MISSED[_corner_id(s)])]
+    pytest.param(i, s, id=_corner_id(s), marks=[pytest.mark.xfail(strict=True, raises=AssertionError,
+                                                                reason=MISSED[_corner_id(s)])]
                  if _corner_id(s) in MISSED else [])
     for i, s in enumerate(CORNERS)])
 def test_corner_plants_reach_the_targets(tmp_path, index, signs):

@@ -49,7 +49,7 @@ def _check(model):
                          ids=[f"K{m.gain:.2f}-T{m.time_constant_s:.2f}-L{m.dead_time_s:.3f}" for m in PLANTS])
 def test_nominal_targets_on_held_out_plants(index, request):
     if index in MEASURED_MISSES:
-        request.applymarker(pytest.mark.xfail(reason=MEASURED_MISSES[index], strict=True))
+        request.applymarker(pytest.mark.xfail(reason=MEASURED_MISSES[index], strict=True, raises=AssertionError))
     _check(PLANTS[index])
 
 

@@ -313,7 +313,7 @@ MEASURED_MISSES = {
 @pytest.mark.parametrize("name", list(STANDARD_PLANTS))
 def test_nominal_targets_on_every_standard_plant(name, request):
     if name in MEASURED_MISSES:
-        request.applymarker(pytest.mark.xfail(reason=MEASURED_MISSES[name], strict=True))
+        request.applymarker(pytest.mark.xfail(reason=MEASURED_MISSES[name], strict=True, raises=AssertionError))
     model = STANDARD_PLANTS[name]
     assert_nominal_targets(opt.optimise_pidnn(model), model,
                            load_recovery=model.dead_time_s <= 0.05 and model.time_constant_s <= 0.5)
