@@ -334,8 +334,9 @@ class ModelLearningPidnn(LearningWrapper):
                 gn_memory = (gn_memory + ((acc_h, acc_g + acc_h @ theta_j),))[-self.segments_per_step:]
             acc_g, acc_n, n_acc, acc_h = np.zeros(9), 0.0, 0, None
             if active and len(gn_memory) == self.segments_per_step:
-                h_sum = sum(m[0] for m in gn_memory)
-                b_sum = sum(m[1] for m in gn_memory)
+                # An array start (not 0) keeps the sums typed as arrays; 0-array + a is a exactly.
+                h_sum = sum((m[0] for m in gn_memory), np.zeros_like(gn_memory[0][0]))
+                b_sum = sum((m[1] for m in gn_memory), np.zeros_like(gn_memory[0][1]))
                 d_theta = gauss_newton_step(h_sum, b_sum, weights / self._scale, self._lower / self._scale,
                                             self._upper / self._scale, s.rate, self.damping,
                                             self.trust_radius, s.tie_integral_weights)

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from servotune import design, kernel, runtime, sysid
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 _LAYERS = ("kernel", "sysid", "design", "runtime")
 __all__ = ["__version__", "design", "kernel", "runtime", "sysid"]

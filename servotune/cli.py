@@ -13,6 +13,8 @@ import importlib
 import os
 import sys
 
+from servotune import __version__
+from servotune.interrupts import Terminated, sigterm_raises, sigterm_received
 from servotune.kernel.errors import InputError
 
 # Order is the order of the pipeline, and of ``servotune --help``.
@@ -31,8 +33,6 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="servotune", description=__doc__.splitlines()[0])
-    from servotune import __version__
-
     parser.add_argument("--version", action="version", version=f"servotune {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMAND_MODULES:
@@ -54,8 +54,6 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"error: no command given; choose one of {', '.join(COMMAND_MODULES)} "
                          "(see 'servotune --help')\n")
         return 2
-    from servotune.interrupts import sigterm_raises
-
     try:
         with sigterm_raises():  # SIGTERM unwinds like Ctrl-C: staging folders are removed
             return int(args.func(args) or 0)
@@ -71,8 +69,6 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("error: out of memory; shorten the run or lower the sample rate\n")
         return 2
     except KeyboardInterrupt as exc:
-        from servotune.interrupts import Terminated, sigterm_received
-
         if isinstance(exc, Terminated) or sigterm_received():
             sys.stderr.write("error: terminated (SIGTERM)\n")
             return 143

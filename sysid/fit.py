@@ -293,9 +293,9 @@ def fit_fopdt(t_s, u_v, y_v, time_constant_bounds_s=None, dead_time_bounds_s=Non
     t = np.asarray(t_s, dtype=float)
     u = np.asarray(u_v, dtype=float)
     y = np.asarray(y_v, dtype=float)
-    t_bounds, l_bounds = default_bounds(t)
-    t_bounds = tuple(time_constant_bounds_s or t_bounds)
-    l_bounds = tuple(dead_time_bounds_s or l_bounds)
+    default_t, default_l = default_bounds(t)
+    t_bounds = tuple(time_constant_bounds_s or default_t)
+    l_bounds = tuple(dead_time_bounds_s or default_l)
 
     # Work in units of the record (time in median samples from the start, input and output by
     # their largest deviation), so that tolerances, grids and overflow limits do not depend on

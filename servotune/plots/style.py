@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 
 from servotune.kernel.errors import InputError
@@ -60,8 +61,6 @@ def require_png(path: str | os.PathLike) -> None:
 
 def save_figure(fig, path: str | os.PathLike) -> None:
     """Save ``fig`` as PNG atomically (an existing file is replaced only by a complete one)."""
-    import io
-
     try:
         require_png(path)
         buf = io.BytesIO()
