@@ -33,18 +33,14 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from servotune.autotune import AutotuneSettings, autotune, run_metrics  # noqa: E402
-from servotune.kernel.model import PAPER_MODEL, FopdtModel  # noqa: E402
-from servotune.runtime.backends import SimBackend  # noqa: E402
+from servotune.autotune import AutotuneSettings, autotune, run_metrics
+from servotune.kernel.model import PAPER_MODEL, FopdtModel
+from servotune.runtime.backends import SimBackend
 
 SPREADS = (0.2, 0.2, 0.3)
 

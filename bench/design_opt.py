@@ -30,21 +30,18 @@ import argparse
 import json
 import math
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from servotune.design._casadi import CONVERGED  # noqa: E402
-from servotune.design.kuhn import kuhn_pid  # noqa: E402
-from servotune.design.optimise import optimise_pid, optimise_pidnn, robust_model_set, verify  # noqa: E402
-from servotune.design.search import STAGES_NOMINAL, SearchSettings  # noqa: E402
-from servotune.design.zoh_limit import zoh_settling_limit  # noqa: E402
-from servotune.kernel.model import PAPER_MODEL, FopdtModel  # noqa: E402
-from servotune.kernel.pid import PidController  # noqa: E402
+from servotune.design.kuhn import kuhn_pid
+from servotune.design.optimise import optimise_pid, optimise_pidnn, robust_model_set, verify
+from servotune.design.reachability import CONVERGED
+from servotune.design.search import STAGES_NOMINAL, SearchSettings
+from servotune.design.zoh_limit import zoh_settling_limit
+from servotune.kernel.model import PAPER_MODEL, FopdtModel
+from servotune.kernel.pid import PidController
 
 SEGMENTS = ("step", "accelerate", "decelerate")
 STEPS_V = {"step": (0.0, 1.0), "accelerate": (1.0, 2.0), "decelerate": (2.0, 1.0)}

@@ -15,17 +15,14 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from servotune.design.kuhn import kuhn_pid  # noqa: E402
-from servotune.kernel.model import PAPER_MODEL  # noqa: E402
-from servotune.kernel.pidnn import PidnnController  # noqa: E402
-from servotune.kernel.plant import discretise  # noqa: E402
-from servotune.kernel.simulate import run_single_loop  # noqa: E402
+from servotune.design.kuhn import kuhn_pid
+from servotune.kernel.model import PAPER_MODEL
+from servotune.kernel.pidnn import PidnnController
+from servotune.kernel.plant import discretise
+from servotune.kernel.simulate import run_single_loop
 
 TS = 0.01
 

@@ -18,23 +18,17 @@ Target: the default fit on 10^5 samples in under 1 s.
 
 from __future__ import annotations
 
+import argparse
 import functools
-import importlib.util
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
+from repo_files import load
 
-ROOT = Path(__file__).resolve().parents[1]
-import sys  # noqa: E402
+from servotune.sysid.identify import identify
 
-sys.path.insert(0, str(ROOT))
-from servotune.sysid.identify import identify  # noqa: E402
-
-_spec = importlib.util.spec_from_file_location("gen", ROOT / "data" / "generate.py")
-gen = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(gen)
+gen = load("data/generate.py")
 K, T, L = gen.TRUTH["K"], gen.TRUTH["T"], gen.TRUTH["L"]
 
 
@@ -85,13 +79,17 @@ def errors(k, tc, lc):
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="10^3 samples only, one run each (a smoke test)")
+    args = ap.parse_args()
+    sizes = (1_000,) if args.quick else (1_000, 10_000, 100_000)
     identify(*make("step", 1000))  # import scipy and warm caches outside the timings
     print(f"truth K = {K}, T = {T} s, L = {L} s; times: best of 3 in this process\n")
     print(f"{'case':<10} {'N':>7} | {'ours [s]':>9} {'accuracy (ours)':<40}| {'curve_fit [s]':>13} "
           f"{'accuracy (baseline)':<40}| {'time ratio':>10}")
     worst_1e5 = 0.0
     for case in ("step", "staircase"):
-        for n in (1_000, 10_000, 100_000):
+        for n in sizes:
             t, u, y = make(case, n)
             t_ours, r = best_of(functools.partial(identify, t, u, y))
             t_base, b = best_of(functools.partial(baseline, t, u, y))
@@ -103,6 +101,8 @@ def main() -> None:
                   f"{t_base:>13.3f} {base:<40}| {t_base / t_ours:>9.2f}x")
             if n == 100_000:
                 worst_1e5 = max(worst_1e5, t_ours)
+    if args.quick:
+        return
     print(f"\ntarget: 10^5 samples in < 1 s — measured worst {worst_1e5:.3f} s: "
           f"{'met' if worst_1e5 < 1.0 else 'NOT met'}")
 

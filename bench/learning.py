@@ -37,22 +37,20 @@ import argparse
 import itertools
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from servotune.design.bounds import sampled_bound_s, setpoint_step_bound_s  # noqa: E402
-from servotune.design.metrics import segment_metrics  # noqa: E402
-from servotune.design.optimise import optimise_pidnn  # noqa: E402
-from servotune.design.zoh_limit import zoh_settling_limit  # noqa: E402
-from servotune.kernel.model import PAPER_MODEL, RPM_PER_VOLT, FopdtModel  # noqa: E402
-from servotune.kernel.scenarios import Scenario  # noqa: E402
-from servotune.kernel.simulate import simulate_closed_loop  # noqa: E402
-from servotune.runtime.controllers import LearningPidnn, LearningSettings  # noqa: E402
-from servotune.runtime.learning import ModelLearningPidnn  # noqa: E402
-from servotune.sysid.closed_loop import fit_closed_loop  # noqa: E402
+from servotune.design.bounds import sampled_bound_s, setpoint_step_bound_s
+from servotune.design.metrics import segment_metrics
+from servotune.design.optimise import optimise_pidnn
+from servotune.design.reachability import affine_outputs
+from servotune.design.zoh_limit import zoh_settling_limit
+from servotune.kernel.model import PAPER_MODEL, RPM_PER_VOLT, FopdtModel
+from servotune.kernel.scenarios import Scenario
+from servotune.kernel.simulate import simulate_closed_loop
+from servotune.runtime.controllers import LearningPidnn, LearningSettings
+from servotune.runtime.learning import ModelLearningPidnn
+from servotune.sysid.closed_loop import fit_closed_loop
 
 TS = 0.01
 REP_S = 15.0
@@ -109,10 +107,9 @@ def iae_floor(plant: FopdtModel, from_v: float, to_v: float, horizon_s: float = 
     """
     from scipy.optimize import linprog
 
-    from servotune.design.zoh_limit import _affine_outputs
 
     n = int(round(horizon_s / TS))
-    a_mat, c = _affine_outputs(plant, TS, from_v, n)
+    a_mat, c = affine_outputs(plant, TS, from_v, n)
     a_mat, c = a_mat[:n], c[:n]
     eye = np.eye(n)
     res = linprog(np.concatenate([np.zeros(n), np.ones(n)]),

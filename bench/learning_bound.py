@@ -52,25 +52,20 @@ import sys
 import time
 from collections import Counter
 from dataclasses import dataclass
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
+from learning import REP_S, TS, corner_plants, iae_floor, last_repetition, repeated_profile
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from learning import REP_S, TS, corner_plants, iae_floor, last_repetition, repeated_profile  # noqa: E402
-
-from servotune.design._casadi import CONVERGED, N_WEIGHTS, _step_function  # noqa: E402
-from servotune.design.optimise import optimise_pidnn  # noqa: E402
-from servotune.design.search import WEIGHT_HI, WEIGHT_LO  # noqa: E402
-from servotune.kernel.model import PAPER_MODEL, FopdtModel  # noqa: E402
-from servotune.kernel.pidnn import PidnnController  # noqa: E402
-from servotune.kernel.plant import delayed_inputs, discretise, fopdt_next  # noqa: E402
-from servotune.kernel.simulate import simulate_closed_loop  # noqa: E402
-from servotune.runtime.controllers import LearningSettings  # noqa: E402
-from servotune.runtime.learning import ModelLearningPidnn  # noqa: E402
+from servotune.design.optimise import optimise_pidnn
+from servotune.design.reachability import CONVERGED, N_WEIGHTS, closed_loop_step
+from servotune.design.search import WEIGHT_HI, WEIGHT_LO
+from servotune.kernel.model import PAPER_MODEL, FopdtModel
+from servotune.kernel.pidnn import PidnnController
+from servotune.kernel.plant import delayed_inputs, discretise, fopdt_next
+from servotune.kernel.simulate import simulate_closed_loop
+from servotune.runtime.controllers import LearningSettings
+from servotune.runtime.learning import ModelLearningPidnn
 
 NAMES = ("w_rP", "w_yP", "w_rI", "w_yI", "w_rD", "w_yD", "w_P", "w_I", "w_D")
 FREE = (0, 1, 2, 4, 5, 6, 7, 8)  # w_yI = −w_rI
@@ -102,7 +97,7 @@ class BoundNlp:
 
 def build_nlp(delay_samples: int, network: PidnnController) -> BoundNlp:
     """Unroll the loop (``mapaccum`` of the design NLP's one-sample step) and build the IPOPT solver."""
-    step = _step_function(delay_samples)
+    step = closed_loop_step(delay_samples)
     n = N_FIRST + N_REP
     loop = step.mapaccum("loop", n)
     d = ca.MX.sym("d", len(FREE))

@@ -16,18 +16,15 @@ median time per record; the ratio is baseline/ours.
 
 from __future__ import annotations
 
-import sys
+import argparse
 import time
-from pathlib import Path
 
 import numpy as np
+from repo_files import load
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from servotune.sysid.fit import fit_fopdt  # noqa: E402
-from servotune.sysid.identify_p2d import identify_p2d  # noqa: E402
-from servotune.sysid.p2d import P2dModel, p2d_response  # noqa: E402
-from tests.sysid.p2d_records import p2d_record  # noqa: E402
+from servotune.sysid.fit import fit_fopdt
+from servotune.sysid.identify_p2d import identify_p2d
+from servotune.sysid.p2d import P2dModel, p2d_response
 
 CASES = {"equal lags 0.15/0.15 s, L 35 ms": (0.946, 0.15, 0.15, 0.035),
          "distinct lags 0.3/0.1 s, L 50 ms": (2.0, 0.3, 0.1, 0.05)}
@@ -55,14 +52,18 @@ def ours(t, u, y):
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=len(SEEDS), help=f"seeds per record (default {len(SEEDS)})")
+    seeds = range(ap.parse_args().seeds)
     print(f"{'case':34} {'method':9} {'max |T1 err| %':>14} {'max |T2 err| %':>14} {'max |L err| ms':>14} "
           f"{'median s':>9}")
     for name, (k, t1, t2, lag) in CASES.items():
         times = {}
         for label, fn in (("ours", ours), ("baseline", baseline)):
             errs, dur = [], []
-            for seed in SEEDS:
-                t, u, y = p2d_record(k, t1, t2, lag, noise_fraction=0.01, seed=seed)
+            for seed in seeds:
+                t, u, y = load("tests/sysid/p2d_records.py").p2d_record(k, t1, t2, lag, noise_fraction=0.01,
+                                                                        seed=seed)
                 start = time.perf_counter()
                 e1, e2, el = fn(t, u, y)
                 dur.append(time.perf_counter() - start)

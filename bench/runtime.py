@@ -32,23 +32,23 @@ import argparse
 import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+from repo_files import load
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from servotune.kernel.model import PAPER_MODEL, FopdtModel  # noqa: E402
-from servotune.kernel.pid import PidController  # noqa: E402
-from servotune.kernel.pidnn import PidnnController  # noqa: E402
-from servotune.runtime.backends import SimBackend  # noqa: E402
-from servotune.runtime.controllers import LearningPidnn, LearningSettings  # noqa: E402
-from servotune.runtime.loop import LoopSettings, RealtimePriority, run  # noqa: E402
-from servotune.runtime.safety import SafetyLimits  # noqa: E402
+from servotune.kernel.model import PAPER_MODEL, FopdtModel
+from servotune.kernel.pid import PidController
+from servotune.kernel.pidnn import PidnnController
+from servotune.runtime.backends import SimBackend
+from servotune.runtime.controllers import LearningPidnn, LearningSettings
+from servotune.runtime.loop import LoopSettings, RealtimePriority, run
+from servotune.runtime.safety import SafetyLimits
 
 KUHN = (1.0571, 3.3719, 0.083853)
 TS = 0.01
 MISMATCHED = FopdtModel(PAPER_MODEL.gain * 1.2, PAPER_MODEL.time_constant_s, PAPER_MODEL.dead_time_s * 1.3)
+
+FAKE = "tests/runtime/fake_daqmx.py"  # the fake NI card of the tests, loaded by its path
 
 
 def _reference(n: int) -> np.ndarray:
@@ -139,7 +139,7 @@ def _fake_card(clock, **options):
     """The real nidaqmx package routed to the fake card (tests/runtime/fake_daqmx.py)."""
     import nidaqmx.utils
 
-    from tests.runtime.fake_daqmx import FakeCard, FakeInterpreter
+    FakeCard, FakeInterpreter = load(FAKE).FakeCard, load(FAKE).FakeInterpreter
 
     card = FakeCard(clock=clock, **options)
     interp = FakeInterpreter(card)
@@ -149,7 +149,7 @@ def _fake_card(clock, **options):
 
 def bench_card_loop(seconds: float) -> float:
     from servotune.runtime.daq_backend import DaqBackend, DaqConfig
-    from tests.runtime.fake_daqmx import RealClock
+    RealClock = load(FAKE).RealClock
 
     n = int(round(seconds / TS))
     _fake_card(RealClock(), noise_lsb=1)
@@ -207,7 +207,7 @@ def _layer_share(interp, name):
 
 def bench_backend_cost(n: int, simple_p50_us: float) -> None:
     from servotune.runtime.daq_backend import DaqBackend, DaqConfig
-    from tests.runtime.fake_daqmx import VirtualClock
+    VirtualClock = load(FAKE).VirtualClock
 
     print(f"\n3. per-cycle cost of the backend's read_y and write_u [µs], {n} cycles, beside simple-pid's step "
           f"(p50 {simple_p50_us:.2f} µs)")

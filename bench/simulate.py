@@ -18,19 +18,15 @@ and extrapolated unless ``--full`` is given (the output says which). The ratio i
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from servotune.design.kuhn import kuhn_pid  # noqa: E402
-from servotune.kernel.model import PAPER_MODEL, FopdtModel  # noqa: E402
-from servotune.kernel.pid import PidController  # noqa: E402
-from servotune.kernel.scenarios import make_scenario  # noqa: E402
-from servotune.kernel.simulate import simulate_closed_loop  # noqa: E402
+from servotune.design.kuhn import kuhn_pid
+from servotune.kernel.model import PAPER_MODEL, FopdtModel
+from servotune.kernel.pid import PidController
+from servotune.kernel.scenarios import make_scenario
+from servotune.kernel.simulate import simulate_closed_loop
 
 TS = 0.01
 PADE_ORDER = 3  # the cheapest common choice: the baseline is timed at its fastest

@@ -68,9 +68,43 @@ def _escape_bars(app, what, name, obj, options, lines):
         lines[i] = "".join(part if part.startswith("``") else part.replace("|", "\\|") for part in parts)
 
 
+# What tests/test_notebooks.py asks of each notebook, checked on this build's own execution.
+NOTEBOOK_LIMIT_S = 120
+NOTEBOOK_MIN_FIGURES = 2
+
+
+def _check_notebooks(app, exception):
+    """Each executed notebook ran in under two minutes and displayed at least two figures."""
+    if exception is not None or nb_execution_mode == "off":
+        return
+    import json
+
+    from myst_nb.sphinx_ import NbMetadataCollector
+    from sphinx.errors import ExtensionError
+
+    problems = []
+    docnames = sorted(d for d in app.env.found_docs if d.startswith("notebooks/"))
+    for docname in docnames:
+        data = NbMetadataCollector.get_exec_data(app.env, docname) or {}
+        runtime = data.get("runtime")
+        if runtime is None or runtime >= NOTEBOOK_LIMIT_S:
+            problems.append(f"{docname}: ran for {runtime} s (limit {NOTEBOOK_LIMIT_S} s)")
+        executed = Path(app.outdir).parent / "jupyter_execute" / f"{docname}.ipynb"
+        nb = json.loads(executed.read_text(encoding="utf-8"))
+        figures = sum("image/png" in o.get("data", {}) for c in nb["cells"] if c["cell_type"] == "code"
+                      for o in c.get("outputs", []))
+        if figures < NOTEBOOK_MIN_FIGURES:
+            problems.append(f"{docname}: displayed {figures} figures (at least {NOTEBOOK_MIN_FIGURES})")
+        else:
+            print(f"notebook {docname}: {runtime:.1f} s, {figures} figures")
+    if len(docnames) != 5 or problems:
+        raise ExtensionError(f"notebooks ({len(docnames)} found): " + "; ".join(problems))
+
+
 def setup(app):
     # Before numpydoc (priority 500), which turns the docstring into reST sections.
     app.connect("autodoc-process-docstring", _escape_bars, priority=400)
+    app.connect("build-finished", _check_notebooks)
 
 # -- Measurements: saved bench outputs rendered as a page (nothing typed by hand) ----------------
 measurements.write_page(DOCS / "measurements.md")
