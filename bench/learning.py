@@ -24,7 +24,7 @@ settling ratio of the last repetition's two steps against that plant's limit
 (``servotune.design.metrics``: settling time / first sample at or after the time-optimal bound of
 ``servotune.design.bounds``) together with the sampled loop's own limit of ``servotune.design.zoh_limit``, and the
 IAE floor: the least IAE any bounded held input reaches on the repetition's two steps (a linear
-program, :func:`iae_floor`), floor / frozen, the most any learning could take off, and the
+program, ``servotune.design.learning_bound.iae_floor``), floor / frozen, the most any learning could take off, and the
 model rule's updates / fall-backs. What any fixed network inside the guard box (or with free
 weights) can reach is ``bench/learning_bound.py``'s. Target
 (issue 14): model-based IAE >= 30 % below frozen on every plant where the frozen network
@@ -34,35 +34,20 @@ settles at > 1.5x its limit, and never more than 2 % worse on any plant.
 from __future__ import annotations
 
 import argparse
-import itertools
 import sys
 import time
 
 import numpy as np
 
 from servotune.design.bounds import sampled_bound_s, setpoint_step_bound_s
-from servotune.design.metrics import segment_metrics
+from servotune.design.learning_bound import REP_S, TS, corner_plants, iae_floor, last_repetition, repeated_profile
 from servotune.design.optimise import optimise_pidnn
-from servotune.design.reachability import affine_outputs
 from servotune.design.zoh_limit import zoh_settling_limit
 from servotune.kernel.model import PAPER_MODEL, RPM_PER_VOLT, FopdtModel
-from servotune.kernel.scenarios import Scenario
 from servotune.kernel.simulate import simulate_closed_loop
 from servotune.runtime.controllers import LearningPidnn, LearningSettings
 from servotune.runtime.learning import ModelLearningPidnn
 from servotune.sysid.closed_loop import fit_closed_loop
-
-TS = 0.01
-REP_S = 15.0
-
-
-def corner_plants() -> list[tuple[str, FopdtModel]]:
-    out = []
-    for a, b, c in itertools.product((0.8, 1.2), (0.8, 1.2), (0.7, 1.3)):
-        name = f"K{a - 1:+.0%} T{b - 1:+.0%} L{c - 1:+.0%}"
-        out.append((name, FopdtModel(PAPER_MODEL.gain * a, PAPER_MODEL.time_constant_s * b,
-                                     PAPER_MODEL.dead_time_s * c)))
-    return out
 
 
 def random_plants(n: int = 3, seed: int = 2026) -> list[tuple[str, FopdtModel]]:
@@ -73,50 +58,6 @@ def random_plants(n: int = 3, seed: int = 2026) -> list[tuple[str, FopdtModel]]:
         k, t, lag = rng.uniform(0.5, 2.0), rng.uniform(0.1, 1.0), rng.uniform(0.005, 0.1)
         out.append((f"rnd{i} K{k:.2f} T{t:.2f} L{lag:.3f}", FopdtModel(float(k), float(t), float(lag))))
     return out
-
-
-def repeated_profile(reps: int) -> Scenario:
-    """0 → 200 RPM, then (200 → 400 at +5 s, 400 → 200 at +10 s) in every 15 s repetition."""
-    changes = [(0.0, 200.0)]
-    for i in range(reps):
-        changes += [(REP_S * i + 5.0, 400.0), (REP_S * i + 10.0, 200.0)]
-    return Scenario(f"profile-x{reps}", REP_S * reps, tuple(changes))
-
-
-def last_repetition(res, reps: int, plant: FopdtModel) -> tuple[float, float | None]:
-    """(IAE [V·s], worst settling ratio of its two steps) of the last repetition."""
-    n_rep = int(round(REP_S / TS))
-    sel = slice(res.t_s.size - n_rep, res.t_s.size)
-    t = res.t_s[sel] - res.t_s[sel][0]
-    e = res.r_v[sel] - res.y_v[sel]
-    iae = float(np.sum(np.abs(e)) * TS)
-    # The last repetition holds 200 RPM for 5 s, then the two steps; judge the steps only.
-    sc = Scenario("rep", REP_S, ((5.0, 400.0), (10.0, 200.0)))
-    metrics = segment_metrics(t, res.r_v[sel], res.y_v[sel], res.u_v[sel], sc, plant)
-    ratios = [m.settling_ratio for m in metrics if m.to_rpm != 0.0 and m.from_rpm != 0.0]
-    worst = None if not ratios or any(r is None for r in ratios) else max(ratios)
-    return iae, worst
-
-
-def iae_floor(plant: FopdtModel, from_v: float, to_v: float, horizon_s: float = 1.5) -> float:
-    """Least IAE [V·s] of any held input in ±10 V for the step from_v → to_v (from rest there).
-
-    A linear program over the inputs (the sampled output is affine in them, exactly, by
-    ``servotune.design.zoh_limit``'s discretisation): what a controller that knows the plant and the step
-    in advance could reach; no feedback controller does better.
-    """
-    from scipy.optimize import linprog
-
-
-    n = int(round(horizon_s / TS))
-    a_mat, c = affine_outputs(plant, TS, from_v, n)
-    a_mat, c = a_mat[:n], c[:n]
-    eye = np.eye(n)
-    res = linprog(np.concatenate([np.zeros(n), np.ones(n)]),
-                  A_ub=np.block([[a_mat, -eye], [-a_mat, -eye]]),
-                  b_ub=np.concatenate([to_v - c, c - to_v]),
-                  bounds=[(-10.0, 10.0)] * n + [(0.0, None)] * n, method="highs")
-    return float(res.fun) * TS
 
 
 class _LastState:
@@ -197,9 +138,9 @@ def main() -> int:
                                      step_rule=args.step_rule, damping=args.damping, trust_radius=args.trust)
         recorder = _LastState(learner)
         model = simulate_closed_loop(recorder, plant, sc, noise_rpm=args.noise, seed=seed)
-        fz_iae, fz_ratio = last_repetition(frozen, args.reps, plant)
-        sh_iae, _ = last_repetition(shu, args.reps, plant)
-        md_iae, md_ratio = last_repetition(model, args.reps, plant)
+        fz_iae, fz_ratio = last_repetition(frozen, plant)
+        sh_iae, _ = last_repetition(shu, plant)
+        md_iae, md_ratio = last_repetition(model, plant)
         # The limits of the 200 → 400 RPM step (±2 % band): continuous input, first sample after
         # it, and the sampled loop's own (servotune.design.zoh_limit).
         bound = sampled_bound_s(setpoint_step_bound_s(plant, 1.0, 2.0, 0.02), TS)

@@ -51,121 +51,30 @@ import argparse
 import sys
 import time
 from collections import Counter
-from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
-from learning import REP_S, TS, corner_plants, iae_floor, last_repetition, repeated_profile
 
+from servotune.design.learning_bound import (
+    BENCH_REPS,
+    CONTINUATION,
+    FREE,
+    TS,
+    LearningBoundNlp,
+    at_faces,
+    corner_plants,
+    exact_iae,
+    iae_floor,
+    repeated_profile,
+    solve_from,
+)
 from servotune.design.optimise import optimise_pidnn
-from servotune.design.reachability import CONVERGED, N_WEIGHTS, closed_loop_step
+from servotune.design.reachability import N_WEIGHTS
 from servotune.design.search import WEIGHT_HI, WEIGHT_LO
 from servotune.kernel.model import PAPER_MODEL, FopdtModel
 from servotune.kernel.pidnn import PidnnController
 from servotune.kernel.plant import delayed_inputs, discretise, fopdt_next
-from servotune.kernel.simulate import simulate_closed_loop
 from servotune.runtime.controllers import LearningSettings
 from servotune.runtime.learning import ModelLearningPidnn
-
-NAMES = ("w_rP", "w_yP", "w_rI", "w_yI", "w_rD", "w_yD", "w_P", "w_I", "w_D")
-FREE = (0, 1, 2, 4, 5, 6, 7, 8)  # w_yI = −w_rI
-# (ε of the saturations, δ of |e|): wide first, so that gradients pass saturated neurons and the
-# kinks of |e|; the last stage is close to the hard loop (IPOPT may stop there at its iteration
-# limit in a flat valley: the status says so, and every stage's answer is judged on the hard loop).
-CONTINUATION = ((1e-3, 1e-3), (1e-4, 3e-4), (1e-5, 1e-4), (1e-7, 1e-5))
-IPOPT = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
-         "ipopt.acceptable_tol": 1e-5, "ipopt.max_iter": 600, "ipopt.hessian_approximation": "exact",
-         "ipopt.mu_strategy": "adaptive", "expand": True}
-N_FIRST = int(round(5.0 / TS))  # the 0 → 200 RPM step, before the repetition the IAE is taken over
-N_REP = int(round(REP_S / TS))
-BENCH_REPS = 5
-
-
-def reference_v() -> np.ndarray:
-    """r of the simulated stretch: 0 → 200 RPM at 0 s, 400 at 5 s, 200 at 10 s, to 20 s [V]."""
-    return np.concatenate([np.full(N_FIRST, 1.0), np.full(N_FIRST, 2.0), np.full(2 * N_FIRST, 1.0)])
-
-
-@dataclass(frozen=True)
-class BoundNlp:
-    """The NLP for one whole-sample delay: plant, design weights and box are parameters."""
-
-    solver: ca.Function
-    iae: ca.Function  # (w, eps, delta, plant) -> smoothed IAE of the repetition [V·s]
-    delay_samples: int
-
-
-def build_nlp(delay_samples: int, network: PidnnController) -> BoundNlp:
-    """Unroll the loop (``mapaccum`` of the design NLP's one-sample step) and build the IPOPT solver."""
-    step = closed_loop_step(delay_samples)
-    n = N_FIRST + N_REP
-    loop = step.mapaccum("loop", n)
-    d = ca.MX.sym("d", len(FREE))
-    w0 = ca.MX.sym("w0", N_WEIGHTS)
-    scale = ca.MX.sym("scale", N_WEIGHTS)
-    eps = ca.MX.sym("eps")
-    delta = ca.MX.sym("delta")
-    plant = ca.MX.sym("plant", 3)
-    parts = []
-    for j in range(N_WEIGHTS):
-        parts.append(-parts[2] if j == 3 else w0[j] + scale[j] * d[FREE.index(j)])
-    w = ca.vertcat(*parts)
-    limits = ca.DM([network.y_scale_v, network.u_scale_v, network.u_min_v, network.u_max_v])
-    r = reference_v()
-    # From rest: y = 0, no past input, the I neuron and D neuron's memory at 0.
-    x0 = ca.DM.zeros(delay_samples + 2 + 3)
-    _, y, _ = loop(x0, ca.DM(r).T, ca.DM.zeros(1, n), w, plant, limits, eps)
-    e = r[N_FIRST:] - y[N_FIRST:].T
-    iae = ca.sum1(ca.sqrt(e ** 2 + delta ** 2) - delta) * TS
-    p = ca.vertcat(w0, scale, eps, delta, plant)
-    solver = ca.nlpsol(f"learning_bound_d{delay_samples}", "ipopt", {"x": d, "p": p, "f": iae}, IPOPT)
-    wsym = ca.MX.sym("w", N_WEIGHTS)
-    _, yw, _ = loop(x0, ca.DM(r).T, ca.DM.zeros(1, n), wsym, plant, limits, eps)
-    ew = r[N_FIRST:] - yw[N_FIRST:].T
-    iae_f = ca.Function("iae", [wsym, eps, delta, plant], [ca.sum1(ca.sqrt(ew ** 2 + delta ** 2) - delta) * TS])
-    return BoundNlp(solver, iae_f, delay_samples)
-
-
-def exact_iae(network: PidnnController, weights: np.ndarray, plant: FopdtModel) -> float:
-    """Last-repetition IAE [V·s] of fixed ``weights`` on the hard-saturation loop, noise-free, as the bench."""
-    res = simulate_closed_loop(network.with_weights(weights), plant, repeated_profile(BENCH_REPS))
-    return last_repetition(res, BENCH_REPS, plant)[0]
-
-
-@dataclass(frozen=True)
-class StartResult:
-    weights: np.ndarray
-    statuses: tuple
-    converged: bool
-    iae_exact: float
-
-
-def solve_from(nlp: BoundNlp, network: PidnnController, plant: FopdtModel, start: np.ndarray,
-               lbd: np.ndarray, ubd: np.ndarray) -> StartResult:
-    """The continuation from ``start`` (nine weights) inside lbd <= d <= ubd.
-
-    Returns the answer of the stage whose weights have the least exact IAE (the smoothing of the
-    earlier stages moves their optimum a little, so the last stage is not always the best on
-    the hard loop), with every stage's IPOPT status.
-    """
-    w0 = network.weights
-    scale = np.maximum(np.abs(w0), LearningSettings().bound_floor)
-    p_plant = discretise(plant, TS)
-    d = np.clip(((np.asarray(start) - w0) / scale)[list(FREE)], lbd, ubd)
-    statuses = []
-    best: tuple[float, np.ndarray] | None = None
-    for eps, delta in CONTINUATION:
-        p = np.concatenate([w0, scale, [eps, delta], [p_plant.a, p_plant.b_new, p_plant.b_old]])
-        sol = nlp.solver(x0=d, p=p, lbx=lbd, ubx=ubd)
-        statuses.append(str(nlp.solver.stats()["return_status"]))
-        d = np.asarray(sol["x"], dtype=float).ravel()
-        w = w0 + scale * np.insert(d, 3, -d[2])  # d has no entry for w_yI
-        w[3] = -w[2]
-        iae = exact_iae(network, w, plant)
-        if best is None or iae < best[0]:
-            best = (iae, w)
-    assert best is not None
-    return StartResult(best[1], tuple(statuses), statuses[-1] in CONVERGED, best[0])
 
 
 def learned_weights(network: PidnnController, plant: FopdtModel, reps: int) -> np.ndarray:
@@ -184,18 +93,6 @@ def learned_weights(network: PidnnController, plant: FopdtModel, reps: int) -> n
         hist = hist[1:] + [u]
         y = fopdt_next(p.a, p.b_new, p.b_old, y, *delayed_inputs(hist, p.delay_samples))
     return np.asarray(state.weights, dtype=float)
-
-
-def at_faces(weights: np.ndarray, w0: np.ndarray, lo_w: np.ndarray, hi_w: np.ndarray) -> str:
-    """The weights of ``weights`` at a face of the box [lo_w, hi_w] (relative tolerance 1e-4)."""
-    scale = np.maximum(np.abs(w0), 1e-3)
-    out = []
-    for j in FREE:
-        if weights[j] - lo_w[j] <= 1e-4 * scale[j]:
-            out.append(f"{NAMES[j]} lo")
-        elif hi_w[j] - weights[j] <= 1e-4 * scale[j]:
-            out.append(f"{NAMES[j]} hi")
-    return ", ".join(out) if out else "interior"
 
 
 def main() -> int:
@@ -238,15 +135,15 @@ def main() -> int:
           f"{args.starts} starts per box; continuation (eps, delta) {CONTINUATION}")
     print(f"{'plant':<22}{'box':<6}{'frozen':>8}{'chk':>9}{'best':>8}{'/fz':>7}{'conv':>6}{'floor/fz':>9}"
           "  statuses (last stage)  | weights at the box")
-    nlps: dict[int, BoundNlp] = {}
+    nlps: dict[int, LearningBoundNlp] = {}
     for name, plant in plants:
         p_plant = discretise(plant, TS)
         nlp = nlps.get(p_plant.delay_samples)
         if nlp is None:
-            nlp = nlps[p_plant.delay_samples] = build_nlp(p_plant.delay_samples, network)
+            nlp = nlps[p_plant.delay_samples] = LearningBoundNlp.build(p_plant.delay_samples, network)
         frozen = exact_iae(network, w0, plant)
         # The NLP's loop at (nearly) hard saturations and δ = 0 against the 5-repetition simulation.
-        own = float(nlp.iae(w0, 0.0, 0.0, [p_plant.a, p_plant.b_new, p_plant.b_old]))
+        own = nlp.nlp_iae(w0, plant)
         floor = iae_floor(plant, 1.0, 2.0) + iae_floor(plant, 2.0, 1.0)
         best_guard = None
         learned = learned_weights(network, plant, args.learned_reps)
@@ -262,7 +159,7 @@ def main() -> int:
                 w = w0 + scale * d
                 w[3] = -w[2]
                 starts.append(w)
-            results = [solve_from(nlp, network, plant, s, lbd, ubd) for s in starts]
+            results = [solve_from(nlp, network, plant, s, scale, lbd, ubd) for s in starts]
             ok = [r for r in results if r.converged]
             best = min(ok or results, key=lambda r: r.iae_exact)
             if box == "guard":
@@ -271,7 +168,7 @@ def main() -> int:
             print(f"{name:<22}{box:<6}{frozen:8.4f}{own / frozen - 1:+9.1e}{best.iae_exact:8.4f}"
                   f"{best.iae_exact / frozen:7.3f}{len(ok):>3}/{len(results):<2}{floor / frozen:9.3f}  "
                   f"{dict(counts)}  | {at_faces(best.weights, w0, lo_w, hi_w)}")
-            best_own = float(nlp.iae(best.weights, 0.0, 0.0, [p_plant.a, p_plant.b_new, p_plant.b_old]))
+            best_own = nlp.nlp_iae(best.weights, plant)
             print(f"{'':<28}NLP loop (hard, δ 0) / simulated for the best: {best_own / best.iae_exact - 1:+.1e}; "
                   f"learned start /fz {exact_iae(network, learned, plant) / frozen:.3f}")
             if box == "guard":
