@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from servotune.design.metrics import segment_metrics
-from servotune.design.reachability import CONVERGED, N_WEIGHTS, affine_outputs
+from servotune.design.reachability import CONVERGED, N_WEIGHTS, affine_outputs, closed_loop_step
 from servotune.kernel.model import PAPER_MODEL, FopdtModel
 from servotune.kernel.pidnn import PidnnController
 from servotune.kernel.plant import discretise
@@ -192,8 +192,6 @@ class LearningBoundNlp:
         LearningBoundNlp
         """
         import casadi as ca  # CasADi only for the NLP
-
-        from servotune.design.reachability import closed_loop_step
 
         n = _N_FIRST + _N_REP
         loop = closed_loop_step(delay_samples).mapaccum("loop", n)
