@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-# The notebooks are their own step (``pytest -m notebooks``), outside the default run.
+# Outside the default run (``pytest -m notebooks``). CI executes the notebooks once, in the docs
+# build (.ci/run "docs", docs/conf.py checks the same time limit and figure count there).
 pytestmark = pytest.mark.notebooks
 
 ROOT = Path(__file__).resolve().parents[1]
