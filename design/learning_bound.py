@@ -51,9 +51,9 @@ FREE = (0, 1, 2, 4, 5, 6, 7, 8)  # w_yI = −w_rI
 # kinks of |e|; the last stage is close to the hard loop (IPOPT may stop there at its iteration
 # limit in a flat valley: the status says so, and every stage's answer is judged on the hard loop).
 CONTINUATION = ((1e-3, 1e-3), (1e-4, 3e-4), (1e-5, 1e-4), (1e-7, 1e-5))
-_IPOPT = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
-          "ipopt.acceptable_tol": 1e-5, "ipopt.max_iter": 600, "ipopt.hessian_approximation": "exact",
-          "ipopt.mu_strategy": "adaptive", "expand": True}
+_IPOPT: dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
+                          "ipopt.acceptable_tol": 1e-5, "ipopt.max_iter": 600,
+                          "ipopt.hessian_approximation": "exact", "ipopt.mu_strategy": "adaptive", "expand": True}
 _N_FIRST = int(round(5.0 / TS))  # the 0 → 200 RPM step, before the repetition the IAE is taken over
 _N_REP = int(round(REP_S / TS))
 
@@ -122,7 +122,8 @@ def last_repetition(res: Any, plant: FopdtModel) -> tuple[float, float | None]:
     sc = Scenario("rep", REP_S, ((5.0, 400.0), (10.0, 200.0)))
     metrics = segment_metrics(t, res.r_v[sel], res.y_v[sel], res.u_v[sel], sc, plant)
     ratios = [m.settling_ratio for m in metrics if m.to_rpm != 0.0 and m.from_rpm != 0.0]
-    worst = None if not ratios or any(r is None for r in ratios) else max(ratios)
+    settled = [r for r in ratios if r is not None]
+    worst = max(settled) if settled and len(settled) == len(ratios) else None
     return iae, worst
 
 
@@ -213,7 +214,8 @@ class LearningBoundNlp:
         e = r[_N_FIRST:] - y[_N_FIRST:].T
         iae = ca.sum1(ca.sqrt(e ** 2 + delta ** 2) - delta) * TS
         p = ca.vertcat(w0, scale, eps, delta, plant)
-        solver = ca.nlpsol(f"learning_bound_d{delay_samples}", "ipopt", {"x": d, "p": p, "f": iae}, _IPOPT)
+        nlp: dict[str, Any] = {"x": d, "p": p, "f": iae}  # MX: the stubs know only SX here
+        solver = ca.nlpsol(f"learning_bound_d{delay_samples}", "ipopt", nlp, _IPOPT)
         wsym = ca.MX.sym("w", N_WEIGHTS)
         _, yw, _ = loop(x0, ca.DM(r).T, ca.DM.zeros(1, n), wsym, plant, limits, eps)
         ew = r[_N_FIRST:] - yw[_N_FIRST:].T

@@ -192,8 +192,9 @@ def setpoint_only(problem: TuningProblem) -> TuningProblem:
     TuningProblem
     """
     keep = [j for j, w in enumerate(problem.windows) if w.event.name != "load"]
-    return replace(problem, **{name: tuple(getattr(problem, name)[j] for j in keep)
-                               for name in ("windows", "limit_k", "bound_k", "own_k")})
+    return replace(problem, windows=tuple(problem.windows[j] for j in keep),
+                   limit_k=tuple(problem.limit_k[j] for j in keep), bound_k=tuple(problem.bound_k[j] for j in keep),
+                   own_k=tuple(problem.own_k[j] for j in keep))
 
 
 def _targeted_problem(model: FopdtModel, load_k: int | None, ratio: float | None, overshoot: float | None,
