@@ -38,6 +38,8 @@ BENCHES: dict[str, tuple[str, list[str]]] = {
     "runtime": ("Runtime: step time, pacing, backend cost", ["bench/runtime.py", "--quick"]),
     "design_nominal": ("Design: the staged search on the paper's model", ["bench/design_opt.py", "--sections",
                                                                          "nominal"]),
+    "heldout_bound": ("Reachability: the margin NLP at two held-out plants' own targets",
+                      ["bench/heldout_bound.py", "--plants", "0,1", "--starts", "3", "--candidates", "4000"]),
 }
 
 
