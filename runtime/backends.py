@@ -1,4 +1,4 @@
-"""The backend interface (read y, write u) and the simulated CE110: an FOPDT plant from a model.
+"""The backend interface (read y, write u) and the simulated CE110: any kernel ``Plant`` from a model.
 
 A backend is used by the loop as::
 
@@ -13,20 +13,22 @@ narrows the clamp; ``clock`` (``now()``, ``sleep(s)``), the time base of a paced
 ``sample_index``, ``staleness_s`` and ``t_read_s`` describing each sample (``servotune.runtime.daq_backend``).
 
 The simulated backend follows the design simulator (``servotune.kernel.simulate``) sample for sample:
-``read_y`` returns y[k] (+ noise), and ``write_u(u)`` holds u[k] + load[k] for one sample,
-advancing the exact fractional-delay discretisation of ``servotune.kernel.plant``. Its time is virtual: it
+``read_y`` returns the plant's ``measure`` of y[k] (noise included; for the physical motor of
+``servotune.kernel.motor`` also its tacho filter, ripple and ADC), and ``write_u(u)`` holds u[k] +
+load[k] for one sample, advancing the plant's ``step`` (for an FOPDT the exact fractional-delay
+discretisation of ``servotune.kernel.plant``). Its time is virtual: it
 advances one sample per write, paced or not, and ``hold(n)`` advances it over instants a paced
 loop skipped.
 """
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
-from servotune.kernel.plant import discretise, initial_state, step
+from servotune.kernel.model import RPM_PER_VOLT
+from servotune.kernel.simulate import as_plant
 
 
 @runtime_checkable
@@ -45,12 +47,12 @@ class Backend(Protocol):
 
 
 class SimBackend:
-    """The FOPDT plant of a model file as a backend.
+    """The plant of a model file as a backend.
 
     Parameters
     ----------
-    model : FopdtModel
-        The plant.
+    model : FopdtModel, P2dModel, Ce110Motor or Plant
+        The plant (``servotune.kernel.simulate.as_plant``).
     sample_time_s : float
         Ts of the loop that will drive it.
     load_v : float or array, optional
@@ -66,17 +68,17 @@ class SimBackend:
 
     name = "sim"
 
-    def __init__(self, model: FopdtModel, sample_time_s: float, load_v=0.0, noise_rpm: float = 0.0,
+    def __init__(self, model: Any, sample_time_s: float, load_v=0.0, noise_rpm: float = 0.0,
                  seed: int | None = 0, u0_v: float = 0.0) -> None:
         if noise_rpm < 0.0:
             raise ValueError("noise_rpm must be >= 0")
         self.model = model
-        self.plant = discretise(model, sample_time_s)
+        self.plant = as_plant(model, sample_time_s)
         self._load = np.atleast_1d(np.asarray(load_v, dtype=float))
         self._noise_v = noise_rpm / RPM_PER_VOLT
         self._rng = np.random.default_rng(seed)
         self._u0 = float(u0_v)
-        self._state = initial_state(self.plant, self._u0, model.gain)
+        self._state = self.plant.initial_state(self._u0)
         self.k = 0  # samples the plant has advanced
         self.writes: list[float] = []  # every command written, for tests and summaries
         self.opened = self.closed = False
@@ -85,15 +87,17 @@ class SimBackend:
         self.opened = True
 
     def read_y(self) -> float:
-        y = self._state.y
-        if self._noise_v:
-            y += self._noise_v * float(self._rng.standard_normal())
-        return float(y)
+        noise = self._noise_v * float(self._rng.standard_normal()) if self._noise_v else 0.0
+        return float(self.plant.measure(self._state, noise))
+
+    def true_y(self) -> float:
+        """The plant's true output now (no noise, no sensor): what a test judges the run on."""
+        return float(self.plant.output_v(self._state))
 
     def write_u(self, u_v: float) -> None:
         load = self._load
         d = load[self.k] if self.k < load.size else load[-1]
-        self._state = step(self.plant, self._state, float(u_v) + float(d))
+        self._state = self.plant.step(self._state, float(u_v), float(d))
         self.writes.append(float(u_v))
         self.k += 1
 
@@ -107,7 +111,7 @@ class SimBackend:
         load = self._load
         for _ in range(int(samples)):
             d = load[self.k] if self.k < load.size else load[-1]
-            self._state = step(self.plant, self._state, float(u) + float(d))
+            self._state = self.plant.step(self._state, float(u), float(d))
             self.k += 1
 
     def close(self) -> None:

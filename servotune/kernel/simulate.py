@@ -1,4 +1,4 @@
-"""Closed-loop simulation at the controller's sample time on the exact sampled FOPDT (numpy only).
+"""Closed-loop simulation at the controller's sample time on a sampled plant (numpy only).
 
 One sample k, in this order (the runtime's simulated backend follows the same order, so that
 ``servotune run --backend sim`` and ``servotune simulate`` agree):
@@ -7,10 +7,12 @@ One sample k, in this order (the runtime's simulated backend follows the same or
 2. ``u[k], state = controller.step(state, r[k], y_meas)``; clip u[k] to [u_min, u_max];
 3. the plant advances one sample with u[k] + load[k] held (the load is input-referred).
 
-The plant is the exact zero-order-hold discretisation of :mod:`servotune.kernel.plant` including the
-fractional dead time. Many plants run at once (different K, T, L, hence different whole-sample
-delays) for Monte-Carlo: the past inputs live in one ring buffer as long as the longest delay
-needs, and each plant reads it at its own offset.
+The plant is any :class:`servotune.kernel.plant.Plant`: the exact zero-order-hold discretisation of
+an FOPDT (:mod:`servotune.kernel.plant`, fractional dead time included), a P2D, or the physical
+CE110 of :mod:`servotune.kernel.motor`; the controller reads the plant's ``measure`` (for the motor:
+tacho filter, ripple and ADC) and the response holds its true ``output_v``. Many FOPDT plants run at
+once (different K, T, L, hence different whole-sample delays) for Monte-Carlo: the past inputs live
+in one ring buffer as long as the longest delay needs, and each plant reads it at its own offset.
 """
 
 from __future__ import annotations
@@ -22,8 +24,17 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
-from servotune.kernel.plant import DiscreteFopdt, delayed_inputs, discretise, fopdt_next
+from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
+from servotune.kernel.motor import Ce110Motor, MotorPlant
+from servotune.kernel.plant import (
+    DiscreteFopdt,
+    FopdtPlant,
+    P2dPlant,
+    Plant,
+    delayed_inputs,
+    discretise,
+    fopdt_next,
+)
 from servotune.kernel.saturation import FLOATS, clip
 
 
@@ -54,6 +65,9 @@ class ClosedLoopResponse:
         Actuator command after clipping [V] (the load is not included).
     load_v : ndarray, shape (n,) or same as ``y_v``
         Input-referred load [V].
+    y_meas_v : ndarray or None
+        What the controller read (noise, and for a physical plant its sensor, included); None
+        for the FOPDT paths, where it is ``y_v`` plus the noise.
     """
 
     t_s: np.ndarray
@@ -61,6 +75,7 @@ class ClosedLoopResponse:
     y_v: np.ndarray
     u_v: np.ndarray
     load_v: np.ndarray
+    y_meas_v: np.ndarray | None = None
 
     @property
     def y_rpm(self) -> np.ndarray:
@@ -80,7 +95,35 @@ def _plant_arrays(models: Sequence[FopdtModel], sample_time_s: float):
     return a, b_new, b_old, d, max(p.buffer_length for p in plants)
 
 
-def simulate_closed_loop(controller: Any, model_or_models: FopdtModel | Sequence[FopdtModel],
+def as_plant(model: Any, sample_time_s: float) -> Plant:
+    """The sampled :class:`~servotune.kernel.plant.Plant` of a model (a plant is returned as it is).
+
+    Parameters
+    ----------
+    model : FopdtModel, P2dModel, Ce110Motor or Plant
+        The model.
+    sample_time_s : float
+        Ts [s]; a plant given as such must have this sample time.
+
+    Returns
+    -------
+    Plant
+        ``FopdtPlant``, ``P2dPlant`` or ``MotorPlant``.
+    """
+    if isinstance(model, FopdtModel):
+        return FopdtPlant(model, sample_time_s)
+    if isinstance(model, P2dModel):
+        return P2dPlant(model, sample_time_s)
+    if isinstance(model, Ce110Motor):
+        return MotorPlant(model, sample_time_s)
+    if isinstance(model, Plant):
+        if abs(model.sample_time_s - sample_time_s) > 1e-12 * max(sample_time_s, 1.0):
+            raise ValueError(f"the plant is sampled at {model.sample_time_s} s, the loop at {sample_time_s} s")
+        return model
+    raise TypeError(f"not a plant or a model: {type(model).__name__}")
+
+
+def simulate_closed_loop(controller: Any, model_or_models: Any,
                          scenario: ScenarioSignals, sample_time_s: float | None = None,
                          u_min_v: float = -10.0, u_max_v: float = 10.0, noise_rpm: float = 0.0,
                          seed: int | None = None, load_v: Any = None,
@@ -91,8 +134,10 @@ def simulate_closed_loop(controller: Any, model_or_models: FopdtModel | Sequence
     ----------
     controller : object with ``initial_state`` and ``step``
         Any controller on the step contract of :mod:`servotune.kernel.contract`.
-    model_or_models : FopdtModel or sequence of FopdtModel
-        One plant (signals of shape (n,)) or several simulated at once (shape (n_models, n)).
+    model_or_models : FopdtModel, P2dModel, Ce110Motor, Plant, or sequence of FopdtModel
+        One plant (signals of shape (n,)) or several FOPDT plants simulated at once (shape
+        (n_models, n)). A P2D, a physical motor or any ``Plant`` runs through
+        :func:`run_plant_loop`; an FOPDT through the fast float loop :func:`run_single_loop`.
     scenario : Scenario or ScenarioSignals
         Set-point and load schedules.
     sample_time_s : float, optional
@@ -124,6 +169,12 @@ def simulate_closed_loop(controller: Any, model_or_models: FopdtModel | Sequence
         raise ValueError("u_min_v must be < u_max_v")
     if noise_rpm < 0.0:
         raise ValueError("noise_rpm must be >= 0")
+    if isinstance(model_or_models, FopdtPlant):
+        model_or_models = model_or_models.model  # the same recursion, on the fast path
+    if not isinstance(model_or_models, FopdtModel) and (
+            isinstance(model_or_models, (P2dModel, Ce110Motor)) or isinstance(model_or_models, Plant)):
+        return _simulate_plant(controller, as_plant(model_or_models, ts), scenario, u_min_v, u_max_v, noise_rpm,
+                               seed, load_v, initial_output_v)
     single = isinstance(model_or_models, FopdtModel)
     models: list[FopdtModel] = [model_or_models] if isinstance(model_or_models, FopdtModel) else list(model_or_models)
     if not models:
@@ -217,3 +268,70 @@ def run_single_loop(controller: Any, plant: DiscreteFopdt, r_v: np.ndarray, load
         y = fopdt_next(a, b_new, b_old, y, *delayed_inputs(hist, d))
     y_out[:] = ys
     u_out[:] = us
+
+
+def _simulate_plant(controller: Any, plant: Plant, scenario: ScenarioSignals, u_min_v: float, u_max_v: float,
+                    noise_rpm: float, seed: int | None, load_v: Any, initial_output_v: float) -> ClosedLoopResponse:
+    ts = plant.sample_time_s
+    t = scenario.time_s(ts)
+    n = t.size
+    r = scenario.reference_v(ts)
+    load = scenario.load_v(ts) if load_v is None else np.asarray(load_v, dtype=float)
+    if load.shape != (n,):
+        raise ValueError(f"load_v must have shape ({n},), got {load.shape}")
+    rng = np.random.default_rng(seed)
+    noise_v = noise_rpm / RPM_PER_VOLT
+    noise = noise_v * rng.standard_normal(n) if noise_v > 0.0 else None
+    y0 = float(initial_output_v)
+    y_out, u_out, y_meas = np.empty(n), np.empty(n), np.empty(n)
+    run_plant_loop(controller, plant, r, load, noise, u_min_v, u_max_v, y0, plant.steady_input_v(y0) if y0 else 0.0,
+                   y_out, u_out, y_meas)
+    return ClosedLoopResponse(t, r, y_out, u_out, load, y_meas)
+
+
+def run_plant_loop(controller: Any, plant: Plant, r_v: np.ndarray, load_v: np.ndarray, noise_v: np.ndarray | None,
+                   u_min_v: float, u_max_v: float, y0_v: float, u0_v: float, y_out: np.ndarray, u_out: np.ndarray,
+                   y_meas_out: np.ndarray | None = None) -> None:
+    """The closed loop of any :class:`~servotune.kernel.plant.Plant`, in the order of the module docstring.
+
+    Parameters
+    ----------
+    controller : object on the step contract
+        Started bumplessly with r = y = y0 and the command u0.
+    plant : Plant
+        The sampled plant, started at ``plant.initial_state(u0_v)``.
+    r_v, load_v : ndarray, shape (n,)
+        Set-point [V] and input-referred load [V] at each sample.
+    noise_v : ndarray, shape (n,), or None
+        Sensor noise passed to ``plant.measure`` [V]; None for none.
+    u_min_v, u_max_v : float
+        Actuator range [V].
+    y0_v, u0_v : float
+        The operating point before the start: output [V] and the command that holds it [V].
+    y_out, u_out : ndarray, shape (n,)
+        Filled with the true output (``plant.output_v``) and the clipped command.
+    y_meas_out : ndarray, shape (n,), optional
+        Filled with what the controller read.
+
+    Returns
+    -------
+    None
+        The results are written into the output arrays.
+    """
+    n = r_v.size
+    noise = [0.0] * n if noise_v is None else np.asarray(noise_v, dtype=float).tolist()
+    state = plant.initial_state(u0_v)
+    c_state = controller.initial_state(y0_v, y0_v, u0_v)
+    ys, us, ms = [], [], []
+    for r, load, e in zip(np.asarray(r_v, dtype=float).tolist(), np.asarray(load_v, dtype=float).tolist(), noise):
+        ys.append(plant.output_v(state))
+        y_meas = plant.measure(state, e)
+        ms.append(y_meas)
+        u, c_state = controller.step(c_state, r, y_meas)
+        u = clip(float(u), u_min_v, u_max_v, ops=FLOATS)
+        us.append(u)
+        state = plant.step(state, u, load)
+    y_out[:] = ys
+    u_out[:] = us
+    if y_meas_out is not None:
+        y_meas_out[:] = ms
