@@ -17,7 +17,7 @@ from servotune.kernel.errors import InputError
 
 # Order is the order of the pipeline, and of ``servotune --help``.
 COMMAND_MODULES = ("identify", "design", "simulate", "reproduce", "pipeline", "run", "experiment", "autotune",
-                   "validate", "zero")
+                   "validate", "zero", "motor")
 
 
 class _Parser(argparse.ArgumentParser):

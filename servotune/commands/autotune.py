@@ -98,7 +98,7 @@ def run(args) -> int:
     from servotune.autotune_report import write_report
     from servotune.commands.loop_options import check_range
     from servotune.kernel.errors import InputError
-    from servotune.kernel.model_file import load_model
+    from servotune.kernel.model_file import load_plant
     from servotune.runtime.timing import WindowsTimerResolution
 
     check_rig_arguments(args, AutotuneSettings.sample_time_s)  # the rig options' own messages first
@@ -110,7 +110,7 @@ def run(args) -> int:
             raise InputError("--backend sim needs --model PLANT.json (the plant to simulate)")
         noise = 0.5 if args.noise is None else args.noise
         check_range("--noise", noise, 0.0, 2000.0)
-        truth = load_model(args.model, ts, args.allow_negative_gain)
+        truth, _ = load_plant(args.model, ts, args.allow_negative_gain)  # a physical motor runs as itself
 
         def factory(i: int):
             from servotune.runtime.backends import SimBackend

@@ -53,7 +53,7 @@ def handle_step(args) -> int:
     from servotune.commands.loop_options import check_range
     from servotune.kernel.errors import InputError
     from servotune.kernel.model import FopdtModel
-    from servotune.kernel.model_file import load_model
+    from servotune.kernel.model_file import load_model, load_plant
     from servotune.runtime.backends import Backend, SimBackend
     from servotune.runtime.experiment import StepExperiment, run_step_experiment
     from servotune.runtime.log import check_log_path
@@ -78,8 +78,8 @@ def handle_step(args) -> int:
     if args.backend == "sim":
         if not args.model:
             raise InputError("--backend sim needs --model MODEL.json (the plant to simulate)")
-        model = load_model(args.model, experiment.sample_time_s, args.allow_negative_gain)
-        backend = SimBackend(model, experiment.sample_time_s, noise_rpm=args.noise, seed=args.seed,
+        plant, model = load_plant(args.model, experiment.sample_time_s, args.allow_negative_gain)
+        backend = SimBackend(plant, experiment.sample_time_s, noise_rpm=args.noise, seed=args.seed,
                              u0_v=experiment.from_v)
         realtime = args.realtime
     else:

@@ -248,7 +248,7 @@ def _plan(args):
     """Everything a run needs, validated before anything moves: (controller, data, model, ...)."""
     from servotune.commands.loop_options import check_range
     from servotune.kernel.errors import InputError
-    from servotune.kernel.model_file import load_model
+    from servotune.kernel.model_file import load_plant
     from servotune.run_setup import designed_model, learning_controller, run_signals
     from servotune.runtime.controllers import load_controller
 
@@ -266,11 +266,12 @@ def _plan(args):
     if args.duration is not None:
         check_duration(args.duration, ts)
     model, model_source = None, None
+    plant = None  # the file's own plant (a physical motor, a P2D) for the sim backend
     if args.model:
         designed_negative = isinstance(data.get("model"), dict) and isinstance(data["model"].get("K"), (int, float)) \
             and data["model"]["K"] < 0  # a controller designed for a reverse-acting plant
-        model = load_model(args.model, ts, args.allow_negative_gain or designed_negative,
-                           warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
+        plant, model = load_plant(args.model, ts, args.allow_negative_gain or designed_negative,
+                                  warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
         model_source = args.model
     else:
         model = designed_model(data, args.controller)
@@ -287,7 +288,7 @@ def _plan(args):
     controller_run = (learning_controller(controller, data, args.controller, args.learning_rule, args.learning_rate)
                       if args.learn else controller)
     return (controller, data, controller_run, model, model_source, signals.scenario, signals.reference_v,
-            signals.load_v)
+            signals.load_v, model if plant is None else plant)
 
 
 def handle(args) -> int:
@@ -298,7 +299,7 @@ def handle(args) -> int:
     from servotune.runtime.safety import check_setpoints_holdable, effective_clamp
     from servotune.runtime.timing import WindowsTimerResolution
 
-    controller, data, controller_run, model, model_source, scenario, reference, load = _plan(args)
+    controller, data, controller_run, model, model_source, scenario, reference, load, plant = _plan(args)
     limits = safety_limits(args)
     priority = realtime_priority(args)
     ts = controller.sample_time_s
@@ -331,7 +332,7 @@ def handle(args) -> int:
     sys.stderr.flush()
     backend: Backend
     if args.backend == "sim":
-        backend = SimBackend(model, ts, load_v=load, noise_rpm=args.noise, seed=args.seed)
+        backend = SimBackend(plant, ts, load_v=load, noise_rpm=args.noise, seed=args.seed)
         realtime = args.realtime
     else:
         backend = daq_backend(args, ts)

@@ -53,7 +53,7 @@ def run(args) -> int:
     from servotune.design.metrics import response_metrics
     from servotune.kernel.controller_file import load_controller_file
     from servotune.kernel.errors import InputError
-    from servotune.kernel.model_file import load_model
+    from servotune.kernel.model_file import load_plant
     from servotune.kernel.scenarios import DEFAULT_LOAD_V, make_scenario
     from servotune.kernel.simulate import simulate_closed_loop
 
@@ -77,15 +77,17 @@ def run(args) -> int:
 
     guard_outputs([args.model, args.controller], [args.plot])
     ctrl, data = load_controller_file(args.controller)
-    model = load_model(args.model, ctrl.sample_time_s, args.allow_negative_gain,
-                       warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
+    # The plant simulated is the file's own (a physical motor, a P2D); the bounds and metrics use its FOPDT.
+    plant, model = load_plant(args.model, ctrl.sample_time_s, args.allow_negative_gain,
+                              warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
     load_v = DEFAULT_LOAD_V if args.load is None else args.load
     scenario = make_scenario(args.scenario, load_v=load_v)
-    res = simulate_closed_loop(ctrl, model, scenario, u_min_v=ctrl.u_min_v, u_max_v=ctrl.u_max_v,
+    res = simulate_closed_loop(ctrl, plant, scenario, u_min_v=ctrl.u_min_v, u_max_v=ctrl.u_max_v,
                                noise_rpm=args.noise, seed=args.seed or 0)
     segments = response_metrics(res, scenario, model, ctrl.u_min_v, ctrl.u_max_v)
     out = {
-        "scenario": args.scenario, "model": model.to_dict(), "method": data.get("method"),
+        "scenario": args.scenario, "model": model.to_dict(), "plant": type(plant).__name__,
+        "method": data.get("method"),
         "kind": data.get("kind"), "sample_time_s": ctrl.sample_time_s, "u_min_v": ctrl.u_min_v,
         "u_max_v": ctrl.u_max_v, "noise_rpm": args.noise,
         "load_v": load_v if args.scenario == "load" else 0.0,

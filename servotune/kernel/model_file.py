@@ -4,6 +4,13 @@ Schema ``servotune.model/1``: a JSON object with ``K``, ``T`` [s], ``L`` [s] (th
 whatever else the identification reported (``offset``, ``fit_percent``, ``std``, ``ci95``,
 ``method``, ``n_samples``, ``warnings`` …). Only the model keys are needed to load it; the
 uncertainty (``ci95``) is read by robust design when present.
+
+``kind`` says which plant the file holds: ``fopdt`` (also when the key is absent: the FOPDT, or
+with ``structure`` p2d a P2D) or ``ce110-motor``, a physical CE110 (:mod:`servotune.kernel.motor`)
+whose parameters are the object ``motor``. A motor file's ``K``, ``T``, ``L`` are its small-signal
+FOPDT (``small_signal_fopdt``), what the model-based stages (design, validate) use; the stages
+that simulate (``simulate``, ``run --backend sim``, ``experiment``, ``autotune --backend sim``) run
+the motor itself (:func:`load_plant`).
 """
 
 from __future__ import annotations
@@ -15,11 +22,14 @@ from collections.abc import Callable
 from servotune.kernel.errors import InputError
 from servotune.kernel.jsonfile import read_json, write_json
 from servotune.kernel.model import FopdtModel, P2dModel, check_plausible
+from servotune.kernel.motor import MOTOR_KIND, Ce110Motor, small_signal_fopdt
 
 MODEL_SCHEMA = "servotune.model/1"
 # ``structure``: p1d (FOPDT, also when the key is absent) or p2d (two lags; then ``K``, ``T``, ``L``
 # hold its FOPDT equivalent by the half rule, and ``p2d`` the model itself: see servotune.sysid.identify_p2d).
 STRUCTURES = ("p1d", "p2d")
+# The plants a model file can hold (its ``kind``; absent: fopdt).
+PLANT_KINDS = ("fopdt", MOTOR_KIND)
 
 
 def load_model_file(path: str | os.PathLike, sample_time_s: float = 0.01, allow_negative_gain: bool = False,
@@ -53,6 +63,11 @@ def load_model_file(path: str | os.PathLike, sample_time_s: float = 0.01, allow_
         A missing or malformed file, an implausible model, or a bad ``structure``/``ci95``.
     """
     data = read_json(path, MODEL_SCHEMA)
+    kind = data.get("kind", "fopdt")
+    if kind not in PLANT_KINDS:
+        raise InputError(f"{path}: 'kind' must be one of {', '.join(PLANT_KINDS)}, got {kind!r}")
+    if kind == MOTOR_KIND:
+        data = {**data, **_motor_small_signal(path, data)}
     try:
         model = FopdtModel.from_dict(data)
         for text in check_plausible(model, sample_time_s, allow_negative_gain):
@@ -79,6 +94,68 @@ def _is_interval(value) -> bool:
     return (isinstance(value, (list, tuple)) and len(value) == 2
             and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
             and value[0] <= value[1])
+
+
+def _motor_small_signal(path, data: dict) -> dict:
+    """The K, T, L of a motor file: its small-signal FOPDT, which stored values must agree with."""
+    try:
+        motor = Ce110Motor.from_dict(data.get("motor"))  # type: ignore[arg-type]
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"{path}: 'motor': {exc}") from None
+    small = small_signal_fopdt(motor).to_dict()
+    for key, value in small.items():
+        stored = data.get(key)
+        if stored is not None and not (isinstance(stored, (int, float)) and abs(stored - value) <= 1e-6 * abs(value)):
+            raise InputError(f"{path}: '{key}' = {stored!r} is not the motor's small-signal value {value:.6g}; "
+                             "remove it or write the file with servotune.kernel.model_file.write_motor_file")
+    return small
+
+
+def load_plant(path: str | os.PathLike, sample_time_s: float = 0.01, allow_negative_gain: bool = False,
+               warn: Callable[[str], object] | None = None) -> tuple[FopdtModel | P2dModel | Ce110Motor, FopdtModel]:
+    """The plant a model file describes, to simulate, and its FOPDT (checked as ``load_model_file`` does).
+
+    Parameters
+    ----------
+    path : path-like
+        The model file.
+    sample_time_s : float
+        Sample time of the controller the model is for [s].
+    allow_negative_gain : bool
+        Accept K < 0.
+    warn : callable, optional
+        Called with each plausibility warning.
+
+    Returns
+    -------
+    plant : FopdtModel, P2dModel or Ce110Motor
+        The motor of a ``ce110-motor`` file, the P2D of a p2d file, else the FOPDT
+        (``servotune.kernel.simulate.as_plant`` samples it).
+    model : FopdtModel
+        The FOPDT (a motor's small-signal one) for the model-based parts.
+    """
+    model, data = load_model_file(path, sample_time_s, allow_negative_gain, warn)
+    if data.get("kind") == MOTOR_KIND:
+        return Ce110Motor.from_dict(data["motor"]), model
+    if data.get("structure") == "p2d":
+        return P2dModel.from_dict(data["p2d"]), model
+    return model, model
+
+
+def write_motor_file(path: str | os.PathLike, motor: Ce110Motor, extra: dict | None = None) -> None:
+    """Write ``motor`` as a ``ce110-motor`` model file (its small-signal K, T, L included), atomically.
+
+    Parameters
+    ----------
+    path : path-like
+        The file to write.
+    motor : Ce110Motor
+        The physical plant.
+    extra : dict, optional
+        Provenance keys to add (``note``, ``seed`` …).
+    """
+    data = {"kind": MOTOR_KIND, **small_signal_fopdt(motor).to_dict(), "motor": motor.to_dict(), **(extra or {})}
+    write_json(path, data, MODEL_SCHEMA)
 
 
 def load_p2d_model(path: str | os.PathLike):
