@@ -335,3 +335,41 @@ def run_plant_loop(controller: Any, plant: Plant, r_v: np.ndarray, load_v: np.nd
     u_out[:] = us
     if y_meas_out is not None:
         y_meas_out[:] = ms
+
+
+def simulate_open_loop(plant: Plant, u_v: Any, u0_v: float | None = None, noise_rpm: float = 0.0,
+                       seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The response of ``plant`` to the held command sequence ``u_v``: true output and sensor reading.
+
+    Parameters
+    ----------
+    plant : Plant
+        The sampled plant.
+    u_v : array_like, shape (n,)
+        Command held over each sample [V].
+    u0_v : float, optional
+        The plant starts settled at this command (default ``u_v[0]``).
+    noise_rpm : float
+        White sensor noise [RPM], passed to ``plant.measure``.
+    seed : int, optional
+        Seed of the noise.
+
+    Returns
+    -------
+    y_v : ndarray, shape (n,)
+        The true output at each instant, before ``u_v[k]`` acts [V].
+    y_meas_v : ndarray, shape (n,)
+        What the sensor read at each instant [V].
+    """
+    u = np.asarray(u_v, dtype=float)
+    if noise_rpm < 0.0:
+        raise ValueError("noise_rpm must be >= 0")
+    noise = (noise_rpm / RPM_PER_VOLT) * np.random.default_rng(seed).standard_normal(u.size) if noise_rpm else \
+        np.zeros(u.size)
+    state = plant.initial_state(float(u[0]) if u0_v is None else float(u0_v))
+    y, y_meas = np.empty(u.size), np.empty(u.size)
+    for k, (uk, e) in enumerate(zip(u.tolist(), noise.tolist())):
+        y[k] = plant.output_v(state)
+        y_meas[k] = plant.measure(state, e)
+        state = plant.step(state, uk)
+    return y, y_meas
