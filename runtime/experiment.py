@@ -1,7 +1,10 @@
 """Open-loop experiments that record identification data, on either backend (numpy only).
 
 ``servotune experiment step`` holds ``from_v`` until ``at_s``, then ``to_v`` until the end, and
-logs t, u, y in the format ``servotune identify`` reads (``servotune.runtime.log``). The schedule runs as a
+logs t, u, y in the format ``servotune identify`` reads (``servotune.runtime.log``).
+``servotune experiment staircase`` holds a sequence of levels, up and down through zero, each for
+``hold_s``, for the static curve (``servotune.sysid.static_curve``: dead band per direction,
+offset, gain). The schedule runs as a
 controller on the step contract, through the same loop, safety and log as a closed-loop run, so
 an experiment on the rig gets the same 0 V stop, sensor checks and timing record.
 
@@ -56,6 +59,65 @@ class StepExperiment:
         return np.where(t >= self.at_s - 1e-9 * self.sample_time_s, self.to_v, self.from_v).astype(float)
 
 
+    @property
+    def initial_v(self) -> float:
+        """The input the plant is settled at before the record starts [V]."""
+        return self.from_v
+
+
+# Up to 3 V and down to −3 V and back, through zero: small levels near the dead band, larger ones
+# for the slope; 29 levels of 2.5 s (> 5 T of the CE110) last 72.5 s.
+DEFAULT_STAIRCASE_V = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 2.5, 2.0, 1.5, 1.0, 0.5, 0.25, 0.0,
+                       -0.25, -0.5, -1.0, -1.5, -2.0, -2.5, -3.0, -2.5, -2.0, -1.5, -1.0, -0.5, -0.25, 0.0)
+
+
+@dataclass(frozen=True)
+class StaircaseExperiment:
+    """Input levels ``levels_v`` [V], each held for ``hold_s`` [s]: the record of the static curve.
+
+    Each level should be held until the speed has settled (5 T or more: 2.5 s on the CE110); the
+    fit (``servotune.sysid.static_curve``) reads the end of each level and says when one had not
+    settled.
+    """
+
+    levels_v: tuple = DEFAULT_STAIRCASE_V
+    hold_s: float = 2.5
+    sample_time_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.levels_v, tuple) and len(self.levels_v) >= 2):
+            raise ValueError("a staircase needs at least two levels")
+        for value in (*self.levels_v, self.hold_s, self.sample_time_s):
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise ValueError(f"levels, hold and sample time must be finite numbers, got {value!r}")
+        if self.sample_time_s <= 0.0:
+            raise ValueError("the sample time must be > 0")
+        if self.hold_s < 20 * self.sample_time_s:
+            raise ValueError(f"--hold ({self.hold_s} s) must be at least 20 samples; the CE110 needs 2.5 s "
+                             "(5 T) to settle on each level")
+
+    @property
+    def samples_per_level(self) -> int:
+        return int(round(self.hold_s / self.sample_time_s))
+
+    @property
+    def n_samples(self) -> int:
+        return self.samples_per_level * len(self.levels_v)
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_samples * self.sample_time_s
+
+    @property
+    def initial_v(self) -> float:
+        """The first level: the plant is settled there before the record starts [V]."""
+        return float(self.levels_v[0])
+
+    def input_v(self) -> np.ndarray:
+        """The command at every sample instant: each level for ``samples_per_level`` samples."""
+        return np.repeat(np.asarray(self.levels_v, dtype=float), self.samples_per_level)
+
+
 class ScheduleState(NamedTuple):
     k: int
 
@@ -78,16 +140,17 @@ class OpenLoopSchedule:
         return u, ScheduleState(k + 1)
 
 
-def run_step_experiment(experiment: StepExperiment, backend: Any, log_path=None, realtime: bool = False,
-                        limits: SafetyLimits = SafetyLimits(), clock: Any = None) -> RunResult:
+def run_step_experiment(experiment: StepExperiment | StaircaseExperiment, backend: Any, log_path=None,
+                        realtime: bool = False, limits: SafetyLimits = SafetyLimits(),
+                        clock: Any = None) -> RunResult:
     """Run ``experiment`` on ``backend`` (the loop, safety and log of ``servotune.runtime.loop.run``).
 
     The log's ``r`` column holds the scheduled input (an open-loop run has no set-point).
 
     Parameters
     ----------
-    experiment : StepExperiment
-        The open-loop step schedule.
+    experiment : StepExperiment or StaircaseExperiment
+        The open-loop schedule (its ``input_v()`` and ``initial_v``).
     backend : Backend
         The simulated plant or the DAQ card; opened and closed by the loop.
     log_path : path-like, optional
@@ -114,10 +177,10 @@ def run_step_experiment(experiment: StepExperiment, backend: Any, log_path=None,
     if out_range is not None:
         limits = limits.narrowed_to(*out_range)  # the card's AO range is part of the clamp
     if u.min() < limits.u_min_v or u.max() > limits.u_max_v:
-        raise ValueError(f"the step {experiment.from_v} V -> {experiment.to_v} V leaves the actuator range "
+        raise ValueError(f"the schedule from {u.min():g} V to {u.max():g} V leaves the actuator range "
                          f"[{limits.u_min_v}, {limits.u_max_v}] V")
     schedule = OpenLoopSchedule(tuple(float(v) for v in u), experiment.sample_time_s, limits.u_min_v, limits.u_max_v)
-    # A settled simulated plant has been at from_v all along; the rig's card starts at 0 V.
-    u0 = experiment.from_v if getattr(backend, "name", "") == "sim" else 0.0
+    # A settled simulated plant has been at the first input all along; the rig's card starts at 0 V.
+    u0 = experiment.initial_v if getattr(backend, "name", "") == "sim" else 0.0
     return run(schedule, backend, u, LoopSettings(experiment.sample_time_s, realtime), limits, log_path, u0_v=u0,
                clock=clock, closed_loop=False)

@@ -25,6 +25,7 @@ from servotune.kernel.model import FopdtModel
 from servotune.kernel.model_file import load_model_file, write_model_file
 from servotune.sysid import diagnostics
 from servotune.sysid.response import fopdt_response
+from servotune.sysid.static_curve import dead_band_start
 
 METHODS = ("lsq", "smith", "sk", "tangent", "area")
 # The P2D check runs when the FOPDT residuals are this correlated (white noise: lag-1 ≈ 0 and the
@@ -321,6 +322,7 @@ def identify(t_s, u_v, y_v, method: str = "lsq", converter_range_v: float = 10.0
               diagnostics.negative_gain(model),
               diagnostics.unsettled_record(t, u, model),
               diagnostics.poor_fit(fp),
+              dead_band_start(t, u, y),
               diagnostics.unidentifiable(std),
               diagnostics.correlated_residuals(residuals["low_frequency_variance_ratio"],
                                                residuals["rms_v"], float(np.std(y)))):

@@ -1,4 +1,9 @@
-"""``servotune experiment step``: an open-loop input step on either backend, logged for ``identify``.
+"""``servotune experiment``: open-loop records on either backend, and the static-curve fit.
+
+``step``: an input step, logged for ``identify``. ``staircase``: levels up and down through zero,
+each held ``--hold`` seconds, logged and fitted (``servotune.sysid.static_curve``: dead band per
+direction, offset, gain, with intervals). ``fit-staircase LOG.csv``: the same fit of a log
+recorded before (on the rig).
 
 Numpy only, like ``servotune run``.
 """
@@ -40,12 +45,40 @@ def register(subparsers) -> None:
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     add_rig_arguments(s)
     s.set_defaults(func=handle_step)
+    c = sub.add_parser("staircase", help="hold levels up and down through zero; fit the static curve",
+                       description="Hold each of --levels for --hold seconds (default: 0 to ±3 V and back), "
+                                   "then fit the dead band per direction, the offset and the gain.")
+    c.add_argument("--backend", choices=("sim", "daq"), required=True)
+    c.add_argument("--model", metavar="MODEL.json", help="plant of the sim backend (required with --backend sim)")
+    c.add_argument("--levels", metavar="V,V,...", default=None,
+                   help="the command levels [V] (default 0, 0.25, 0.5, 1 … 3, back to 0, down to -3 and back)")
+    c.add_argument("--hold", type=float, default=2.5, metavar="S",
+                   help="time on each level (default 2.5 s: 5 T of the CE110, to settle)")
+    c.add_argument("--sample-time", type=float, default=0.01, metavar="S", help="Ts (default 0.01 s)")
+    c.add_argument("--noise", type=float, default=0.0, metavar="RPM", help="sensor noise std [RPM] (sim only)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (sim)")
+    c.add_argument("--realtime", action="store_true", help="pace the sim backend in real time (daq always is)")
+    c.add_argument("-o", "--output", required=True, metavar="STAIRS.csv", help="log file")
+    c.add_argument("--plot", metavar="F.png", help="write the record and the static curve")
+    c.add_argument("--json", action="store_true", help="print the summary and the fit as JSON")
+    add_rig_arguments(c)
+    c.set_defaults(func=handle_staircase)
+    f = sub.add_parser("fit-staircase", help="fit the static curve of a staircase log recorded before",
+                       description="Fit dead band per direction, offset and gain to a record of held levels.")
+    f.add_argument("log", metavar="LOG.csv", help="a staircase record (servotune experiment staircase -o)")
+    f.add_argument("--time", default="t", help="time column (default t)")
+    f.add_argument("--input", default="u", help="command column (default u)")
+    f.add_argument("--output", default="y", help="speed column (default y)")
+    f.add_argument("--plot", metavar="F.png", help="write the record and the static curve")
+    f.add_argument("--json", action="store_true", help="print the fit as JSON")
+    f.set_defaults(func=handle_fit_staircase)
     p.set_defaults(func=lambda args: _missing_kind(p))
 
 
 def _missing_kind(parser) -> int:
     parser.print_usage(sys.stderr)
-    sys.stderr.write("error: no experiment given; choose one of: step (see 'servotune experiment --help')\n")
+    sys.stderr.write("error: no experiment given; choose one of: step, staircase, fit-staircase "
+                     "(see 'servotune experiment --help')\n")
     return 2
 
 
@@ -104,3 +137,148 @@ def handle_step(args) -> int:
                "model": None if model is None else model.to_dict(), "priority": priority.note,
                "timer": timer.note, "watchdog": getattr(backend, "watchdog_note", None), **result.summary()}
     return finish(result, summary, args.json, "experiment")
+
+
+def _levels(text: str | None) -> tuple:
+    from servotune.kernel.errors import InputError
+    from servotune.runtime.experiment import DEFAULT_STAIRCASE_V
+
+    if text is None:
+        return DEFAULT_STAIRCASE_V
+    try:
+        levels = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"--levels {text!r}: give comma-separated volts, e.g. 0,0.5,1,-0.5,-1,0") from None
+    if len(levels) < 2 or not all(-10.0 <= v <= 10.0 for v in levels):
+        raise InputError(f"--levels {text!r}: give at least two levels within [-10, 10] V")
+    return levels
+
+
+def handle_staircase(args) -> int:
+    from servotune.commands.loop_options import check_range
+    from servotune.kernel.errors import InputError
+    from servotune.kernel.model_file import load_model, load_plant
+    from servotune.runtime.backends import Backend, SimBackend
+    from servotune.runtime.experiment import StaircaseExperiment, run_step_experiment
+    from servotune.runtime.log import check_log_path
+    from servotune.runtime.timing import WindowsTimerResolution
+
+    check_range("--sample-time", args.sample_time, 1e-4, 1.0)
+    check_range("--hold", args.hold, 0.0, 600.0, lo_open=True)
+    check_range("--noise", args.noise, 0.0, 2000.0)
+    check_range("--seed", args.seed, 0, 2**63 - 1, integer=True)
+    check_rig_arguments(args, args.sample_time)
+    if args.plot:
+        from servotune.plots.style import require_png
+
+        require_png(args.plot)
+    try:
+        experiment = StaircaseExperiment(_levels(args.levels), args.hold, args.sample_time)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    check_duration(experiment.duration_s, args.sample_time)
+    limits = safety_limits(args)
+    priority = realtime_priority(args)
+    backend: Backend
+    if args.backend == "sim":
+        if not args.model:
+            raise InputError("--backend sim needs --model MODEL.json (the plant to simulate)")
+        plant, model = load_plant(args.model, experiment.sample_time_s, args.allow_negative_gain)
+        backend = SimBackend(plant, experiment.sample_time_s, noise_rpm=args.noise, seed=args.seed,
+                             u0_v=experiment.initial_v)
+        realtime = args.realtime
+    else:
+        if args.noise:
+            raise InputError("--noise applies to the sim backend only")
+        model = load_model(args.model, experiment.sample_time_s, args.allow_negative_gain) if args.model else None
+        backend = daq_backend(args, experiment.sample_time_s)
+        realtime = True
+    check_log_path(args.output)
+    from servotune.outputs import guard_outputs
+
+    guard_outputs([args.model], [args.output, args.plot])
+    try:
+        with priority, WindowsTimerResolution() as timer:
+            result = run_step_experiment(experiment, backend, args.output, realtime, limits)
+    except ValueError as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(str(exc)) from None
+    summary = {"experiment": "staircase", "backend": args.backend, "levels_v": list(experiment.levels_v),
+               "hold_s": experiment.hold_s, "duration_s": experiment.duration_s, "log": args.output,
+               "model": None if model is None else model.to_dict(), "priority": priority.note,
+               "timer": timer.note, "watchdog": getattr(backend, "watchdog_note", None), **result.summary()}
+    if result.ended == "completed":
+        summary["static_curve"] = _fit_and_plot(result.t_s, result.u_v, result.y_v, args.plot, args.output,
+                                                args.json)
+    return finish(result, summary, args.json, "experiment")
+
+
+def _fit_and_plot(t, u, y, plot, source, as_json: bool) -> dict | None:
+    """Fit the static curve; print it (text mode) and draw it. A record that allows no fit is a warning."""
+    from servotune.kernel.errors import InputError
+    from servotune.sysid.static_curve import fit_static_curve
+
+    try:
+        curve = fit_static_curve(t, u, y)
+    except InputError as exc:
+        sys.stderr.write(f"warning: no static curve: {exc}\n")
+        return None
+    if plot:
+        from servotune.plots.static_curve import plot_static_curve
+
+        plot_static_curve(t, u, y, curve, plot, title=f"{source}: staircase")
+    if not as_json:
+        print(static_curve_summary(curve))
+    return curve.to_dict()
+
+
+def static_curve_summary(curve) -> str:
+    """The fit in a few lines (intervals are 95 %)."""
+    def iv(key: str, scale: float = 1.0, fmt: str = "+.1f") -> str:
+        lo, hi = curve.ci95[key]
+        return f"[{lo * scale:{fmt}}, {hi * scale:{fmt}}]"
+
+    lines = [f"static curve: K {curve.gain:.4g} {iv('gain', fmt='.4g')}"]
+    if curve.zero_up_v is not None:
+        lines.append(f"  zero speed forward at u = {1000 * curve.zero_up_v:+.1f} mV {iv('zero_up_v', 1000)}")
+    if curve.zero_down_v is not None:
+        lines.append(f"  zero speed backward at u = {1000 * curve.zero_down_v:+.1f} mV {iv('zero_down_v', 1000)}")
+    if curve.dead_band_v is not None:
+        lines.append(f"  dead band ±{1000 * curve.dead_band_v:.1f} mV {iv('dead_band_v', 1000)}, "
+                     f"offset {1000 * curve.offset_v:+.1f} mV {iv('offset_v', 1000)} (add it to the command)")
+    for name, bracket in (("forward", curve.breakaway_up_v), ("backward", curve.breakaway_down_v)):
+        if bracket is not None:
+            lo, hi = bracket
+            lines.append(f"  breakaway {name} from rest: stuck at {'-' if lo is None else f'{lo:g} V'}, "
+                         f"moved at {'-' if hi is None else f'{hi:g} V'}")
+    lines += [f"warning: {w}" for w in curve.warnings]
+    return "\n".join(lines)
+
+
+def handle_fit_staircase(args) -> int:
+    import json
+
+    from servotune.kernel.jsonfile import json_safe
+    from servotune.sysid.csvload import read_step_csv
+
+    if args.plot:
+        from servotune.plots.style import require_png
+
+        require_png(args.plot)
+    from servotune.outputs import guard_outputs
+
+    guard_outputs([args.log], [args.plot])
+    record = read_step_csv(args.log, time=args.time, input=args.input, output=args.output)
+    from servotune.sysid.static_curve import fit_static_curve
+
+    curve = fit_static_curve(record.t_s, record.u_v, record.y_v)
+    if args.plot:
+        from servotune.plots.static_curve import plot_static_curve
+
+        plot_static_curve(record.t_s, record.u_v, record.y_v, curve, args.plot, title=f"{args.log}: staircase")
+    if args.json:
+        print(json.dumps(json_safe({"log": args.log, **curve.to_dict()}), indent=2, allow_nan=False))
+    else:
+        print(static_curve_summary(curve))
+    return 0
