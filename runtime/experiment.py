@@ -66,7 +66,7 @@ class StepExperiment:
 
 
 # Up to 3 V and down to −3 V and back, through zero: small levels near the dead band, larger ones
-# for the slope; 29 levels of 2.5 s (> 5 T of the CE110) last 72.5 s.
+# for the slope; 29 levels of 3 s (about 7 T of the CE110) last 87 s.
 DEFAULT_STAIRCASE_V = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 2.5, 2.0, 1.5, 1.0, 0.5, 0.25, 0.0,
                        -0.25, -0.5, -1.0, -1.5, -2.0, -2.5, -3.0, -2.5, -2.0, -1.5, -1.0, -0.5, -0.25, 0.0)
 
@@ -75,13 +75,13 @@ DEFAULT_STAIRCASE_V = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 2.5, 2.0, 1.5, 1
 class StaircaseExperiment:
     """Input levels ``levels_v`` [V], each held for ``hold_s`` [s]: the record of the static curve.
 
-    Each level should be held until the speed has settled (5 T or more: 2.5 s on the CE110); the
+    Each level should be held until the speed has settled (5 T or more: 3 s on the CE110); the
     fit (``servotune.sysid.static_curve``) reads the end of each level and says when one had not
     settled.
     """
 
     levels_v: tuple = DEFAULT_STAIRCASE_V
-    hold_s: float = 2.5
+    hold_s: float = 3.0
     sample_time_s: float = 0.01
 
     def __post_init__(self) -> None:
@@ -93,8 +93,8 @@ class StaircaseExperiment:
         if self.sample_time_s <= 0.0:
             raise ValueError("the sample time must be > 0")
         if self.hold_s < 20 * self.sample_time_s:
-            raise ValueError(f"--hold ({self.hold_s} s) must be at least 20 samples; the CE110 needs 2.5 s "
-                             "(5 T) to settle on each level")
+            raise ValueError(f"--hold ({self.hold_s} s) must be at least 20 samples; the CE110 needs 3 s "
+                             "(5 T or more) to settle on each level")
 
     @property
     def samples_per_level(self) -> int:

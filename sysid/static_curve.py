@@ -11,11 +11,11 @@ with u₊ > u₋ the commands where each branch crosses zero speed. The dead ban
 drive's offset: adding it to the command centres the band on zero).
 
 The fit reads the end of every held level (``SETTLED_FRACTION`` of it), checks that the level had
-settled, and fits the three parameters (K, K·u₊, K·u₋) by linear least squares on the moving
-levels. The 95 % intervals come from the residual scatter about the lines (so a curve that is not
-straight widens them) or from the levels' own standard errors, whichever is larger, by the delta
-method. Levels a stuck motor held at zero speed do not enter the lines; those approached from rest
-bracket the breakaway (static friction) command.
+settled (what drift is left across that window), and fits the three parameters (K, K·u₊, K·u₋) by
+linear least squares on the moving levels. The 95 % intervals come from the residual scatter about
+the lines (so a curve that is not straight widens them) or from the levels' own standard errors,
+whichever is larger, by the delta method. Levels a stuck motor held at zero speed do not enter the
+lines; those approached from rest bracket the breakaway (static friction) command.
 """
 
 from __future__ import annotations
@@ -28,8 +28,10 @@ import numpy as np
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT
 
-# The last 40 % of each level is read as its settled value (5 T holds leave e^-3 of a step there).
-SETTLED_FRACTION = 0.4
+# The last third of each level is read as its settled value (a 3 s hold on the CE110, 6.8 T,
+# leaves about 1 % of the step at its start).
+SETTLED_FRACTION = 1.0 / 3.0
+SETTLED_DRIFT = 0.02
 MIN_LEVEL_SAMPLES = 20
 # A level counts as moving when its mean speed is clearly off zero: above 2 RPM and 6 standard errors.
 MOVING_MIN_V = 2.0 / RPM_PER_VOLT
@@ -157,19 +159,27 @@ def held_levels(t_s, u_v, y_v, min_samples: int = MIN_LEVEL_SAMPLES) -> list[Lev
     ends = np.concatenate([edges, [u.size]])
     levels: list[Level] = []
     at_rest = True  # a staircase starts from rest unless its first level shows motion
+    previous = None
     for a, b in zip(starts, ends):
         if b - a < min_samples:
             continue
-        window = y[b - max(10, int(SETTLED_FRACTION * (b - a))):b]
+        n_win = max(10, int(SETTLED_FRACTION * (b - a)))
+        window = y[b - n_win:b]
+        tw = t[b - n_win:b]
         mean = float(window.mean())
-        batches = np.array([part.mean() for part in np.array_split(window, BATCHES)])
+        slope, intercept = np.polyfit(tw - tw.mean(), window, 1)
+        detrended = window - (intercept + slope * (tw - tw.mean()))
+        batches = np.array([part.mean() for part in np.array_split(detrended, BATCHES)])
         se = float(batches.std(ddof=1) / math.sqrt(BATCHES))
-        halves = [part.mean() for part in np.array_split(window, 2)]
-        # Settled: the halves differ by no more than their noise (and 0.5 % of the level).
-        settled = abs(halves[1] - halves[0]) <= 4.0 * se * math.sqrt(2.0) + 0.005 * abs(mean) + 1e-4
+        # Settled: what is left of the transient drifts across the window by less than its noise
+        # allows plus 2 % of the step into the level (a 5 T hold leaves under 1 %) and 2 mV.
+        drift = abs(float(slope)) * float(tw[-1] - tw[0])
+        jump = abs(mean - previous) if previous is not None else abs(mean)
+        settled = drift <= 8.0 * se + SETTLED_DRIFT * jump + 0.002
         moving = abs(mean) > max(MOVING_MIN_V, MOVING_SE * se)
         levels.append(Level(float(u[a]), mean, se, float(t[a]), bool(moving), bool(settled), at_rest))
         at_rest = not moving
+        previous = mean
     return levels
 
 

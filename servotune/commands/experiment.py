@@ -52,8 +52,8 @@ def register(subparsers) -> None:
     c.add_argument("--model", metavar="MODEL.json", help="plant of the sim backend (required with --backend sim)")
     c.add_argument("--levels", metavar="V,V,...", default=None,
                    help="the command levels [V] (default 0, 0.25, 0.5, 1 … 3, back to 0, down to -3 and back)")
-    c.add_argument("--hold", type=float, default=2.5, metavar="S",
-                   help="time on each level (default 2.5 s: 5 T of the CE110, to settle)")
+    c.add_argument("--hold", type=float, default=3.0, metavar="S",
+                   help="time on each level (default 3 s: about 7 T of the CE110, to settle)")
     c.add_argument("--sample-time", type=float, default=0.01, metavar="S", help="Ts (default 0.01 s)")
     c.add_argument("--noise", type=float, default=0.0, metavar="RPM", help="sensor noise std [RPM] (sim only)")
     c.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (sim)")
