@@ -53,7 +53,7 @@ def run(args) -> int:
     from servotune.design.metrics import response_metrics
     from servotune.kernel.controller_file import load_controller_file
     from servotune.kernel.errors import InputError
-    from servotune.kernel.model_file import load_plant
+    from servotune.kernel.model_file import load_plant, plant_kind
     from servotune.kernel.scenarios import DEFAULT_LOAD_V, make_scenario
     from servotune.kernel.simulate import simulate_closed_loop
 
@@ -86,7 +86,7 @@ def run(args) -> int:
                                noise_rpm=args.noise, seed=args.seed or 0)
     segments = response_metrics(res, scenario, model, ctrl.u_min_v, ctrl.u_max_v)
     out = {
-        "scenario": args.scenario, "model": model.to_dict(), "plant": type(plant).__name__,
+        "scenario": args.scenario, "model": model.to_dict(), "plant": plant_kind(plant),
         "method": data.get("method"),
         "kind": data.get("kind"), "sample_time_s": ctrl.sample_time_s, "u_min_v": ctrl.u_min_v,
         "u_max_v": ctrl.u_max_v, "noise_rpm": args.noise,

@@ -142,6 +142,22 @@ def load_plant(path: str | os.PathLike, sample_time_s: float = 0.01, allow_negat
     return model, model
 
 
+def plant_kind(plant: FopdtModel | P2dModel | Ce110Motor) -> str:
+    """The name of what :func:`load_plant` returned: ``fopdt``, ``p2d`` or ``ce110-motor``.
+
+    Parameters
+    ----------
+    plant : FopdtModel, P2dModel or Ce110Motor
+
+    Returns
+    -------
+    str
+    """
+    if isinstance(plant, Ce110Motor):
+        return MOTOR_KIND
+    return "p2d" if isinstance(plant, P2dModel) else "fopdt"
+
+
 def write_motor_file(path: str | os.PathLike, motor: Ce110Motor, extra: dict | None = None) -> None:
     """Write ``motor`` as a ``ce110-motor`` model file (its small-signal K, T, L included), atomically.
 
