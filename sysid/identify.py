@@ -25,6 +25,7 @@ from servotune.kernel.model import FopdtModel
 from servotune.kernel.model_file import load_model_file, write_model_file
 from servotune.sysid import diagnostics
 from servotune.sysid.response import fopdt_response
+from servotune.sysid.ripple import residual_ripple
 from servotune.sysid.static_curve import dead_band_start
 
 METHODS = ("lsq", "smith", "sk", "tangent", "area")
@@ -329,6 +330,9 @@ def identify(t_s, u_v, y_v, method: str = "lsq", converter_range_v: float = 10.0
         if w:
             warnings.append(w)
     extra = {**extra, "sample_time_s": float(np.median(np.diff(t)))}
+    ripple = residual_ripple(t, u, y - fitted)  # the white-noise σ with a periodic ripple taken out
+    if ripple is not None:
+        extra["noise"] = ripple
     # A second lag leaves slow, correlated residuals; white ones need no P2D fit to rule it out.
     if (check_second_lag and method == "lsq" and extra.get("initial_state") == "settled"
             and (residuals["autocorrelation_lag1"] > SECOND_LAG_LAG1

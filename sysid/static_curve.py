@@ -154,16 +154,10 @@ def held_levels(t_s, u_v, y_v, min_samples: int = MIN_LEVEL_SAMPLES) -> list[Lev
     t = np.asarray(t_s, dtype=float)
     u = np.asarray(u_v, dtype=float)
     y = np.asarray(y_v, dtype=float)
-    edges = np.flatnonzero(np.abs(np.diff(u)) > 1e-9) + 1
-    starts = np.concatenate([[0], edges])
-    ends = np.concatenate([edges, [u.size]])
     levels: list[Level] = []
     at_rest = True  # a staircase starts from rest unless its first level shows motion
     previous = None
-    for a, b in zip(starts, ends):
-        if b - a < min_samples:
-            continue
-        n_win = max(10, int(SETTLED_FRACTION * (b - a)))
+    for a, b, n_win in _level_windows(u, min_samples):
         window = y[b - n_win:b]
         tw = t[b - n_win:b]
         mean = float(window.mean())
@@ -181,6 +175,34 @@ def held_levels(t_s, u_v, y_v, min_samples: int = MIN_LEVEL_SAMPLES) -> list[Lev
         at_rest = not moving
         previous = mean
     return levels
+
+
+def _level_windows(u: np.ndarray, min_samples: int):
+    """(start, end, window length) of each run of a constant command of at least ``min_samples``."""
+    edges = np.flatnonzero(np.abs(np.diff(u)) > 1e-9) + 1
+    for a, b in zip(np.concatenate([[0], edges]), np.concatenate([edges, [u.size]])):
+        if b - a >= min_samples:
+            yield int(a), int(b), max(10, int(SETTLED_FRACTION * (b - a)))
+
+
+def settled_windows(t_s, u_v, y_v, min_window: int) -> list[tuple[float, np.ndarray]]:
+    """The settled end of every held level (the windows :func:`held_levels` reads) of ``min_window`` or more.
+
+    Parameters
+    ----------
+    t_s, u_v, y_v : array_like, shape (n,)
+        The record.
+    min_window : int
+        Shorter windows are skipped.
+
+    Returns
+    -------
+    list of (float, ndarray)
+        The level's command [V] and its window of output [V].
+    """
+    u = np.asarray(u_v, dtype=float)
+    y = np.asarray(y_v, dtype=float)
+    return [(float(u[a]), y[b - n:b]) for a, b, n in _level_windows(u, MIN_LEVEL_SAMPLES) if n >= min_window]
 
 
 def _line_fit(levels: list[Level]) -> tuple[np.ndarray, np.ndarray, float, int]:
