@@ -15,6 +15,7 @@ choose ``at_s`` of at least 5 time constants so that it has settled at ``from_v`
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -69,6 +70,13 @@ class StepExperiment:
 # for the slope; 29 levels of 3 s (about 7 T of the CE110) last 87 s.
 DEFAULT_STAIRCASE_V = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 2.5, 2.0, 1.5, 1.0, 0.5, 0.25, 0.0,
                        -0.25, -0.5, -1.0, -1.5, -2.0, -2.5, -3.0, -2.5, -2.0, -1.5, -1.0, -0.5, -0.25, 0.0)
+
+
+# A motor in its dead band does not answer the levels near zero: with stiction it can stand still
+# from +0.25 V down to about -0.6 V. The sensor check (servotune.runtime.safety) of a staircase
+# therefore waits for a 1 V move of the command before it calls a still reading a dead sensor; the
+# levels beyond still catch an unplugged tacho within a few levels.
+STAIRCASE_RESPONSE_DU_V = 1.0
 
 
 @dataclass(frozen=True)
@@ -173,6 +181,8 @@ def run_step_experiment(experiment: StepExperiment | StaircaseExperiment, backen
         If the step leaves the actuator range.
     """
     u = experiment.input_v()
+    if isinstance(experiment, StaircaseExperiment) and limits.response_du_v < STAIRCASE_RESPONSE_DU_V:
+        limits = dataclasses.replace(limits, response_du_v=STAIRCASE_RESPONSE_DU_V)
     out_range = getattr(backend, "output_range_v", None)
     if out_range is not None:
         limits = limits.narrowed_to(*out_range)  # the card's AO range is part of the clamp

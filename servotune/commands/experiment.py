@@ -71,6 +71,13 @@ def register(subparsers) -> None:
     f.add_argument("--output", default="y", help="speed column (default y)")
     f.add_argument("--plot", metavar="F.png", help="write the record and the static curve")
     f.add_argument("--json", action="store_true", help="print the fit as JSON")
+    f.add_argument("--compensate", metavar="CTRL.json",
+                   help="write a copy of this controller file with the dead-band compensation (needs -c)")
+    f.add_argument("-c", "--compensated", metavar="OUT.json", help="the compensated controller file to write")
+    f.add_argument("--smooth", type=float, default=0.05, metavar="V",
+                   help="smooth zone of the compensation near zero (default 0.05 V)")
+    f.add_argument("--fraction", type=float, default=1.0, metavar="F",
+                   help="share of the dead band compensated, 0..1 (default 1)")
     f.set_defaults(func=handle_fit_staircase)
     p.set_defaults(func=lambda args: _missing_kind(p))
 
@@ -266,19 +273,40 @@ def handle_fit_staircase(args) -> int:
         from servotune.plots.style import require_png
 
         require_png(args.plot)
+    from servotune.kernel.errors import InputError
     from servotune.outputs import guard_outputs
 
-    guard_outputs([args.log], [args.plot])
+    if bool(args.compensate) != bool(args.compensated):
+        raise InputError("--compensate CTRL.json and -c OUT.json go together")
+    guard_outputs([args.log, args.compensate], [args.plot, args.compensated])
     record = read_step_csv(args.log, time=args.time, input=args.input, output=args.output)
     from servotune.sysid.static_curve import fit_static_curve
 
     curve = fit_static_curve(record.t_s, record.u_v, record.y_v)
+    compensation = None
+    if args.compensate:
+        from servotune.kernel.controller_file import load_controller_file, write_controller_file
+        from servotune.runtime.compensation import DeadBandCompensation
+
+        _, data = load_controller_file(args.compensate)
+        try:
+            comp = DeadBandCompensation.from_static_curve(curve, args.smooth, args.fraction)
+        except ValueError as exc:
+            raise InputError(f"--compensate: {exc}") from None
+        compensation = comp.to_dict()
+        data = {k: v for k, v in data.items() if k != "schema"}
+        write_controller_file(args.compensated, {**data, "compensation": compensation,
+                                                 "compensation_source": str(args.log)})
     if args.plot:
         from servotune.plots.static_curve import plot_static_curve
 
         plot_static_curve(record.t_s, record.u_v, record.y_v, curve, args.plot, title=f"{args.log}: staircase")
     if args.json:
-        print(json.dumps(json_safe({"log": args.log, **curve.to_dict()}), indent=2, allow_nan=False))
+        print(json.dumps(json_safe({"log": args.log, **curve.to_dict(), "compensation": compensation}), indent=2,
+                         allow_nan=False))
     else:
         print(static_curve_summary(curve))
+        if compensation is not None:
+            print(f"compensation: wrote {args.compensated} (offset {1000 * compensation['offset_v']:+.1f} mV, "
+                  f"dead band ±{1000 * compensation['dead_band_v']:.1f} mV, smooth ±{compensation['smooth_v']:g} V)")
     return 0

@@ -287,6 +287,12 @@ def _plan(args):
     signals = run_signals(ts, args.scenario, args.load, args.duration, args.reference, check_duration)
     controller_run = (learning_controller(controller, data, args.controller, args.learning_rule, args.learning_rate)
                       if args.learn else controller)
+    if data.get("compensation") is not None:
+        from servotune.runtime.compensation import compensated_from_file
+
+        if args.learn:
+            raise InputError(f"{args.controller} has a dead-band compensation; online learning does not take one")
+        controller_run = compensated_from_file(controller_run, data, args.controller)
     return (controller, data, controller_run, model, model_source, signals.scenario, signals.reference_v,
             signals.load_v, model if plant is None else plant)
 
@@ -347,13 +353,14 @@ def handle(args) -> int:
         raise InputError(str(exc)) from None
 
     summary = {"controller": args.controller, "kind": data.get("kind"), "method": data.get("method"),
+               "compensation": data.get("compensation"),
                "backend": args.backend, "log": str(log_path),
                "model": None if model is None else {**model.to_dict(), "source": model_source},
                "scenario": None if scenario is None else scenario.name, "priority": priority.note,
                "clamp_v": [clamp.u_min_v, clamp.u_max_v], "timer": timer.note,
                "watchdog": getattr(backend, "watchdog_note", None), **result.summary()}
     summary["segments"] = _metrics(result, scenario, model, controller)
-    if controller_run is not controller and result.final_state is not None:  # a learning wrapper (either rule)
+    if args.learn and result.final_state is not None:  # a learning wrapper (either rule)
         import numpy as np
 
         lo, hi = controller_run.weight_bounds

@@ -77,6 +77,9 @@ def run(args) -> int:
 
     guard_outputs([args.model, args.controller], [args.plot])
     ctrl, data = load_controller_file(args.controller)
+    from servotune.runtime.compensation import compensated_from_file
+
+    ctrl = compensated_from_file(ctrl, data, args.controller)  # a dead-band compensation is simulated too
     # The plant simulated is the file's own (a physical motor, a P2D); the bounds and metrics use its FOPDT.
     plant, model = load_plant(args.model, ctrl.sample_time_s, args.allow_negative_gain,
                               warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
@@ -89,7 +92,7 @@ def run(args) -> int:
         "scenario": args.scenario, "model": model.to_dict(), "plant": plant_kind(plant),
         "method": data.get("method"),
         "kind": data.get("kind"), "sample_time_s": ctrl.sample_time_s, "u_min_v": ctrl.u_min_v,
-        "u_max_v": ctrl.u_max_v, "noise_rpm": args.noise,
+        "u_max_v": ctrl.u_max_v, "noise_rpm": args.noise, "compensation": data.get("compensation"),
         "load_v": load_v if args.scenario == "load" else 0.0,
         "segments": [m.to_dict() for m in segments],
     }
