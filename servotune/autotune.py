@@ -576,7 +576,11 @@ def run_metrics(signals: tuple, model: FopdtModel, settings: AutotuneSettings,
         return RunMetrics(tuple(s.to_dict() for s in segs), max(raw), steps[0].settling_ratio,
                           float(np.mean(raw)), raw_os, max(raw), raw_os, None)
     fitted_y = np.asarray(fitted_y, dtype=float)
-    residual = y - fitted_y
+    # The noise is what is left of the residual without the tacho's ripple (a periodic component,
+    # servotune.sysid.ripple): read as noise it would inflate σ and hide an overshoot in the allowance.
+    from servotune.sysid.ripple import without_ripple
+
+    residual = without_ripple(r, y - fitted_y, float(np.median(np.diff(t))))
     sigma_v = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
     allowance_v = NOISE_SIGMAS * sigma_v
     fitted = [s for s in segment_metrics(t, r, fitted_y, u, profile, model, -lim, lim, settings.band_fraction)

@@ -268,3 +268,45 @@ def residual_ripple(t_s, u_v, residual_v) -> dict | None:
     out["ripple_amplitude_v"] = max((r["amplitude_v"] for r in report.levels), default=0.0)
     del out["ripple_fraction"], out["pulses_per_rev"]  # a residual has no speed to relate them to
     return out
+
+
+def without_ripple(r_v, residual_v, sample_time_s: float) -> np.ndarray:
+    """A closed-loop residual with the ripple of each set-point segment's settled half removed.
+
+    Within a segment of constant set-point the speed settles, and the ripple is a sinusoid at one
+    apparent frequency: :func:`remove_ripple` takes it out of the segment's second half where it
+    is significant. Elsewhere (transients, segments without ripple) the residual is unchanged, so
+    a plant without ripple gets its residual back as it was. A sinusoid is taken out only when
+    that narrows the bulk of the window (its median absolute deviation, by 5 %): a short
+    excursion the model misses makes a periodogram peak too, but is no ripple.
+
+    Parameters
+    ----------
+    r_v : array_like, shape (n,)
+        Set-point [V] (its changes delimit the segments).
+    residual_v : array_like, shape (n,)
+        Logged output minus the model's [V].
+    sample_time_s : float
+        Ts [s].
+
+    Returns
+    -------
+    ndarray, shape (n,)
+    """
+    r = np.asarray(r_v, dtype=float)
+    out = np.array(residual_v, dtype=float)
+    edges = np.flatnonzero(np.abs(np.diff(r)) > 1e-12) + 1
+    for a, b in zip(np.concatenate([[0], edges]), np.concatenate([edges, [r.size]])):
+        start = int(a + (b - a) // 2)
+        if b - start >= MIN_SAMPLES:
+            window = out[start:b]
+            cleaned, est = remove_ripple(window, sample_time_s)
+            # A ripple narrows the bulk of the residual once removed; a short excursion (which
+            # also makes a periodogram peak) does not, and is left for the metrics to see.
+            if est.significant and _mad(cleaned - np.median(cleaned)) < 0.95 * _mad(window - np.median(window)):
+                out[start:b] = cleaned
+    return out
+
+
+def _mad(x: np.ndarray) -> float:
+    return float(np.median(np.abs(x)))

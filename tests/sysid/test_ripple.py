@@ -70,3 +70,21 @@ def test_the_apparent_frequency_folds_into_the_nyquist_band():
     assert apparent_frequency_hz(200.0, 12, TS) == pytest.approx(40.0)  # 40 Hz, below 50
     assert apparent_frequency_hz(400.0, 12, TS) == pytest.approx(20.0)  # 80 Hz folds to 20
     assert apparent_frequency_hz(-500.0, 12, TS) == pytest.approx(0.0)  # 100 Hz: on a multiple of fs
+
+
+def test_a_closed_loop_residual_loses_its_ripple_and_keeps_an_excursion():
+    from servotune.sysid.ripple import without_ripple
+
+    rng = np.random.default_rng(9)
+    n = 1500
+    r = np.repeat([1.0, 2.0, 1.0], n // 3)
+    k = np.arange(n)
+    white = 0.0025 * rng.standard_normal(n)
+    freq = np.where(r > 1.5, 23.0, 41.0)  # the apparent frequency follows the speed
+    ripple = 0.008 * np.sin(2 * np.pi * freq * TS * k)
+    cleaned = without_ripple(r, white + ripple, TS)
+    settled = np.concatenate([np.arange(s + 250, s + 500) for s in (0, 500, 1000)])
+    assert np.std(cleaned[settled]) == pytest.approx(0.0025, rel=0.15)
+    np.testing.assert_array_equal(without_ripple(r, white, TS), white)  # no ripple: unchanged
+    bump = white + np.where((k >= 800) & (k < 810), 0.05, 0.0)
+    np.testing.assert_array_equal(without_ripple(r, bump, TS), bump)  # an excursion is no ripple
