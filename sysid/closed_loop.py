@@ -28,6 +28,14 @@ The Jacobian is by central finite differences of the simulated loop; the model o
 continuous in L (the fractional delay), so L is real-valued throughout. The search starts from
 the direct fit (biased, but close) and refines by Levenberg–Marquardt.
 
+An input offset (the Hammerstein stage): a DC motor's dead band and drive offset make its moving
+speed K·(u + d) with d the negative of the dead band's edge, not K·u. An FOPDT without d,
+fitted to a loop that runs in one direction, explains the missing d by a lower K (10 % low on the
+issue's motor, with intervals of ±0.2 %). ``input_offset="auto"`` (the default) therefore also
+fits θ = (K, T, L, d), d a constant input-referred load, and keeps it when the evidence is
+overwhelming (the cost's likelihood-ratio statistic above ``INPUT_OFFSET_EVIDENCE``): a plant
+without an offset keeps the three-parameter fit.
+
 The loop order is that of :mod:`servotune.kernel.simulate` and of the runtime: at sample k the controller
 reads y[k], outputs u[k] (clipped to its actuator range), and the plant holds u[k] for one
 sample. The log must start from rest (y = 0, u = 0) with the controller in its initial state,
@@ -47,6 +55,10 @@ from servotune.kernel.plant import discretise
 from servotune.kernel.simulate import run_single_loop
 
 PARAMETERS = ("K", "T", "L")
+# χ²₁: the input offset is kept when N·ln(cost without / cost with) exceeds this (as the second
+# lag of servotune.sysid.p2d: overwhelming evidence, the residuals being coloured).
+INPUT_OFFSET_EVIDENCE = 25.0
+INPUT_OFFSET_RANGE_V = 5.0
 # Two-sided 95 % quantile of the normal distribution (the Gauss approximation's intervals).
 Z95 = 1.959963984540054
 
@@ -73,6 +85,12 @@ class ClosedLoopFit:
         Noise sequences simulated for the covariance.
     used_input : bool
         Whether the logged command was fitted too (see ``fit_closed_loop``).
+    input_offset_v : float
+        d, the fitted input offset [V] (0 when not fitted or not kept).
+    input_offset_std_v : float or None
+        Its standard deviation (None when not kept).
+    input_offset_statistic : float or None
+        N·ln(cost without d / cost with d), None when the offset was not tried.
     """
 
     model: FopdtModel
@@ -84,6 +102,9 @@ class ClosedLoopFit:
     iterations: int
     noise_draws: int
     used_input: bool = False
+    input_offset_v: float = 0.0
+    input_offset_std_v: float | None = None
+    input_offset_statistic: float | None = None
 
     @property
     def std(self) -> dict:
@@ -127,13 +148,13 @@ def simulate_loop(controller: Any, model: FopdtModel, r_v: np.ndarray) -> tuple[
     return _loop(controller, model, r, None)
 
 
-def _loop(controller: Any, model: FopdtModel, r: np.ndarray, noise_v: np.ndarray | None):
+def _loop(controller: Any, model: FopdtModel, r: np.ndarray, noise_v: np.ndarray | None, offset_v: float = 0.0):
     """(measured output y + v, clipped command u) when the controller reads y + v."""
     plant = discretise(model, controller.sample_time_s)
     y_out = np.empty(r.size)
     u_out = np.empty(r.size)
-    # The simulator's own single-plant loop, from rest, no load.
-    run_single_loop(controller, plant, r, np.zeros(r.size), noise_v, float(controller.u_min_v),
+    # The simulator's own single-plant loop, from rest; the input offset is a constant load.
+    run_single_loop(controller, plant, r, np.full(r.size, float(offset_v)), noise_v, float(controller.u_min_v),
                     float(controller.u_max_v), 0.0, 0.0, y_out, u_out)
     return (y_out if noise_v is None else y_out + noise_v), u_out
 
@@ -146,13 +167,18 @@ def _model(theta: np.ndarray) -> FopdtModel:
     return FopdtModel(float(theta[0]), float(theta[1]), float(theta[2]))
 
 
+def _offset(theta: np.ndarray) -> float:
+    return float(theta[3]) if theta.size > 3 else 0.0
+
+
 def _jacobian(signals, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, ts: float) -> np.ndarray:
     """Central differences of the simulated (weighted, stacked) signals; one-sided at a bound."""
     cols = []
-    for i in range(3):
+    for i in range(theta.size):
         # Steps well below the parameters' standard deviations but far above rounding: relative
-        # for K and T, a hundredth of a sample for L (the output is piecewise smooth in L).
-        h = 1e-4 * abs(theta[i]) if i < 2 else 1e-2 * ts
+        # for K and T, a hundredth of a sample for L (the output is piecewise smooth in L), 0.1 mV
+        # for the input offset.
+        h = 1e-4 * abs(theta[i]) if i < 2 else (1e-2 * ts if i == 2 else 1e-4)
         hi_t, lo_t = theta.copy(), theta.copy()
         hi_t[i] = min(theta[i] + h, upper[i])
         lo_t[i] = max(theta[i] - h, lower[i])
@@ -161,7 +187,7 @@ def _jacobian(signals, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, 
 
 
 def _covariances(controller: Any, model: FopdtModel, r: np.ndarray, jac: np.ndarray, residual: np.ndarray,
-                 weights: tuple, noise_draws: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+                 weights: tuple, noise_draws: int, seed: int, offset_v: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(closed-loop, Gauss) covariances of the weighted least-squares estimate; NaN if singular.
 
     At the truth the residual is the measurement noise as the loop passes it to the measured
@@ -185,14 +211,14 @@ def _covariances(controller: Any, model: FopdtModel, r: np.ndarray, jac: np.ndar
     w_y, w_u = weights
     res_y = residual[:n] / w_y  # back to volts
     sigma2_y = float(res_y @ res_y) / (n - p)
-    clean_y, clean_u = _loop(controller, model, r, None)
+    clean_y, clean_u = _loop(controller, model, r, None, offset_v)
     rng = np.random.default_rng(seed)
     # Of the measured residual's size, so the loop stays as near its noise-free path as it did.
     sigma_trial = math.sqrt(sigma2_y) if sigma2_y > 0 else 1e-6
     scores = np.empty((noise_draws, p))
     power = 0.0
     for i in range(noise_draws):
-        meas, u = _loop(controller, model, r, sigma_trial * rng.standard_normal(n))
+        meas, u = _loop(controller, model, r, sigma_trial * rng.standard_normal(n), offset_v)
         e = w_y * (meas - clean_y)
         if w_u is not None:
             e = np.concatenate([e, w_u * (u - clean_u)])
@@ -207,7 +233,7 @@ def _covariances(controller: Any, model: FopdtModel, r: np.ndarray, jac: np.ndar
 
 def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel | None = None,
                     noise_draws: int = 64, seed: int = 0, max_iter: int = 30,
-                    use_input: bool = True) -> ClosedLoopFit:
+                    use_input: bool = True, input_offset: str = "auto") -> ClosedLoopFit:
     """Identify K, T, L from a closed-loop log of a known controller (indirect output-error).
 
     Parameters
@@ -234,6 +260,9 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
         Fit the simulated command to ``u_v`` as well as the output to ``y_v``. In closed loop
         the output alone says little about K and T separately (a high-gain loop's response
         hardly depends on the plant); the command that holds each set-point says K directly.
+    input_offset : {"auto", "on", "off"}
+        Fit a constant input offset d too (see the module docstring): ``auto`` keeps it on
+        overwhelming evidence only.
 
     Returns
     -------
@@ -270,10 +299,12 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
         direct = fit_fopdt(t, np.asarray(u_v, dtype=float), y, initial_state="free")
         start = FopdtModel(abs(direct.gain) if direct.gain != 0 else 1.0, direct.time_constant_s,
                            direct.dead_time_s)
+    if input_offset not in ("auto", "on", "off"):
+        raise ValueError(f"input_offset must be auto, on or off, got {input_offset!r}")
     span = float(t[-1] - t[0])
-    lower = np.array([-np.inf, 0.1 * ts, 0.0])
-    upper = np.array([np.inf, 20.0 * span, 0.3 * span])
-    theta = np.clip(_theta(start), lower, upper)
+    lower = np.array([-np.inf, 0.1 * ts, 0.0, -INPUT_OFFSET_RANGE_V])
+    upper = np.array([np.inf, 20.0 * span, 0.3 * span, INPUT_OFFSET_RANGE_V])
+    theta = np.clip(_theta(start), lower[:3], upper[:3])
     theta[1] = max(theta[1], 0.1 * ts)
     u_meas = None if u_v is None else np.asarray(u_v, dtype=float)
     if u_meas is not None and u_meas.shape != y.shape:
@@ -291,9 +322,37 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
         data = np.concatenate([w_y * y, w_u * u_meas])
 
     def signals(th: np.ndarray) -> np.ndarray:
-        ys, us = _loop(controller, _model(th), r, None)
+        ys, us = _loop(controller, _model(th), r, None, _offset(th))
         return w_y * ys if w_u is None else np.concatenate([w_y * ys, w_u * us])
 
+    statistic = None
+    if input_offset != "on":
+        theta, res, cost, iterations = _refine(signals, data, theta, lower[:3], upper[:3], ts, max_iter)
+    if input_offset != "off":
+        start4 = np.append(theta, 0.0)
+        theta4, res4, cost4, it4 = _refine(signals, data, start4, lower, upper, ts, max_iter)
+        if input_offset == "on":
+            theta, res, cost, iterations = theta4, res4, cost4, it4
+        else:
+            statistic = float(data.size * math.log(cost / cost4)) if cost4 > 0 else math.inf
+            if statistic > INPUT_OFFSET_EVIDENCE:
+                theta, res, cost, iterations = theta4, res4, cost4, iterations + it4
+    model = _model(theta)
+    n = y.size
+    residual_y = res[:n] / w_y
+    jac = _jacobian(signals, theta, lower[:theta.size], upper[:theta.size], ts)
+    cov, gauss = _covariances(controller, model, r, jac, res, (w_y, w_u), noise_draws, seed, _offset(theta))
+    offset_std = None
+    if theta.size > 3 and np.isfinite(cov[3, 3]) and cov[3, 3] >= 0:
+        offset_std = float(math.sqrt(cov[3, 3]))
+    return ClosedLoopFit(model, cov[:3, :3], gauss[:3, :3], y - residual_y, residual_y, start, iterations,
+                         noise_draws, use_u, _offset(theta), offset_std, statistic)
+
+
+def _refine(signals, data: np.ndarray, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, ts: float,
+            max_iter: int) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Levenberg–Marquardt on the weighted residual ``data − signals(θ)``: (θ, residual, cost, iterations)."""
+    theta = np.clip(theta, lower, upper)
     res = data - signals(theta)
     cost = float(res @ res)
     lam = 1e-3
@@ -325,10 +384,4 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
             lam *= 4.0
         if not improved or converged:
             break
-    model = _model(theta)
-    n = y.size
-    residual_y = res[:n] / w_y
-    jac = _jacobian(signals, theta, lower, upper, ts)
-    cov, gauss = _covariances(controller, model, r, jac, res, (w_y, w_u), noise_draws, seed)
-    return ClosedLoopFit(model, cov, gauss, y - residual_y, residual_y, start, iterations, noise_draws,
-                         use_u)
+    return theta, res, cost, iterations
