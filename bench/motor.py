@@ -1,6 +1,6 @@
 """Benchmark: identification of seeded random physical CE110 motors (``servotune.kernel.motor``).
 
-    python3 bench/motor.py [--seeds N]
+    python3 bench/motor.py [--seeds N] [--autotune M]
 
 Motors: ``random_motor(seed)`` for seeds 1..N (default 20): Coulomb friction U(0, 0.4) V, static
 friction 1–1.3 times it, drive offset U(±50 mV), tacho filter U(0, 30 ms), ripple U(0, 2 %) at
@@ -17,11 +17,19 @@ For each motor, in the same run:
 - **Noise σ**: the white-noise reading of the settled levels (their standard deviation, ripple
   included: the baseline) and ``record_ripple``'s σ with the ripple removed, against the true
   0.5 RPM. The ratio is baseline error / ripple-removed error.
+
+With ``--autotune M`` the first M motors are also tuned by ``autotune`` (the sim backend with the
+motor as its plant, set-point 200 RPM, 0.5 RPM noise), and the final controller is run on the
+motor without noise: its true overshoot and steady-state error on each step of the profile
+(200, 400, 200 RPM), against the autotune's predicted overshoot (its design's, on the centre of
+its model box) and its measured one. The issue's targets: true overshoot <= 3 %, |predicted −
+true| <= 1.5 points, steady-state error <= 1 % + 2 RPM.
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
 
 import numpy as np
@@ -47,6 +55,7 @@ def step(plant: MotorPlant, lo: float, hi: float, seed: int):
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--autotune", type=int, default=0, metavar="M", help="also autotune the first M motors")
     args = parser.parse_args()
     stairs = StaircaseExperiment()
     u_s = stairs.input_v()
@@ -91,7 +100,41 @@ def main() -> int:
     print(f"noise sigma with the ripple removed:   worst error {clean_err:.3f} RPM  ratio {raw_err / clean_err:.0f}")
     print(f"pulses per revolution named:           {sum(r['pulses_named'] for r in rows)} of {n}, "
           f"{sum(not r['pulses_ok'] for r in rows)} wrong")
+    for seed in range(1, args.autotune + 1):
+        autotune_motor(seed)
     return 0
+
+
+def autotune_motor(seed: int) -> None:
+    """Autotune on random motor ``seed``; print its true, predicted and measured figures."""
+    from servotune.autotune import AutotuneSettings, autotune
+    from servotune.design.metrics import response_metrics
+    from servotune.kernel.controller_file import controller_from_dict
+    from servotune.kernel.motor import small_signal_fopdt
+    from servotune.kernel.simulate import simulate_closed_loop
+    from servotune.runtime.backends import SimBackend
+
+    motor = random_motor(seed)
+    settings = AutotuneSettings(setpoint_rpm=200.0)
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as out:
+        result = autotune(lambda i: SimBackend(motor, TS, noise_rpm=NOISE_RPM, seed=100 * seed + i), settings, out)
+    if result.final_index is None:
+        print(f"motor {seed}: no final controller ({result.stopped})")
+        return
+    final = result.iterations[result.final_index - 1]
+    controller = controller_from_dict(result.final_data)
+    profile = settings.profile()
+    truth = simulate_closed_loop(controller, motor, profile, u_min_v=-10.0, u_max_v=10.0)
+    steps = [m for m in response_metrics(truth, profile, small_signal_fopdt(motor), -10.0, 10.0)
+             if m.kind == "setpoint"]
+    true_os = max(m.overshoot_percent or 0.0 for m in steps)
+    ss = max(abs(m.steady_state_error_rpm or 0.0) - 0.01 * abs(m.to_rpm) for m in steps)
+    predicted = final.design.predicted["centre_overshoot_percent"]
+    print(f"motor {seed}: true overshoot {true_os:.2f} % (<= 3), predicted {predicted:.2f} % "
+          f"(|diff| {abs(predicted - true_os):.2f} <= 1.5), measured {final.overshoot_percent:.2f} %, "
+          f"steady-state error beyond 1 %: {ss:+.2f} RPM (<= 2); final K {final.fit_model.gain:.4f} vs "
+          f"{motor.moving_gain:.4f}; {time.perf_counter() - start:.0f} s")
 
 
 if __name__ == "__main__":
