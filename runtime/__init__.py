@@ -4,14 +4,15 @@ Numpy only on this path (``nidaqmx`` is imported lazily by the ``daq`` backend),
 needs neither the design stack nor a plotting library. Modules:
 
 ``controllers``  controllers from controller files; PIDNN online learning with guard rails
-``backends``     the ``Backend`` interface and the simulated FOPDT plant
+``backends``     the ``Backend`` interface and the simulated plant (any kernel ``Plant``)
 ``daq_backend``  the NI PCIe-6321 through ``nidaqmx``
 ``safety``       clamp and slew limit, sensor / wiring / controller checks, signal handling
 ``loop``         the fixed-rate loop on sample instants, and ``run`` (loop + live log)
 ``timing``       which sample instant a cycle belongs to; clocks; the Windows timer resolution
 ``log``          the run / experiment CSV log
 ``reference``    set-point files for ``servotune run --reference``
-``experiment``   open-loop step experiments for identification
+``experiment``   open-loop step and staircase experiments for identification
+``compensation`` dead-band and offset compensation (an inverse dead zone around a controller)
 
 The public API is ``__all__`` (``from servotune.runtime import run, SimBackend``); each name is
 imported from its module on first use, so importing the package stays numpy-only.

@@ -205,6 +205,27 @@ class ModelBox:
         return {"centre": self.centre.to_dict(), "intervals": {p: list(v) for p, v in self.intervals.items()}}
 
 
+# A closed-loop residual this much wider than white noise (servotune.sysid.ripple.structure_factor)
+# says the model misses part of the plant; below it (an FOPDT plant gives 1.0) nothing changes.
+STRUCTURE_FACTOR_MIN = 1.2
+
+
+def _structure_widened(ci95: dict, model: FopdtModel, residual_v, r_v, sample_time_s: float) -> dict:
+    """The closed-loop intervals widened by the residual's structure factor when it is clear.
+
+    The intervals treat the residual as the noise the loop passes on; a model that misses part of
+    the plant leaves more than that, and the box must not be narrowed below it.
+    """
+    from servotune.sysid.ripple import structure_factor
+
+    factor = structure_factor(r_v, residual_v, sample_time_s)
+    if factor <= STRUCTURE_FACTOR_MIN:
+        return ci95
+    centre = {"K": model.gain, "T": model.time_constant_s, "L": model.dead_time_s}
+    return {k: (centre[k] - factor * (centre[k] - lo), centre[k] + factor * (hi - centre[k]))
+            for k, (lo, hi) in ci95.items()}
+
+
 def widened_box(centre: FopdtModel, ci95: dict, margin: tuple) -> ModelBox:
     """The 95 % intervals ``ci95`` widened by ``margin`` × the centre value on each side.
 
@@ -734,6 +755,7 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
                                   noise_draws=settings.closed_loop_noise_draws)
             fit_model = fit.model
             fit_ci = {k: (float(lo), float(hi)) for k, (lo, hi) in fit.ci95.items()}
+            fit_ci = _structure_widened(fit_ci, fit.model, fit.residual_v, signals[1], settings.sample_time_s)
             if not (fit_model.gain > 0 and all(math.isfinite(v) for iv in fit_ci.values() for v in iv)):
                 raise ValueError("no finite intervals")
         except ValueError as exc:

@@ -310,3 +310,33 @@ def without_ripple(r_v, residual_v, sample_time_s: float) -> np.ndarray:
 
 def _mad(x: np.ndarray) -> float:
     return float(np.median(np.abs(x)))
+
+
+def structure_factor(r_v, residual_v, sample_time_s: float) -> float:
+    """How much more a residual holds than white noise: its σ over the white-noise σ (>= 1).
+
+    The white-noise σ is read from third differences (which all but cancel anything slow: a
+    structure the model misses shows at the frequencies of the response, not at Nyquist), the
+    residual's σ after :func:`without_ripple`. A well-specified fit gives about 1; a model that
+    misses part of the plant more. Intervals computed as if the residual were white noise are
+    too narrow by about this factor.
+
+    Parameters
+    ----------
+    r_v : array_like, shape (n,)
+        Set-point [V] (the segments for the ripple removal).
+    residual_v : array_like, shape (n,)
+        Logged output minus the model's [V].
+    sample_time_s : float
+        Ts [s].
+
+    Returns
+    -------
+    float
+    """
+    cleaned = without_ripple(r_v, residual_v, sample_time_s)
+    if cleaned.size < 8:
+        return 1.0
+    white = float(np.median(np.abs(np.diff(cleaned, 3))) / (0.6745 * math.sqrt(20.0)))
+    spread = float(np.std(cleaned))  # not a robust spread: a misfit is few samples, and it counts
+    return max(1.0, spread / white) if white > 0.0 else 1.0

@@ -1,7 +1,8 @@
 """The kernel beneath identification, design and the runtime: what all three share.
 
 ``model``            FopdtModel and P2dModel, units and plausibility limits
-``plant``            the exact ZOH discretisation of an FOPDT plant and its recursion
+``plant``            the Plant protocol; the exact ZOH discretisation of an FOPDT (and a P2D)
+``motor``            a physical CE110: armature, friction, drive, tacho, converters
 ``scenarios``        the paper's test scenarios (set-point steps, profile, load)
 ``contract``         the step contract every controller follows
 ``pid``, ``pidnn``   the control laws (PID; the 2-3-1 PID-neuron network and Shu's rule)

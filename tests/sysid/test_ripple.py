@@ -88,3 +88,16 @@ def test_a_closed_loop_residual_loses_its_ripple_and_keeps_an_excursion():
     np.testing.assert_array_equal(without_ripple(r, white, TS), white)  # no ripple: unchanged
     bump = white + np.where((k >= 800) & (k < 810), 0.05, 0.0)
     np.testing.assert_array_equal(without_ripple(r, bump, TS), bump)  # an excursion is no ripple
+
+
+def test_the_structure_factor_is_one_for_white_noise_and_grows_with_a_slow_misfit():
+    from servotune.sysid.ripple import structure_factor
+
+    rng = np.random.default_rng(4)
+    n = 1500
+    r = np.repeat([1.0, 2.0, 1.0], n // 3)
+    white = 0.0025 * rng.standard_normal(n)
+    assert structure_factor(r, white, TS) == pytest.approx(1.0, abs=0.1)
+    t = np.arange(n) * TS
+    misfit = 0.015 * np.exp(-((t - 5.5) / 0.8) ** 2)  # a slow bump the model misses, 15 mV
+    assert structure_factor(r, white + misfit, TS) > 1.2
