@@ -356,16 +356,19 @@ def _quantise(value: float, bits: int, range_v: float) -> float:
 
 
 class MotorState(NamedTuple):
-    """Armature current [A], speed [rad/s], angle [rad], tacho filter output [V], direction, inputs.
+    """Armature current [A], speed [rad/s], angle [rad], tacho filter outputs [V], direction, inputs.
 
-    ``direction`` is +1 or −1 while moving and 0 while stuck; ``u_hist`` holds the recent
-    commands (load included, quantised), newest last, for the drive delay.
+    ``tacho_v`` is the filter's output with the ripple (what the ADC converts), ``tacho_clean_v``
+    the same filter driven by g·ω alone (the noise- and ripple-free tacho). ``direction`` is +1
+    or −1 while moving and 0 while stuck; ``u_hist`` holds the recent commands (load included,
+    quantised), newest last, for the drive delay.
     """
 
     current_a: float
     speed_rad_s: float
     angle_rad: float
     tacho_v: float
+    tacho_clean_v: float
     direction: int
     u_hist: tuple
 
@@ -437,10 +440,11 @@ class MotorPlant:
         v = m._drive_voltage(uq)
         hist = (uq,) * (self._delay_samples + 2)
         if abs(v) <= m.coulomb_friction_v:
-            return MotorState(v / m.resistance_ohm, 0.0, 0.0, 0.0, 0, hist)
+            return MotorState(v / m.resistance_ohm, 0.0, 0.0, 0.0, 0.0, 0, hist)
         w = m.steady_speed_v(uq) / m.tacho_gain_v_per_rad_s
         i = (v - m.torque_constant_nm_per_a * w) / m.resistance_ohm
-        return MotorState(i, w, 0.0, m.tacho_gain_v_per_rad_s * w, 1 if w > 0 else -1, hist)
+        y = m.tacho_gain_v_per_rad_s * w
+        return MotorState(i, w, 0.0, y, y, 1 if w > 0 else -1, hist)
 
     def step(self, state: MotorState, u_v: float, load_v: float = 0.0) -> MotorState:
         """Hold the command ``u_v`` (plus the input-referred ``load_v``) for one sample.
@@ -472,7 +476,8 @@ class MotorPlant:
         tc, ts, c = self._coulomb_nm, self._static_nm, m.torque_constant_nm_per_a
         g, a_r, p = m.tacho_gain_v_per_rad_s, m.ripple_fraction, m.ripple_pulses_per_rev
         fdec = self._filter_decay
-        i, w, th, yf, s = state.current_a, state.speed_rad_s, state.angle_rad, state.tacho_v, state.direction
+        i, w, th, s = state.current_a, state.speed_rad_s, state.angle_rad, state.direction
+        yf, yc = state.tacho_v, state.tacho_clean_v
         for j in range(self.substeps):
             v = v_old if j < self._old_substeps else v_new
             if s == 0:
@@ -494,11 +499,13 @@ class MotorPlant:
                     s = (1 if torque > 0.0 else -1) if abs(torque) > ts else 0
             th += 0.5 * (w + w_new) * h
             w = w_new
-            raw = g * w * (1.0 + a_r * math.sin(p * th)) if a_r else g * w
+            clean = g * w
+            raw = clean * (1.0 + a_r * math.sin(p * th)) if a_r else clean
             yf = raw + (yf - raw) * fdec
+            yc = clean + (yc - clean) * fdec
         # Keep the angle bounded (only its phase matters for the ripple).
         th = math.fmod(th, 2.0 * math.pi)
-        return MotorState(i, w, th, yf, s, hist)
+        return MotorState(i, w, th, yf, yc, s, hist)
 
     def steady_input_v(self, y_v: float) -> float:
         """The constant command that holds the true speed at ``y_v`` [tacho V] on the moving branch.
@@ -522,7 +529,23 @@ class MotorPlant:
         return v / m.drive_gain - m.drive_offset_v
 
     def output_v(self, state: MotorState) -> float:
-        """The true speed in tacho volts, g·ω: no ripple, no filter, no noise.
+        """The true output: the noise- and ripple-free tacho (g·ω through the tacho's filter) [V].
+
+        What a run is judged on (the overshoot a designer means is the tacho's, without what
+        the sensor adds); :meth:`speed_v` is the shaft's own speed.
+
+        Parameters
+        ----------
+        state : MotorState
+
+        Returns
+        -------
+        float
+        """
+        return state.tacho_clean_v
+
+    def speed_v(self, state: MotorState) -> float:
+        """The shaft speed in tacho volts, g·ω (no filter, ripple or noise).
 
         Parameters
         ----------

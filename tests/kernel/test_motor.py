@@ -85,7 +85,11 @@ def test_stiction_sticks_from_rest_and_the_moving_motor_keeps_turning_in_between
     y_down, _ = simulate_open_loop(plant, down, u0_v=1.0)
     assert y_down[-1] == pytest.approx(0.946 * 0.02, abs=1e-4)  # still turning, at K·(0.23 − 0.21)
     y_in_band, _ = simulate_open_loop(plant, np.concatenate([np.full(300, 1.0), np.full(300, 0.1)]), u0_v=1.0)
-    assert y_in_band[-1] == 0.0  # inside the band it stops, and stays stopped
+    assert abs(y_in_band[-1]) < 1e-12  # inside the band it stops, and stays stopped (the filter decays)
+    plant_state = plant.initial_state(1.0)
+    for _ in range(300):
+        plant_state = plant.step(plant_state, 0.1)
+    assert plant_state.speed_rad_s == 0.0 and plant_state.direction == 0
     y_break, _ = simulate_open_loop(plant, np.full(300, 0.26 - motor.drive_offset_v), u0_v=0.0)
     assert y_break[-1] > 0.0
 
