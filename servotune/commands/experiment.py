@@ -164,6 +164,7 @@ def _levels(text: str | None) -> tuple:
 def handle_staircase(args) -> int:
     from servotune.commands.loop_options import check_range
     from servotune.kernel.errors import InputError
+    from servotune.kernel.model import FopdtModel
     from servotune.kernel.model_file import load_model, load_plant
     from servotune.runtime.backends import Backend, SimBackend
     from servotune.runtime.experiment import StaircaseExperiment, run_step_experiment
@@ -187,6 +188,7 @@ def handle_staircase(args) -> int:
     limits = safety_limits(args)
     priority = realtime_priority(args)
     backend: Backend
+    model: FopdtModel | None
     if args.backend == "sim":
         if not args.model:
             raise InputError("--backend sim needs --model MODEL.json (the plant to simulate)")

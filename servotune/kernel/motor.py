@@ -162,8 +162,8 @@ class Ce110Motor:
         for key, value in data.items():
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"motor parameter {key!r} must be a JSON number, got {value!r}")
-        values = {k: (int(v) if k in ("ripple_pulses_per_rev", "adc_bits", "dac_bits") and float(v).is_integer()
-                      else float(v)) for k, v in data.items()}
+        values: dict = {k: (int(v) if k in ("ripple_pulses_per_rev", "adc_bits", "dac_bits") and float(v).is_integer()
+                            else float(v)) for k, v in data.items()}
         return cls(**values)
 
     @property
