@@ -109,7 +109,7 @@ def identify_p2d(t_s, u_v, y_v, converter_range_v: float = 10.0, dead_time_max_s
                      "the FOPDT (p1d) model is enough for this record")
     if fit.equal_lags:
         notes.append("the two lags are equal within what the data tell apart: fitted with T1 = T2")
-    notes.append("design and simulation use the " + HALF_RULE)
+    notes.append("design and validate use the " + HALF_RULE + "; simulate and the sim backend run the P2D itself")
     report = {
         "structure": "p2d", **equivalent.to_dict(), "offset": fit.offset_v, "fit_percent": fp,
         "std": {"K": fit.std.get("K"), "offset": fit.std.get("offset")},
