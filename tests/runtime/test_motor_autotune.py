@@ -1,0 +1,32 @@
+"""The autotune with a physical motor as its plant (slow: a whole autotune)."""
+
+import pytest
+
+from servotune.autotune import AutotuneSettings, autotune
+from servotune.design.metrics import response_metrics
+from servotune.kernel.controller_file import controller_from_dict
+from servotune.kernel.motor import random_motor, small_signal_fopdt
+from servotune.kernel.simulate import simulate_closed_loop
+from servotune.runtime.backends import SimBackend
+
+TS = 0.01
+
+
+@pytest.mark.slow
+def test_autotune_on_a_random_motor_meets_the_issues_targets(tmp_path):
+    motor = random_motor(4)  # 0.38 V of friction, +48 mV offset, 2 ms filter, 1.2 % ripple
+    settings = AutotuneSettings(setpoint_rpm=200.0)
+    result = autotune(lambda i: SimBackend(motor, TS, noise_rpm=0.5, seed=400 + i), settings, tmp_path)
+    assert result.final_index is not None
+    final = result.iterations[result.final_index - 1]
+    # the closed-loop fit's input offset takes the dead band: K is the moving gain
+    assert final.fit_model.gain == pytest.approx(motor.moving_gain, rel=0.02)
+    profile = settings.profile()
+    truth = simulate_closed_loop(controller_from_dict(result.final_data), motor, profile)
+    steps = [m for m in response_metrics(truth, profile, small_signal_fopdt(motor), -10.0, 10.0)
+             if m.kind == "setpoint"]
+    true_os = max(m.overshoot_percent or 0.0 for m in steps)
+    assert true_os <= 3.0
+    assert abs(final.design.predicted["centre_overshoot_percent"] - true_os) <= 1.5
+    for m in steps:
+        assert abs(m.steady_state_error_rpm) <= 0.01 * abs(m.to_rpm) + 2.0
