@@ -133,7 +133,7 @@ def autotune_motor(seed: int) -> None:
     predicted = final.design.predicted["centre_overshoot_percent"]
     print(f"motor {seed}: true overshoot {true_os:.2f} % (<= 3), predicted {predicted:.2f} % "
           f"(|diff| {abs(predicted - true_os):.2f} <= 1.5), measured {final.overshoot_percent:.2f} %, "
-          f"steady-state error beyond 1 %: {ss:+.2f} RPM (<= 2); final K {final.fit_model.gain:.4f} vs "
+          f"max(|e| - 1 % of r) {ss:+.2f} RPM (<= 2); final K {final.fit_model.gain:.4f} vs "
           f"{motor.moving_gain:.4f}; {time.perf_counter() - start:.0f} s")
 
 
