@@ -73,9 +73,9 @@ DEFAULT_STAIRCASE_V = (0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 2.5, 2.0, 1.5, 1
 
 
 # A motor in its dead band does not answer the levels near zero: with stiction it can stand still
-# from +0.25 V down to about -0.6 V. The sensor check (servotune.runtime.safety) of a staircase
-# therefore waits for a 1 V move of the command before it calls a still reading a dead sensor; the
-# levels beyond still catch an unplugged tacho within a few levels.
+# from +0.25 V down to about -0.6 V. The loop's sensor check (servotune.runtime.safety) of a
+# staircase therefore waits for a 1 V move of the command before it calls a still reading a dead
+# sensor, and the staircase adds its own check on the large levels (StaircaseSchedule).
 STAIRCASE_RESPONSE_DU_V = 1.0
 
 
@@ -148,6 +148,53 @@ class OpenLoopSchedule:
         return u, ScheduleState(k + 1)
 
 
+# The staircase's own dead-sensor check: a command this far from zero turns any CE110 (friction
+# up to 0.4 V, stiction 1.3 times it, offset 50 mV: below 0.6 V), so a reading that stays under
+# SENSOR_DEAD_V (10 RPM) for SENSOR_DEAD_SAMPLES samples in a row while it is held is a dead tacho.
+SENSOR_CHECK_MIN_V = 1.5
+SENSOR_DEAD_V = 0.05
+SENSOR_DEAD_SAMPLES = 100
+
+
+class SensorNotResponding(RuntimeError):
+    """The staircase's reading stayed at zero while the command was far outside any dead band."""
+
+
+class StaircaseState(NamedTuple):
+    k: int
+    still: int  # samples in a row of a large command with a reading at zero
+
+
+@dataclass(frozen=True)
+class StaircaseSchedule:
+    """The staircase's inputs on the step contract, with a dead-sensor check of its own.
+
+    The loop's sensor check waits for a 1 V move in a staircase (``STAIRCASE_RESPONSE_DU_V``);
+    this one stops the run (an exception: the loop writes 0 V) when the command has been at
+    ``SENSOR_CHECK_MIN_V`` or more for ``SENSOR_DEAD_SAMPLES`` samples while the reading stayed
+    within ``SENSOR_DEAD_V`` of zero.
+    """
+
+    u_v: tuple
+    sample_time_s: float
+    u_min_v: float = -10.0
+    u_max_v: float = 10.0
+
+    def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> StaircaseState:  # noqa: ARG002
+        return StaircaseState(0, 0)
+
+    def step(self, state: StaircaseState, r: Any, y: Any) -> tuple[float, StaircaseState]:  # noqa: ARG002
+        k = state.k
+        u = self.u_v[k] if k < len(self.u_v) else 0.0
+        held = k > 0 and abs(self.u_v[min(k, len(self.u_v)) - 1]) >= SENSOR_CHECK_MIN_V
+        still = state.still + 1 if held and abs(float(y)) < SENSOR_DEAD_V else 0
+        if still >= SENSOR_DEAD_SAMPLES:
+            raise SensorNotResponding(
+                f"sensor not responding: the command was {self.u_v[k - 1]:g} V for {still} samples while the "
+                f"reading stayed within ±{SENSOR_DEAD_V:g} V of 0 (tacho disconnected, or the drive off)")
+        return u, StaircaseState(k + 1, still)
+
+
 def run_step_experiment(experiment: StepExperiment | StaircaseExperiment, backend: Any, log_path=None,
                         realtime: bool = False, limits: SafetyLimits = SafetyLimits(),
                         clock: Any = None) -> RunResult:
@@ -189,7 +236,8 @@ def run_step_experiment(experiment: StepExperiment | StaircaseExperiment, backen
     if u.min() < limits.u_min_v or u.max() > limits.u_max_v:
         raise ValueError(f"the schedule from {u.min():g} V to {u.max():g} V leaves the actuator range "
                          f"[{limits.u_min_v}, {limits.u_max_v}] V")
-    schedule = OpenLoopSchedule(tuple(float(v) for v in u), experiment.sample_time_s, limits.u_min_v, limits.u_max_v)
+    kind = StaircaseSchedule if isinstance(experiment, StaircaseExperiment) else OpenLoopSchedule
+    schedule = kind(tuple(float(v) for v in u), experiment.sample_time_s, limits.u_min_v, limits.u_max_v)
     # A settled simulated plant has been at the first input all along; the rig's card starts at 0 V.
     u0 = experiment.initial_v if getattr(backend, "name", "") == "sim" else 0.0
     return run(schedule, backend, u, LoopSettings(experiment.sample_time_s, realtime), limits, log_path, u0_v=u0,

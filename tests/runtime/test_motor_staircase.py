@@ -62,3 +62,32 @@ def test_simulate_and_run_take_a_motor_file(motor_file, tmp_path, capsys):
                  "-o", str(log), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["ended"] == "completed" and log.exists()
+
+
+def test_a_dead_tacho_still_stops_the_staircase_at_zero_volts():
+    from servotune.kernel.model import PAPER_MODEL
+    from servotune.kernel.plant import FopdtPlant
+    from servotune.runtime.backends import SimBackend
+    from servotune.runtime.experiment import StaircaseExperiment, run_step_experiment
+
+    class Unplugged(FopdtPlant):
+        def measure(self, state, noise_v=0.0):
+            return 0.0012 + noise_v  # the ADC's offset, whatever the motor does
+
+    backend = SimBackend(Unplugged(PAPER_MODEL, 0.01), 0.01, noise_rpm=0.5)
+    result = run_step_experiment(StaircaseExperiment(), backend)
+    assert result.ended != "completed" and "sensor not responding" in result.reason
+    # caught on the first level at 1.5 V (from 12 s), within its first 1 s
+    assert 12.0 < result.t_s[-1] < 13.2
+    assert backend.writes[-1] == 0.0
+
+
+def test_the_staircase_check_does_not_trip_on_random_motors_in_their_dead_band():
+    from servotune.kernel.motor import MotorPlant
+    from servotune.runtime.backends import SimBackend
+    from servotune.runtime.experiment import StaircaseExperiment, run_step_experiment
+
+    for seed in (1, 4, 9, 13):  # the largest friction among the seeds 1-20 (up to 0.38 V)
+        result = run_step_experiment(StaircaseExperiment(), SimBackend(MotorPlant(random_motor(seed), 0.01), 0.01,
+                                                                       noise_rpm=0.5))
+        assert result.ended == "completed", (seed, result.reason)
