@@ -1,4 +1,4 @@
-"""The controller kinds a controller file can hold, and what each one needs: one entry per kind.
+"""The controller kinds a controller file can hold, and the plant kinds a model file can: one entry per kind.
 
 A kind is the ``kind`` key of a controller file (``"pid"``, ``"pidnn"``). Its ``ControllerKind``
 entry says, in one place, how the kind is written to and read from a file, which variables it
@@ -22,11 +22,14 @@ import numpy as np
 
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
+from servotune.kernel.model import FopdtModel
+from servotune.kernel.motor import MOTOR_KIND, Ce110Motor, small_signal_fopdt
 from servotune.kernel.pid import ANTI_WINDUP, FORMS, PidController
 from servotune.kernel.pidnn import PidnnController
 
-__all__ = ["MAGNITUDE_MAX", "PID", "PIDNN", "Common", "ControllerKind", "file_number", "is_learnable", "kind_named",
-           "kind_names", "kind_of", "register_kind", "unregister_kind"]
+__all__ = ["FOPDT_PLANT", "MAGNITUDE_MAX", "MOTOR_PLANT", "PID", "PIDNN", "Common", "ControllerKind", "PlantKind",
+           "file_number", "is_learnable", "kind_named", "kind_names", "kind_of", "plant_kind_named", "plant_kind_names",
+           "plant_kind_of", "register_kind", "register_plant_kind", "unregister_kind"]
 
 # Gains, weights and scales beyond this are a corrupt file, and would overflow a simulation.
 MAGNITUDE_MAX = 1e9
@@ -352,3 +355,107 @@ PIDNN = register_kind(ControllerKind(
     file_keys=("kind", "input_weights", "output_weights", "y_scale_v", "u_scale_v"),
     parameters_key="weights", parameters=_pidnn_parameters, mat_variables=_pidnn_mat,
     inverted=_pidnn_inverted, scaling_note=_pidnn_scaling, learnable=True, has_form=False))
+
+
+# --- Plant kinds ---------------------------------------------------------------------------------
+# A model file's ``kind`` (absent: fopdt) says which plant it holds. Each entry says how the plant
+# is read from the file's object and what its small-signal FOPDT is (the model the model-based
+# stages use), so a new plant kind is one register_plant_kind call.
+
+
+@dataclass(frozen=True)
+class PlantKind:
+    """A plant a model file can hold.
+
+    Attributes
+    ----------
+    name : str
+        The file's ``kind`` value.
+    type : type
+        The plant model's class.
+    from_dict : callable
+        ``from_dict(data) -> plant``: the plant from the file's whole object (``ValueError`` if
+        invalid).
+    small_signal : callable
+        ``small_signal(plant) -> FopdtModel``: the FOPDT the model-based stages use.
+    """
+
+    name: str
+    type: type
+    from_dict: Callable[[dict], Any]
+    small_signal: Callable[[Any], FopdtModel]
+
+
+_PLANT_KINDS: dict[str, PlantKind] = {}
+
+
+def register_plant_kind(kind: PlantKind) -> PlantKind:
+    """Add ``kind`` to the plant registry (a name registered twice is an error).
+
+    Parameters
+    ----------
+    kind : PlantKind
+
+    Returns
+    -------
+    PlantKind
+    """
+    if kind.name in _PLANT_KINDS:
+        raise ValueError(f"plant kind {kind.name!r} is registered already")
+    _PLANT_KINDS[kind.name] = kind
+    return kind
+
+
+def plant_kind_names() -> tuple[str, ...]:
+    """The registered plant kinds' names, in registration order.
+
+    Returns
+    -------
+    tuple of str
+    """
+    return tuple(_PLANT_KINDS)
+
+
+def plant_kind_named(name: Any, where: str = "model") -> PlantKind:
+    """The plant kind called ``name`` (a model file's ``kind``), or ``InputError``.
+
+    Parameters
+    ----------
+    name : object
+        The ``kind`` value read from a file.
+    where : str
+        The file named in the error message.
+
+    Returns
+    -------
+    PlantKind
+    """
+    if not isinstance(name, str) or name not in _PLANT_KINDS:
+        raise InputError(f"{where}: 'kind' must be one of {', '.join(plant_kind_names())}, got {name!r}")
+    return _PLANT_KINDS[name]
+
+
+def plant_kind_of(plant: Any) -> PlantKind:
+    """The kind of a plant model (its exact class), or ``TypeError``.
+
+    Parameters
+    ----------
+    plant : object
+        A plant model of a registered class.
+
+    Returns
+    -------
+    PlantKind
+    """
+    for kind in _PLANT_KINDS.values():
+        if type(plant) is kind.type:
+            return kind
+    raise TypeError(f"{type(plant).__name__} is not a registered plant kind")
+
+
+FOPDT_PLANT = register_plant_kind(PlantKind("fopdt", FopdtModel, FopdtModel.from_dict, lambda model: model))
+def _motor_from_file(data: dict) -> Ce110Motor:
+    return Ce110Motor.from_dict(data.get("motor"))  # type: ignore[arg-type]
+
+
+MOTOR_PLANT = register_plant_kind(PlantKind(MOTOR_KIND, Ce110Motor, _motor_from_file, small_signal_fopdt))

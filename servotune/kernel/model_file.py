@@ -21,15 +21,14 @@ from collections.abc import Callable
 
 from servotune.kernel.errors import InputError
 from servotune.kernel.jsonfile import read_json, write_json
+from servotune.kernel.kinds import plant_kind_named, plant_kind_of
 from servotune.kernel.model import FopdtModel, P2dModel, check_plausible
-from servotune.kernel.motor import MOTOR_KIND, Ce110Motor, small_signal_fopdt
+from servotune.kernel.motor import Ce110Motor
 
 MODEL_SCHEMA = "servotune.model/1"
 # ``structure``: p1d (FOPDT, also when the key is absent) or p2d (two lags; then ``K``, ``T``, ``L``
 # hold its FOPDT equivalent by the half rule, and ``p2d`` the model itself: see servotune.sysid.identify_p2d).
 STRUCTURES = ("p1d", "p2d")
-# The plants a model file can hold (its ``kind``; absent: fopdt).
-PLANT_KINDS = ("fopdt", MOTOR_KIND)
 
 
 def load_model_file(path: str | os.PathLike, sample_time_s: float = 0.01, allow_negative_gain: bool = False,
@@ -63,11 +62,9 @@ def load_model_file(path: str | os.PathLike, sample_time_s: float = 0.01, allow_
         A missing or malformed file, an implausible model, or a bad ``structure``/``ci95``.
     """
     data = read_json(path, MODEL_SCHEMA)
-    kind = data.get("kind", "fopdt")
-    if kind not in PLANT_KINDS:
-        raise InputError(f"{path}: 'kind' must be one of {', '.join(PLANT_KINDS)}, got {kind!r}")
-    if kind == MOTOR_KIND:
-        data = {**data, **_motor_small_signal(path, data)}
+    kind = plant_kind_named(data.get("kind", "fopdt"), str(path))  # servotune.kernel.kinds
+    if kind.name != "fopdt":
+        data = {**data, **_small_signal(path, data, kind)}
     try:
         model = FopdtModel.from_dict(data)
         for text in check_plausible(model, sample_time_s, allow_negative_gain):
@@ -96,18 +93,18 @@ def _is_interval(value) -> bool:
             and value[0] <= value[1])
 
 
-def _motor_small_signal(path, data: dict) -> dict:
-    """The K, T, L of a motor file: its small-signal FOPDT, which stored values must agree with."""
+def _small_signal(path, data: dict, kind) -> dict:
+    """The K, T, L of a plant file: its small-signal FOPDT, which stored values must agree with."""
     try:
-        motor = Ce110Motor.from_dict(data.get("motor"))  # type: ignore[arg-type]
+        plant = kind.from_dict(data)
     except (ValueError, TypeError) as exc:
-        raise InputError(f"{path}: 'motor': {exc}") from None
-    small = small_signal_fopdt(motor).to_dict()
+        raise InputError(f"{path}: {kind.name} plant: {exc}") from None
+    small = kind.small_signal(plant).to_dict()
     for key, value in small.items():
         stored = data.get(key)
         if stored is not None and not (isinstance(stored, (int, float)) and abs(stored - value) <= 1e-6 * abs(value)):
             raise InputError(f"{path}: '{key}' = {stored!r} is not the motor's small-signal value {value:.6g}; "
-                             "remove it or write the file with servotune.kernel.model_file.write_motor_file")
+                             "remove it or rewrite the file (servotune motor)")
     return small
 
 
@@ -135,8 +132,9 @@ def load_plant(path: str | os.PathLike, sample_time_s: float = 0.01, allow_negat
         The FOPDT (a motor's small-signal one) for the model-based parts.
     """
     model, data = load_model_file(path, sample_time_s, allow_negative_gain, warn)
-    if data.get("kind") == MOTOR_KIND:
-        return Ce110Motor.from_dict(data["motor"]), model
+    kind = plant_kind_named(data.get("kind", "fopdt"), str(path))
+    if kind.name != "fopdt":
+        return kind.from_dict(data), model
     if data.get("structure") == "p2d":
         return P2dModel.from_dict(data["p2d"]), model
     return model, model
@@ -153,9 +151,7 @@ def plant_kind(plant: FopdtModel | P2dModel | Ce110Motor) -> str:
     -------
     str
     """
-    if isinstance(plant, Ce110Motor):
-        return MOTOR_KIND
-    return "p2d" if isinstance(plant, P2dModel) else "fopdt"
+    return "p2d" if isinstance(plant, P2dModel) else plant_kind_of(plant).name
 
 
 def write_motor_file(path: str | os.PathLike, motor: Ce110Motor, extra: dict | None = None) -> None:
@@ -170,7 +166,8 @@ def write_motor_file(path: str | os.PathLike, motor: Ce110Motor, extra: dict | N
     extra : dict, optional
         Provenance keys to add (``note``, ``seed`` …).
     """
-    data = {"kind": MOTOR_KIND, **small_signal_fopdt(motor).to_dict(), "motor": motor.to_dict(), **(extra or {})}
+    kind = plant_kind_of(motor)
+    data = {"kind": kind.name, **kind.small_signal(motor).to_dict(), "motor": motor.to_dict(), **(extra or {})}
     write_json(path, data, MODEL_SCHEMA)
 
 

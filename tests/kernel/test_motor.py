@@ -209,3 +209,15 @@ def test_invalid_parameters_raise_value_error():
         Ce110Motor(ripple_fraction=1.5)
     with pytest.raises(ValueError, match="finite"):
         Ce110Motor(inertia_kg_m2=float("nan"))
+
+
+def test_plant_kinds_are_a_registry():
+    from servotune.kernel.kinds import MOTOR_PLANT, PlantKind, plant_kind_names, plant_kind_of, register_plant_kind
+
+    assert plant_kind_names() == ("fopdt", "ce110-motor")
+    assert plant_kind_of(DEFAULT_MOTOR) is MOTOR_PLANT
+    assert plant_kind_of(PAPER_MODEL).name == "fopdt"
+    with pytest.raises(ValueError, match="registered already"):
+        register_plant_kind(PlantKind("ce110-motor", Ce110Motor, MOTOR_PLANT.from_dict, MOTOR_PLANT.small_signal))
+    with pytest.raises(TypeError, match="not a registered plant kind"):
+        plant_kind_of(object())
