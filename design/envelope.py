@@ -556,7 +556,8 @@ def parse_steps(text: str) -> list[tuple[float, float]]:
 
 
 def simulate_steps(controller, model: FopdtModel, steps: Sequence[tuple[float, float]],
-                   targets: EnvelopeTargets = EnvelopeTargets(), segment_s: float = SEGMENT_S) -> list[StepResult]:
+                   targets: EnvelopeTargets = EnvelopeTargets(), segment_s: float = SEGMENT_S,
+                   plant=None) -> list[StepResult]:
     """Each (from, to) step [RPM] from the steady state at ``from``, judged against ``targets``.
 
     Parameters
@@ -568,6 +569,9 @@ def simulate_steps(controller, model: FopdtModel, steps: Sequence[tuple[float, f
     targets : EnvelopeTargets
     segment_s : float
         How long each step is watched [s].
+    plant : optional
+        What is simulated (a physical motor, a P2D: :mod:`servotune.kernel.plant`); default ``model``.
+        The held-input limit is always ``model``'s.
 
     Returns
     -------
@@ -577,7 +581,7 @@ def simulate_steps(controller, model: FopdtModel, steps: Sequence[tuple[float, f
     lo, hi, ts = controller.u_min_v, controller.u_max_v, controller.sample_time_s
     for a, b in steps:
         scenario = Scenario("steps", segment_s, ((0.0, b),))
-        res = simulate_closed_loop(controller, model, scenario, u_min_v=lo, u_max_v=hi,
+        res = simulate_closed_loop(controller, model if plant is None else plant, scenario, u_min_v=lo, u_max_v=hi,
                                    initial_output_v=a / RPM_PER_VOLT)
         out.append(_judge_one(0, EnvelopeStep(a, b, "given"), res.t_s, res.y_v, model, targets, ts, lo, hi))
     return out

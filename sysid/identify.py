@@ -25,6 +25,8 @@ from servotune.kernel.model import FopdtModel
 from servotune.kernel.model_file import load_model_file, write_model_file
 from servotune.sysid import diagnostics
 from servotune.sysid.response import fopdt_response
+from servotune.sysid.ripple import residual_ripple
+from servotune.sysid.static_curve import dead_band_start
 
 METHODS = ("lsq", "smith", "sk", "tangent", "area")
 # The P2D check runs when the FOPDT residuals are this correlated (white noise: lag-1 ≈ 0 and the
@@ -321,12 +323,16 @@ def identify(t_s, u_v, y_v, method: str = "lsq", converter_range_v: float = 10.0
               diagnostics.negative_gain(model),
               diagnostics.unsettled_record(t, u, model),
               diagnostics.poor_fit(fp),
+              dead_band_start(t, u, y),
               diagnostics.unidentifiable(std),
               diagnostics.correlated_residuals(residuals["low_frequency_variance_ratio"],
                                                residuals["rms_v"], float(np.std(y)))):
         if w:
             warnings.append(w)
     extra = {**extra, "sample_time_s": float(np.median(np.diff(t)))}
+    ripple = residual_ripple(t, u, y - fitted)  # the white-noise σ with a periodic ripple taken out
+    if ripple is not None:
+        extra["noise"] = ripple
     # A second lag leaves slow, correlated residuals; white ones need no P2D fit to rule it out.
     if (check_second_lag and method == "lsq" and extra.get("initial_state") == "settled"
             and (residuals["autocorrelation_lag1"] > SECOND_LAG_LAG1

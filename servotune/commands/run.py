@@ -248,7 +248,7 @@ def _plan(args):
     """Everything a run needs, validated before anything moves: (controller, data, model, ...)."""
     from servotune.commands.loop_options import check_range
     from servotune.kernel.errors import InputError
-    from servotune.kernel.model_file import load_model
+    from servotune.kernel.model_file import load_plant
     from servotune.run_setup import designed_model, learning_controller, run_signals
     from servotune.runtime.controllers import load_controller
 
@@ -266,11 +266,12 @@ def _plan(args):
     if args.duration is not None:
         check_duration(args.duration, ts)
     model, model_source = None, None
+    plant = None  # the file's own plant (a physical motor, a P2D) for the sim backend
     if args.model:
         designed_negative = isinstance(data.get("model"), dict) and isinstance(data["model"].get("K"), (int, float)) \
             and data["model"]["K"] < 0  # a controller designed for a reverse-acting plant
-        model = load_model(args.model, ts, args.allow_negative_gain or designed_negative,
-                           warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
+        plant, model = load_plant(args.model, ts, args.allow_negative_gain or designed_negative,
+                                  warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
         model_source = args.model
     else:
         model = designed_model(data, args.controller)
@@ -286,8 +287,14 @@ def _plan(args):
     signals = run_signals(ts, args.scenario, args.load, args.duration, args.reference, check_duration)
     controller_run = (learning_controller(controller, data, args.controller, args.learning_rule, args.learning_rate)
                       if args.learn else controller)
+    if data.get("compensation") is not None:
+        from servotune.runtime.compensation import compensated_from_file
+
+        if args.learn:
+            raise InputError(f"{args.controller} has a dead-band compensation; online learning does not take one")
+        controller_run = compensated_from_file(controller_run, data, args.controller)
     return (controller, data, controller_run, model, model_source, signals.scenario, signals.reference_v,
-            signals.load_v)
+            signals.load_v, model if plant is None else plant)
 
 
 def handle(args) -> int:
@@ -298,7 +305,7 @@ def handle(args) -> int:
     from servotune.runtime.safety import check_setpoints_holdable, effective_clamp
     from servotune.runtime.timing import WindowsTimerResolution
 
-    controller, data, controller_run, model, model_source, scenario, reference, load = _plan(args)
+    controller, data, controller_run, model, model_source, scenario, reference, load, plant = _plan(args)
     limits = safety_limits(args)
     priority = realtime_priority(args)
     ts = controller.sample_time_s
@@ -331,7 +338,7 @@ def handle(args) -> int:
     sys.stderr.flush()
     backend: Backend
     if args.backend == "sim":
-        backend = SimBackend(model, ts, load_v=load, noise_rpm=args.noise, seed=args.seed)
+        backend = SimBackend(plant, ts, load_v=load, noise_rpm=args.noise, seed=args.seed)
         realtime = args.realtime
     else:
         backend = daq_backend(args, ts)
@@ -346,13 +353,14 @@ def handle(args) -> int:
         raise InputError(str(exc)) from None
 
     summary = {"controller": args.controller, "kind": data.get("kind"), "method": data.get("method"),
+               "compensation": data.get("compensation"),
                "backend": args.backend, "log": str(log_path),
                "model": None if model is None else {**model.to_dict(), "source": model_source},
                "scenario": None if scenario is None else scenario.name, "priority": priority.note,
                "clamp_v": [clamp.u_min_v, clamp.u_max_v], "timer": timer.note,
                "watchdog": getattr(backend, "watchdog_note", None), **result.summary()}
     summary["segments"] = _metrics(result, scenario, model, controller)
-    if controller_run is not controller and result.final_state is not None:  # a learning wrapper (either rule)
+    if args.learn and result.final_state is not None:  # a learning wrapper (either rule)
         import numpy as np
 
         lo, hi = controller_run.weight_bounds

@@ -64,7 +64,7 @@ def run(args) -> int:
     from servotune.design.metrics import response_metrics
     from servotune.kernel.controller_file import load_controller_file
     from servotune.kernel.errors import InputError
-    from servotune.kernel.model_file import load_model
+    from servotune.kernel.model_file import load_plant, plant_kind
     from servotune.kernel.scenarios import DEFAULT_LOAD_V, make_scenario
     from servotune.kernel.simulate import simulate_closed_loop
 
@@ -97,23 +97,28 @@ def run(args) -> int:
 
     guard_outputs([args.model, args.controller, args.reference], [args.plot])
     ctrl, data = load_controller_file(args.controller)
-    model = load_model(args.model, ctrl.sample_time_s, args.allow_negative_gain,
-                       warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
+    from servotune.runtime.compensation import compensated_from_file
+
+    ctrl = compensated_from_file(ctrl, data, args.controller)  # a dead-band compensation is simulated too
+    # The plant simulated is the file's own (a physical motor, a P2D); the bounds and metrics use its FOPDT.
+    plant, model = load_plant(args.model, ctrl.sample_time_s, args.allow_negative_gain,
+                              warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
     if args.steps is not None:
-        return _run_steps(args, ctrl, data, model)
+        return _run_steps(args, ctrl, data, model, plant)
     load_v = DEFAULT_LOAD_V if args.load is None else args.load
     if args.reference is not None:
         scenario = _reference_signals(args.reference, ctrl.sample_time_s, args.duration)
         args.scenario = "reference"
     else:
         scenario = make_scenario(args.scenario, load_v=load_v)
-    res = simulate_closed_loop(ctrl, model, scenario, u_min_v=ctrl.u_min_v, u_max_v=ctrl.u_max_v,
+    res = simulate_closed_loop(ctrl, plant, scenario, u_min_v=ctrl.u_min_v, u_max_v=ctrl.u_max_v,
                                noise_rpm=args.noise, seed=args.seed or 0)
     segments = response_metrics(res, scenario, model, ctrl.u_min_v, ctrl.u_max_v)
     out = {
-        "scenario": args.scenario, "model": model.to_dict(), "method": data.get("method"),
+        "scenario": args.scenario, "model": model.to_dict(), "plant": plant_kind(plant),
+        "method": data.get("method"),
         "kind": data.get("kind"), "sample_time_s": ctrl.sample_time_s, "u_min_v": ctrl.u_min_v,
-        "u_max_v": ctrl.u_max_v, "noise_rpm": args.noise,
+        "u_max_v": ctrl.u_max_v, "noise_rpm": args.noise, "compensation": data.get("compensation"),
         "load_v": load_v if args.scenario == "load" else 0.0,
         "segments": [m.to_dict() for m in segments],
         "margins": _margins(ctrl, model),
@@ -175,7 +180,7 @@ def _reference_signals(path: str, sample_time_s: float, duration_s: float | None
     return scenario
 
 
-def _run_steps(args, ctrl, data: dict, model) -> int:
+def _run_steps(args, ctrl, data: dict, model, plant=None) -> int:
     from servotune.design.envelope import EnvelopeTargets, parse_steps, simulate_steps
     from servotune.kernel.errors import InputError
     from servotune.kernel.model import RPM_PER_VOLT
@@ -187,7 +192,7 @@ def _run_steps(args, ctrl, data: dict, model) -> int:
                 raise InputError(f"--steps: {v:g} RPM cannot be held with u in [{ctrl.u_min_v:g}, {ctrl.u_max_v:g}] V "
                                  f"on this model (K {model.gain:g})")
     targets = EnvelopeTargets()
-    results = simulate_steps(ctrl, model, steps, targets)
+    results = simulate_steps(ctrl, model, steps, targets, plant=plant)
     rows = [{"from_rpm": s.from_rpm, "to_rpm": s.to_rpm, "overshoot_percent": s.overshoot_percent,
              "settling_time_s": s.settling_time_s, "held_input_limit_s": s.limit_s, "settle_by_s": s.settle_by_s,
              "steady_state_error_rpm": s.steady_state_error_rpm, "sse_allowed_rpm": s.sse_allowed_rpm,
