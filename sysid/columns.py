@@ -6,8 +6,9 @@ Used by every loader (CSV, .mat, TDMS). A column is chosen, in this order:
    without regard to case, the last part of a ``group/channel`` or ``struct.field`` path, or a
    0-based index;
 2. by its name, compared with the synonyms of each role in English, German, Spanish, French and
-   Vietnamese (accents, case, units in brackets and punctuation ignored: ``Zeit [s]``,
-   ``Geschwindigkeit (U/min)``, ``thời gian``, ``tốc độ``);
+   Vietnamese, and the common lab names (TCLab's ``Q1``/``T1``, ``PWM``, ``duty``, ``heater``,
+   ``temp``), accents, case, units in brackets and punctuation ignored: ``Zeit [s]``,
+   ``Geschwindigkeit (U/min)``, ``thời gian``, ``tốc độ``;
 3. by position, among the columns left — and then a note says so, naming the columns chosen and
    the options that choose others, because a guess the user does not see is a wrong model
    waiting to happen.
@@ -38,16 +39,22 @@ NAMES = {
               "motorspannung", "spannung", "eingang", "eingangsspannung", "stellgrosse", "stellgroesse",
               "ankerspannung", "voltaje", "tension", "entrada", "voltaje motor", "tension motor",
               "senal de control", "tension moteur", "commande", "entree", "dien ap", "dien ap dong co",
-              "dien ap vao", "dau vao"),
+              "dien ap vao", "dau vao",
+              # duty-cycle and heater inputs (TCLab's Q1, an ESP32's PWM)
+              "q1", "q", "heater", "heater power", "heater 1", "pwm", "duty", "duty cycle", "power", "op"),
     "output": ("y", "output", "speed", "velocity", "rpm", "tacho", "tachometer", "tacho voltage", "omega",
                "measured", "measured speed", "motor speed", "out", "vout", "y v", "y out", "ai", "n",
                "geschwindigkeit", "drehzahl", "ausgang", "istwert", "velocidad", "salida", "velocidad motor",
-               "vitesse", "sortie", "vitesse moteur", "toc do", "toc do dong co", "dau ra"),
+               "vitesse", "sortie", "vitesse moteur", "toc do", "toc do dong co", "dau ra",
+               # temperatures (TCLab's T1) and encoder speeds
+               "t1", "temp", "temperature", "temperatur", "temp 1", "heater temp", "pv", "encoder", "enc",
+               "encoder speed", "w"),
     "setpoint": ("r", "setpoint", "set point", "reference", "ref", "r rpm", "target", "demand",
                  "sollwert", "fuhrungsgrosse", "fuehrungsgroesse", "referencia", "consigna", "consigne",
                  "reference vitesse", "dat", "gia tri dat", "tham chieu"),
 }
-_UNIT_TOKENS = {"s", "sec", "ms", "v", "volt", "volts", "rpm", "rad s", "a", "u min", "1 min"}
+_UNIT_TOKENS = {"s", "sec", "ms", "v", "volt", "volts", "rpm", "rad s", "rad", "a", "u min", "1 min", "degc", "deg",
+                "c", "pct", "percent"}
 _INDEX_NAMES = {"", "index", "idx", "unnamed 0", "nr", "no", "sample", "samples", "k", "n sample", "#"}
 # Letters NFKD does not split into a base and a combining mark.
 _FOLD = str.maketrans({"đ": "d", "Đ": "D", "ß": "ss", "ø": "o", "Ø": "O", "æ": "ae", "œ": "oe"})

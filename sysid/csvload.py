@@ -8,8 +8,13 @@ What real files look like, and what is accepted:
 * columns chosen by name or 0-based index, else detected from common header names (``t``, ``time``,
   ``Time (s)``, ``u``, ``input``, ``Voltage (V)``, ``y``, ``speed``, ``Speed (RPM)`` …), else the
   first three columns; extra columns (a runtime log's ``r``, ``late``, ``cycle_ms``) are ignored;
+* units from the units row, else the header (``Speed (RPM)``, ``speed_rpm``, ``T1 [°C]``), read by
+  the one parser ``servotune.kernel.units``: time s/ms/us/min/h, input V/mV/%, output
+  V/mV/RPM/rad/s/°C/%;
 * output in RPM converted to tacho volts by ``rpm_per_volt`` (the CE110's 200 RPM/V is used, with a
-  note, when the header or units row says RPM and no factor is given).
+  note, when the header or units row says RPM and no factor is given), unless the record cannot be
+  a CE110's (beyond its ±10 V) or ``keep_units`` says so: then it stays in its unit, as °C and %
+  always do.
 
 Everything a user can get wrong raises ``InputError`` with the file, row and column concerned.
 """
@@ -27,6 +32,7 @@ import numpy as np
 
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT
+from servotune.kernel.units import Unit, parse_unit, unit_in_name
 from servotune.sysid.columns import _UNIT_TOKENS, resolve_columns  # noqa: F401  (_UNIT_TOKENS: kept importable here)
 from servotune.sysid.columns import NAMES as _NAMES  # noqa: F401  (the names moved to sysid.columns)
 from servotune.sysid.columns import normalise as _normalise  # noqa: F401
@@ -36,12 +42,10 @@ MIN_SAMPLES = 20
 # or a disk image given by mistake ends in a message, not in an exhausted memory.
 MAX_CSV_BYTES = 64 * 1024 * 1024
 RAD_PER_S_TO_RPM = 60.0 / (2.0 * math.pi)
-# Units a units row (or a header's bracket) may give, per role, and the factor to s / V / RPM.
-_TIME_UNITS = {"s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "seconds": 1.0, "ms": 1e-3, "msec": 1e-3,
-               "us": 1e-6, "usec": 1e-6, "min": 60.0}
-_VOLT_UNITS = {"v": 1.0, "volt": 1.0, "volts": 1.0, "mv": 1e-3}
-_SPEED_UNITS = {"rpm": 1.0, "1/min": 1.0, "u/min": 1.0, "rad/s": RAD_PER_S_TO_RPM, "rad s": RAD_PER_S_TO_RPM,
-                "rad/sec": RAD_PER_S_TO_RPM}
+# Output units kept as they are when the rig is not the CE110 (K then is in them per input unit).
+NATIVE_OUTPUT_UNITS = ("rpm", "rad/s", "degC", "%")
+# A CE110 tacho read at 200 RPM/V through the ±10 V converter cannot log more than 2000 RPM.
+CE110_ADC_RANGE_V = 10.0
 _COMMENT_PREFIXES = ("#", "%", "//")
 
 
@@ -61,6 +65,13 @@ class StepRecord:
         The conversion applied to the output, if any.
     notes : tuple of str
         Decisions the loader took that a user should know about (shown as warnings).
+    y_unit : str
+        The unit of ``y_v``: ``V`` (converter volts: the CE110 tacho, RPM converted at 200 RPM/V),
+        or the record's own ``rpm``, ``rad/s``, ``degC``, ``%`` when kept (``keep_units``).
+    u_unit : str
+        The unit of ``u_v``: ``V``, or ``%`` for a duty cycle or heater power.
+    guessed : tuple of str
+        The roles taken by position (no option, no recognised name).
     """
 
     t_s: np.ndarray
@@ -70,6 +81,9 @@ class StepRecord:
     columns: dict
     rpm_per_volt: float | None
     notes: tuple = ()
+    y_unit: str = "V"
+    u_unit: str = "V"
+    guessed: tuple = ()
 
     @property
     def n_samples(self) -> int:
@@ -77,7 +91,19 @@ class StepRecord:
 
 
 def _says_rpm(*texts: str) -> bool:
-    return any(re.search(r"\brpm\b|1/min|u/min", (t or "").lower()) for t in texts)
+    """A name or unit text states RPM (``speed_rpm``, ``Speed (RPM)``, ``U/min``): the one units parser."""
+    return any(_text_unit(t) is not None and _text_unit(t).symbol == "rpm" for t in texts)
+
+
+def _text_unit(text: str | None) -> Unit | None:
+    """The unit a units cell (``rpm``) or a column name (``Geschwindigkeit_rpm``) states."""
+    if not text:
+        return None
+    try:
+        unit = parse_unit(text)
+    except ValueError:
+        unit = None
+    return unit if unit is not None else unit_in_name(text)
 
 
 def _is_number(cell: str) -> bool:
@@ -131,7 +157,8 @@ def _to_float(cell, decimal: str) -> float | None:
 
 
 def read_step_csv(path: str | os.PathLike, time: str | None = None, input: str | None = None,
-                  output: str | None = None, rpm_per_volt: float | None = None) -> StepRecord:
+                  output: str | None = None, rpm_per_volt: float | None = None,
+                  keep_units: bool | None = None) -> StepRecord:
     """Read and validate a step-response CSV file.
 
     Parameters
@@ -142,6 +169,8 @@ def read_step_csv(path: str | os.PathLike, time: str | None = None, input: str |
         Column names, or 0-based indices given as text (``"2"``); detected when omitted.
     rpm_per_volt : float, optional
         Divide the output by this (the output column is in RPM); the CE110 tacho is 200 RPM/V.
+    keep_units : bool, optional
+        Keep a speed output in its own unit rather than CE110 tacho volts (``checked_step_record``).
 
     Returns
     -------
@@ -154,7 +183,8 @@ def read_step_csv(path: str | os.PathLike, time: str | None = None, input: str |
         cells, time not increasing, fewer than 20 samples, input never changing, constant output.
     """
     text = read_csv_text(path, "a step record (cut it to the step, or decimate it)")
-    return parse_step_csv(text, str(path), time=time, input=input, output=output, rpm_per_volt=rpm_per_volt)
+    return parse_step_csv(text, str(path), time=time, input=input, output=output, rpm_per_volt=rpm_per_volt,
+                          keep_units=keep_units)
 
 
 def read_csv_text(path: str | os.PathLike, too_large: str) -> str:
@@ -204,49 +234,42 @@ def decode_csv_bytes(raw: bytes, source: str = "<csv>") -> str:
         return raw.decode("latin-1")  # old Windows exports; every byte decodes
 
 
-def _unit_text(unit_cell: str, header_name: str) -> tuple[str, str]:
-    """(unit, where it came from): the units row's cell, else the bracket of the header name."""
-    cell = (unit_cell or "").strip().strip('"').strip()
-    if cell:
-        where = "units row"
-    else:
-        match = re.search(r"[\(\[\{]\s*([^\)\]\}]*)\s*[\)\]\}]", header_name or "")
-        cell, where = (match.group(1).strip(), "header") if match else ("", "")
-    cell = cell.lower().replace("µ", "u").replace("μ", "u").replace("°", "deg").replace(" ", "")
-    return cell.replace("rads", "rad/s") if cell == "rads" else cell, where
+_ACCEPTED = {"time": "s, ms, us, min, h", "input": "V, mV, %",
+             "output": "V, mV, RPM, rad/s, °C (degC), %"}
+_ROLE_QUANTITIES = {"time": ("time",), "input": ("voltage", "percent"),
+                    "output": ("voltage", "speed", "temperature", "percent")}
 
 
-def _unit_factors(source: str, header: list | None, units: list, chosen: dict, label: dict,
-                  rpm_per_volt_given: bool) -> tuple[dict, str | None, list]:
-    """Scale factors to s and V per role, the output's speed unit (``"rpm"`` after scaling) or None,
-    and notes. A unit the units row states and we do not know is refused; a header bracket we do
-    not know (``Time (since start)``) is ignored."""
-    factors, notes, speed = {"time": 1.0, "input": 1.0, "output": 1.0}, [], None
-    tables = {"time": _TIME_UNITS, "input": _VOLT_UNITS, "output": {**_VOLT_UNITS, **_SPEED_UNITS}}
+def _role_units(source: str, header: list | None, units: list, chosen: dict,
+                label: dict) -> tuple[dict, list]:
+    """The unit of each role's column (``servotune.kernel.units``), from the units row, else the
+    header name (``Speed (RPM)``, ``speed_rpm``, ``T1 [°C]``); None where neither says.
+
+    A unit the units row states and we do not know, or that does not fit the role, is refused;
+    a header we cannot read as a unit (``Time (since start)``) is a name, and is ignored.
+    """
+    found: dict = {}
     for role, idx in chosen.items():
-        unit, where = _unit_text(units[idx], header[idx] if header else "")
-        if not unit:
+        cell = (units[idx] or "").strip().strip('"').strip()
+        if cell:
+            try:
+                unit = parse_unit(cell)
+            except ValueError as exc:
+                raise InputError(f"{source}: the units row gives {cell!r} for the {role} column "
+                                 f"{label[role]!r}: {exc}") from None
+            if unit is None or unit.quantity not in _ROLE_QUANTITIES[role]:
+                raise InputError(f"{source}: the units row gives {cell!r} for the {role} column {label[role]!r}; "
+                                 f"accepted units are {_ACCEPTED[role]}")
+            found[role] = unit
             continue
-        table = tables[role]
-        if unit not in table:
-            if where == "header":
-                continue
-            accepted = {"time": "s, ms, us, min", "input": "V, mV", "output": "V, mV, RPM, rad/s"}[role]
-            raise InputError(f"{source}: the units row gives {unit!r} for the {role} column {label[role]!r}; "
-                             f"accepted units are {accepted}")
-        factors[role] = table[unit]
-        if role == "output" and unit in _SPEED_UNITS:
-            speed = "rpm"
-            if unit.startswith("rad") and not rpm_per_volt_given:
-                notes.append(f"output column {label['output']!r} is in rad/s: converted to RPM (× 60/2π)")
-        elif factors[role] != 1.0:
-            notes.append(f"{role} column {label[role]!r} is in {unit} ({where}): converted to "
-                         f"{'s' if role == 'time' else 'V'}")
-    return factors, speed, notes
+        unit = unit_in_name(header[idx]) if header else None
+        found[role] = unit if unit is not None and unit.quantity in _ROLE_QUANTITIES[role] else None
+    return found, []
 
 
 def parse_step_csv(text: str, source: str = "<csv>", time: str | None = None, input: str | None = None,
-                   output: str | None = None, rpm_per_volt: float | None = None) -> StepRecord:
+                   output: str | None = None, rpm_per_volt: float | None = None,
+                   keep_units: bool | None = None) -> StepRecord:
     """Parse CSV ``text``; same contract as ``read_step_csv`` (``source`` names it in errors)."""
     import pandas as pd  # heavy; only identification loads CSV
 
@@ -312,17 +335,34 @@ def parse_step_csv(text: str, source: str = "<csv>", time: str | None = None, in
             column[k] = v
         values[role] = column
 
-    factors, speed_unit, unit_notes = _unit_factors(source, header, units, chosen, label, rpm_per_volt is not None)
-    t, u, y = values["time"] * factors["time"], values["input"] * factors["input"], values["output"] * factors["output"]
-    in_rpm = speed_unit == "rpm" or (not units[chosen["output"]].strip()  # the units row, when given, decides
-                                     and _says_rpm(header[chosen["output"]] if header else ""))
-    return checked_step_record(source, t, u, y, label, rpm_per_volt, in_rpm,
+    found, unit_notes = _role_units(source, header, units, chosen, label)
+    t = values["time"] * (found["time"].factor if found["time"] else 1.0)
+    if found["time"] is not None and found["time"].factor != 1.0:
+        unit_notes.append(f"time column {label['time']!r} is in {found['time'].symbol}: converted to s")
+    u, u_unit = values["input"], "V"
+    if found["input"] is not None:
+        u_unit = "%" if found["input"].quantity == "percent" else "V"
+        u = u * found["input"].factor
+        if found["input"].factor != 1.0:
+            unit_notes.append(f"input column {label['input']!r} is in {found['input'].symbol}: converted to V")
+    y, y_unit = values["output"], None
+    out = found["output"]
+    if out is not None and out.quantity == "voltage":
+        y = y * out.factor
+        if out.factor != 1.0:
+            unit_notes.append(f"output column {label['output']!r} is in {out.symbol}: converted to V")
+    elif out is not None:
+        y_unit = out.symbol
+    guessed = tuple(role for role in chosen if any(f"{role} = column" in n for n in column_notes))
+    return checked_step_record(source, t, u, y, label, rpm_per_volt, False,
                                list(column_notes) + list(unit_notes),
-                               where=lambda k: f"line {rows[k]}", what="column ")
+                               where=lambda k: f"line {rows[k]}", what="column ", y_unit=y_unit, u_unit=u_unit,
+                               keep_units=keep_units, guessed=guessed)
 
 
 def checked_step_record(source: str, t, u, y, label: dict, rpm_per_volt, in_rpm: bool, notes: list,
-                        where=lambda k: f"sample {k}", what: str = "") -> StepRecord:
+                        where=lambda k: f"sample {k}", what: str = "", *, y_unit: str | None = None,
+                        u_unit: str = "V", keep_units: bool | None = None, guessed: tuple = ()) -> StepRecord:
     """The checks every step record passes, whatever file it came from, and the record.
 
     Parameters
@@ -330,19 +370,34 @@ def checked_step_record(source: str, t, u, y, label: dict, rpm_per_volt, in_rpm:
     source : str
         The file, for messages.
     t, u, y : numpy.ndarray
-        Time [s], input [V] and output (tacho V, or RPM when ``in_rpm`` or ``rpm_per_volt``).
+        Time [s], input [V or %] and output (in ``y_unit``; tacho V when that is None, or RPM
+        when ``in_rpm`` or ``rpm_per_volt``).
     label : dict
         Role -> column name, for messages.
     rpm_per_volt : float or None
-        The user's factor; None to convert with the CE110's when ``in_rpm``.
+        The user's factor; None to convert with the CE110's when the output is in RPM.
     in_rpm : bool
-        The file says the output is in RPM.
+        The file says the output is in RPM (the same as ``y_unit="rpm"``).
     notes : list of str
         Notes so far; the conversion note is added.
     where : callable
         Sample index -> where it is in the file ("line 12", "sample 11").
     what : str
         Word before a column name in messages ("column " for CSV).
+    y_unit : {None, "V", "rpm", "rad/s", "rps", "degC", "%"}
+        The output's unit as the file states it (None: not stated, volts).
+    u_unit : {"V", "%"}
+        The input's unit.
+    keep_units : bool or None
+        Keep a speed output in its own unit (True), convert it to CE110 tacho volts (False), or
+        decide (None): kept when the CE110's 200 RPM/V would put it beyond the ±10 V converter,
+        or the input is beyond ±10 V, since then the record is not from a CE110.
+    guessed : tuple of str
+        Roles chosen by position, recorded for the swapped-columns check.
+
+    Returns
+    -------
+    StepRecord
     """
     if t.size < MIN_SAMPLES:
         raise InputError(f"{source}: {t.size} samples; need at least {MIN_SAMPLES}")
@@ -354,16 +409,46 @@ def checked_step_record(source: str, t, u, y, label: dict, rpm_per_volt, in_rpm:
         raise InputError(f"{source}: time {what}{label['time']!r} is {kind} at {where(k)} "
                          f"(t = {t[k]:g} after {t[k - 1]:g}); times must increase")
     notes = list(notes)
+    if in_rpm and y_unit in (None, "V"):
+        y_unit = "rpm"
     factor = rpm_per_volt
     if factor is not None:
         if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0):
             raise InputError(f"--rpm-per-volt must be a positive number, got {factor!r}")
-    elif in_rpm:
-        factor = RPM_PER_VOLT
-        notes.append(f"output {what}{label['output']!r} is in RPM: converted with the CE110 tacho's "
-                     f"{RPM_PER_VOLT:g} RPM/V (give --rpm-per-volt to use another factor)")
-    if factor is not None:
-        y = y / float(factor)
+    out_unit = "V"
+    if y_unit in ("rpm", "rad/s", "rps"):
+        to_rpm = parse_unit(y_unit).factor
+        y_rpm = y * to_rpm
+        beyond = (factor is None and keep_units is None
+                  and (float(np.max(np.abs(y_rpm))) / RPM_PER_VOLT > CE110_ADC_RANGE_V
+                       or float(np.max(np.abs(u))) > CE110_ADC_RANGE_V))
+        if keep_units or beyond:
+            out_unit = "rpm" if y_unit == "rps" else y_unit
+            y = y_rpm if y_unit == "rps" else y
+            if beyond:
+                notes.append(f"output {what}{label['output']!r} is in {y_unit}, and "
+                             + (f"reaches {np.max(np.abs(y_rpm)):.4g} RPM, beyond the {CE110_ADC_RANGE_V:g} V a "
+                                f"CE110 tacho gives at {RPM_PER_VOLT:g} RPM/V"
+                                if float(np.max(np.abs(y_rpm))) / RPM_PER_VOLT > CE110_ADC_RANGE_V else
+                                f"the input reaches {np.max(np.abs(u)):.4g} V, beyond the CE110's ±10 V")
+                             + f": not a CE110, kept in {out_unit} (K in {out_unit}/{u_unit}; give "
+                             "--rpm-per-volt to convert to tacho volts instead)")
+        else:
+            if factor is None:
+                factor = RPM_PER_VOLT
+                notes.append(f"output {what}{label['output']!r} is in "
+                             + ("RPM" if y_unit == "rpm" else f"{y_unit}: converted to RPM (× {to_rpm:.6g}), then")
+                             + f"{': converted' if y_unit == 'rpm' else ''} with the CE110 tacho's "
+                             f"{RPM_PER_VOLT:g} RPM/V (give --rpm-per-volt to use another factor, or --y-units "
+                             f"{y_unit} to keep it)")
+            y = y_rpm / float(factor)
+    elif y_unit in ("degC", "%"):
+        out_unit = y_unit
+        if factor is not None:
+            raise InputError(f"--rpm-per-volt converts a speed; the output {what}{label['output']!r} is in "
+                             f"{y_unit}")
+    elif factor is not None:
+        y = y / float(factor)  # the user says the unlabelled output is in RPM
     if np.all(u == u[0]):
         raise InputError(f"{source}: input {what}{label['input']!r} never changes; "
                          "a step (or any input change) is needed to identify a model")
@@ -371,7 +456,8 @@ def checked_step_record(source: str, t, u, y, label: dict, rpm_per_volt, in_rpm:
         raise InputError(f"{source}: output {what}{label['output']!r} is constant; the plant did not respond")
     return StepRecord(t_s=np.asarray(t, dtype=float), u_v=np.asarray(u, dtype=float),
                       y_v=np.asarray(y, dtype=float), source=source, columns=label,
-                      rpm_per_volt=float(factor) if factor is not None else None, notes=tuple(notes))
+                      rpm_per_volt=float(factor) if factor is not None and out_unit == "V" else None,
+                      notes=tuple(notes), y_unit=out_unit, u_unit=u_unit, guessed=tuple(guessed))
 
 
 def _sep_name(sep: str) -> str:

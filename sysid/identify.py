@@ -23,6 +23,7 @@ import numpy as np
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import FopdtModel
 from servotune.kernel.model_file import load_model_file, write_model_file
+from servotune.kernel.rig import ACTUATOR_LIMIT, CE110, Rig, rig_for_record, with_step_from_model
 from servotune.sysid import diagnostics
 from servotune.sysid.response import fopdt_response
 
@@ -339,3 +340,99 @@ def identify(t_s, u_v, y_v, method: str = "lsq", converter_range_v: float = 10.0
         n_samples=int(t.size), warnings=tuple(warnings), residuals=residuals,
         uncertainty=how, extra=extra, fitted_v=fitted,
     )
+
+
+# A swapped-columns check only when one assignment fits this much better (percentage points).
+SWAPPED_FIT_MARGIN = 10.0
+
+
+def record_rig(record, u_range: tuple[float, float] | None = None, y_unit: str | None = None) -> tuple[Rig, list]:
+    """The rig a step record comes from, and notes: CE110 unless its units or range say otherwise.
+
+    Parameters
+    ----------
+    record : StepRecord
+        As read (``servotune.sysid.records.read_step_record``); its ``y_unit``/``u_unit`` say
+        what the file stated.
+    u_range : (float, float), optional
+        ``--u-range``; default: the CE110's ±10 V when the input stays inside it, 0–100 % for a
+        percentage, else the record's own span (with a note).
+    y_unit : str, optional
+        ``--y-units``: the output's unit when the file does not state it.
+
+    Returns
+    -------
+    (Rig, list of str)
+
+    Raises
+    ------
+    InputError
+        ``--y-units`` contradicting the unit the file states.
+    """
+    notes = []
+    stated = record.y_unit
+    if y_unit is not None and stated != "V" and y_unit != stated:
+        raise InputError(f"{record.source}: --y-units {y_unit} but the file states the output in {stated}")
+    unit = stated if stated != "V" else (y_unit or "V")
+    u = record.u_v
+    if u_range is None:
+        if record.u_unit == "%":
+            u_range = (0.0, 100.0)
+        elif float(np.min(u)) >= CE110.u_min and float(np.max(u)) <= CE110.u_max:
+            u_range = (CE110.u_min, CE110.u_max)
+        else:
+            peak = float(np.max(np.abs(u)))
+            if peak > ACTUATOR_LIMIT:
+                raise InputError(f"{record.source}: the input reaches {peak:.4g} {record.u_unit}, beyond any "
+                                 f"actuator (±{ACTUATOR_LIMIT:g}); check its unit (mV for V?)")
+            lo, hi = math.floor(min(0.0, float(np.min(u)))), math.ceil(float(np.max(u)))
+            u_range = (float(lo), float(hi) if hi > lo else float(lo + 1))
+            notes.append(f"input reaches {np.min(u):.4g} … {np.max(u):.4g} {record.u_unit}, beyond the CE110's ±10 V: "
+                         f"actuator range taken as [{u_range[0]:g}, {u_range[1]:g}] {record.u_unit}; give the real "
+                         "one with --u-range MIN MAX")
+    else:
+        outside = int(np.count_nonzero((u < u_range[0] - 1e-9) | (u > u_range[1] + 1e-9)))
+        if outside:
+            notes.append(f"the input is outside --u-range [{u_range[0]:g}, {u_range[1]:g}] at {outside} samples")
+    if unit == "V" and record.u_unit == "V" and tuple(u_range) == (CE110.u_min, CE110.u_max):
+        return CE110, notes
+    if unit == "V":
+        return CE110.with_overrides(u_range=tuple(u_range)), notes
+    return rig_for_record(unit, u_range[0], u_range[1], record.u_unit), notes
+
+
+def report_units(rig: Rig) -> dict:
+    """The ``units`` object of an identification report on ``rig``: K in output per input unit."""
+    return {"K": rig.k_unit, "T": "s", "L": "s", "offset": rig.y_unit, "u": rig.u_unit, "y": rig.y_unit}
+
+
+def finish_rig(rig: Rig, gain: float) -> Rig:
+    """The rig with its design scenario step set from the identified K (CE110: unchanged)."""
+    return with_step_from_model(rig, gain) if rig.y_unit != "V" else rig
+
+
+def swapped_columns_warning(t_s, u, y, fit: float, method: str = "lsq") -> str | None:
+    """A note when input and output taken by position fit far better the other way round.
+
+    Parameters
+    ----------
+    t_s, u, y : numpy.ndarray
+        The record as assigned.
+    fit : float
+        The fit % of that assignment.
+    method : str
+        The identification method.
+
+    Returns
+    -------
+    str or None
+    """
+    try:
+        swapped = identify(t_s, y, u, method=method, converter_range_v=0.0, check_second_lag=False)
+    except InputError:
+        return None
+    if math.isfinite(swapped.fit_percent) and swapped.fit_percent > fit + SWAPPED_FIT_MARGIN:
+        return (f"the input and output were taken by position, and the other way round fits far better "
+                f"({swapped.fit_percent:.1f} % against {fit:.1f} %): the columns are probably swapped; "
+                "choose them with --input/--output")
+    return None

@@ -19,7 +19,7 @@ import numpy as np
 
 from servotune.kernel.errors import InputError
 from servotune.sysid.columns import resolve_columns
-from servotune.sysid.csvload import StepRecord, _says_rpm, checked_step_record, read_step_csv
+from servotune.sysid.csvload import StepRecord, _text_unit, checked_step_record, read_step_csv
 
 FORMATS = ("csv", "mat", "tdms")
 
@@ -116,7 +116,8 @@ def select(table: Table, given: dict) -> tuple[dict, dict, list]:
 
 
 def read_step_record(path: str | os.PathLike, time: str | None = None, input: str | None = None,
-                     output: str | None = None, rpm_per_volt: float | None = None) -> StepRecord:
+                     output: str | None = None, rpm_per_volt: float | None = None,
+                     keep_units: bool | None = None) -> StepRecord:
     """A validated step record from a CSV, .mat or TDMS file (the format from its content).
 
     Parameters
@@ -128,6 +129,8 @@ def read_step_record(path: str | os.PathLike, time: str | None = None, input: st
         0-based indices given as text; detected when omitted.
     rpm_per_volt : float, optional
         Divide the output by this (it is in RPM).
+    keep_units : bool, optional
+        Keep a speed output in its own unit (``servotune.sysid.csvload.checked_step_record``).
 
     Returns
     -------
@@ -139,7 +142,8 @@ def read_step_record(path: str | os.PathLike, time: str | None = None, input: st
         Unreadable file or column, and every check of ``servotune.sysid.csvload.read_step_csv``.
     """
     if file_format(path) == "csv":
-        return read_step_csv(path, time=time, input=input, output=output, rpm_per_volt=rpm_per_volt)
+        return read_step_csv(path, time=time, input=input, output=output, rpm_per_volt=rpm_per_volt,
+                             keep_units=keep_units)
     table = read_table(path)
     values, label, notes = select(table, {"time": time, "input": input, "output": output})
     source = table.source
@@ -147,9 +151,17 @@ def read_step_record(path: str | os.PathLike, time: str | None = None, input: st
         bad = np.flatnonzero(~np.isfinite(v))
         if bad.size:
             raise InputError(f"{source}: {label[role]!r}, sample {int(bad[0])}: {v[bad[0]]} is not a finite number")
-    in_rpm = _says_rpm(label["output"].replace("_", " "), table.units[table.names.index(label["output"])])
-    return checked_step_record(source, values["time"], values["input"], values["output"], label, rpm_per_volt,
-                               in_rpm, notes)
+    units = {role: _text_unit(table.units[table.names.index(label[role])]) or _text_unit(label[role])
+             for role in values}
+    y, y_unit = values["output"], None
+    if units["output"] is not None and units["output"].quantity == "voltage":
+        y = y * units["output"].factor
+    elif units["output"] is not None and units["output"].quantity != "time":
+        y_unit = units["output"].symbol
+    u_unit = "%" if units["input"] is not None and units["input"].quantity == "percent" else "V"
+    guessed = tuple(role for role in values if any(f"{role} = column" in n for n in notes))
+    return checked_step_record(source, values["time"], values["input"], y, label, rpm_per_volt,
+                               False, notes, y_unit=y_unit, u_unit=u_unit, keep_units=keep_units, guessed=guessed)
 
 
 def merge_equal_time_columns(names: list, detect: list, columns: list, units: list) -> None:

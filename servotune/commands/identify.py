@@ -3,13 +3,16 @@
 Contract (other tools and tests rely on it)::
 
     servotune identify RECORD [--time C] [--input C] [--output C] [--rpm-per-volt N]
+                       [--u-range MIN MAX] [--y-units UNIT]
                        [--method lsq|smith|sk|tangent|area] [--structure p1d|p2d]
                        [-o MODEL.json] [--plot FIT.png] [--json]
 
 ``--json`` prints one JSON object (``K``, ``T``, ``L`` [s], ``offset``, ``fit_percent``, ``std``,
 ``ci95``, ``method``, ``n_samples``, ``warnings`` …); ``-o`` writes the same object as a
-``servotune.model/1`` file. Warnings also go to stderr, one ``warning:`` line each. Nothing is
-written unless the identification succeeded, and files are replaced atomically.
+``servotune.model/2`` file, with the ``rig`` it was identified on (``servotune.kernel.rig``: the
+CE110 unless the record's units, its input range or ``--u-range``/``--y-units`` say otherwise; K is
+then in the output's unit per input unit, ``units.K``). Warnings also go to stderr, one
+``warning:`` line each. Nothing is written unless the identification succeeded, and files are replaced atomically.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import json
 import sys
 
 from servotune.arg_types import real
+from servotune.commands.rig_options import add_rig_options, rig_from_args
 from servotune.kernel.jsonfile import json_safe
 from servotune.sysid.identify import METHODS
 
@@ -42,6 +46,7 @@ def register(subparsers) -> None:
     p.add_argument("--rpm-per-volt", metavar="N", type=real(*RPM_PER_VOLT_RANGE, lo_open=True, unit="RPM/V"),
                    default=None,
                    help="the output is in RPM: divide by N to get tacho volts (CE110: 200)")
+    add_rig_options(p)
     p.add_argument("--method", choices=METHODS, default="lsq",
                    help="lsq (default): output-error fit with a real-valued delay; the others are "
                         "classical single-step methods")
@@ -80,18 +85,36 @@ def run(args) -> int:
     if args.closed_loop is not None:
         return _run_closed_loop(args)
     guard_outputs([args.csv], [args.out, args.plot])
+    from servotune.kernel.rig import CE110
+    from servotune.sysid.identify import finish_rig, record_rig, report_units, swapped_columns_warning
     from servotune.sysid.records import read_step_record
 
+    rig_from_args(CE110, args)  # refuses an empty --u-range before the record is read
+    if args.rpm_per_volt is not None and args.y_units not in (None, "V"):
+        raise InputError(f"--rpm-per-volt converts the output to tacho volts; it cannot go with "
+                         f"--y-units {args.y_units}")
+    keep = None if args.y_units is None else args.y_units != "V"
     record = read_step_record(args.csv, time=args.time, input=args.input, output=args.output,
-                           rpm_per_volt=args.rpm_per_volt)
+                              rpm_per_volt=args.rpm_per_volt, keep_units=keep)
+    rig, rig_notes = record_rig(record, tuple(args.u_range) if args.u_range else None, args.y_units)
+    record_notes = list(record.notes) + rig_notes
+    # The ±range clipping check reads converter volts only: an RPM or °C output is not clipped at 10.
+    range_v = args.range_v if rig.output_in_converter_volts else 0.0
     if args.structure == "p2d":
-        return _run_p2d(args, record)
+        return _run_p2d(args, record, rig, record_notes, range_v)
     result = identify(record.t_s, record.u_v, record.y_v, method=args.method,
-                      converter_range_v=args.range_v, dead_time_max_s=args.max_delay,
+                      converter_range_v=range_v, dead_time_max_s=args.max_delay,
                       initial_state=args.initial)
-    warnings = list(record.notes) + list(result.warnings)
+    warnings = record_notes + list(result.warnings)
+    if {"input", "output"} & set(record.guessed):
+        w = swapped_columns_warning(record.t_s, record.u_v, record.y_v, result.fit_percent, args.method)
+        if w:
+            warnings.append(w)
     report = result.to_dict()
+    rig = finish_rig(rig, result.model.gain)
     report["warnings"] = warnings
+    report["units"] = report_units(rig)
+    report["rig"] = rig.to_dict()
     report["source"] = {"file": record.source, "columns": record.columns, "rpm_per_volt": record.rpm_per_volt}
 
     if args.plot:
@@ -101,7 +124,14 @@ def run(args) -> int:
     return _emit(args, report, _summary)
 
 
+def _units(r: dict) -> tuple[str, str]:
+    units = r.get("units") or {}
+    return units.get("K", "V/V"), units.get("offset", "V")
+
+
 def _summary(r: dict) -> str:
+    k_unit, y_unit = _units(r)
+
     def pm(key: str, scale: float = 1.0, unit: str = "") -> str:
         s = r["std"].get(key)
         spread = f" ± {1.96 * s * scale:.3g}" if s is not None else ""
@@ -109,28 +139,32 @@ def _summary(r: dict) -> str:
 
     lines = [
         f"G(s) = K·e^(−L·s)/(1 + T·s)   [{r['method']}, {r['n_samples']} samples from {r['source']['file']}]",
-        f"  K      = {pm('K')} V/V",
+        f"  K      = {pm('K')} {k_unit}",
         f"  T      = {pm('T', 1.0, ' s')}",
         f"  L      = {pm('L', 1000.0, ' ms')}",
-        f"  offset = {pm('offset', 1.0, ' V')}",
+        f"  offset = {pm('offset', 1.0, ' ' + y_unit)}",
         f"  fit    = {r['fit_percent']:.2f} %   (± are 95 % intervals, {r['uncertainty']})",
     ]
     if r.get("initial_state") == "free":
         lines.append(f"  initial state estimated (the plant was not settled on the first input sample; "
-                     f"deviation {r.get('initial_deviation_v', float('nan')):.4g} V)")
+                     f"deviation {r.get('initial_deviation_v', float('nan')):.4g} {y_unit})")
     return "\n".join(lines) + "\n"
 
 
-def _run_p2d(args, record) -> int:
+def _run_p2d(args, record, rig, record_notes, range_v) -> int:
     from servotune.kernel.errors import InputError
+    from servotune.sysid.identify import finish_rig, report_units
     from servotune.sysid.identify_p2d import identify_p2d
 
     if args.method != "lsq":
         raise InputError("--structure p2d is fitted by lsq only; drop --method")
-    report, fitted = identify_p2d(record.t_s, record.u_v, record.y_v, converter_range_v=args.range_v,
+    report, fitted = identify_p2d(record.t_s, record.u_v, record.y_v, converter_range_v=range_v,
                              dead_time_max_s=args.max_delay,
                              initial_state="settled" if args.initial == "settled" else args.initial)
-    report["warnings"] = list(record.notes) + report["warnings"]
+    rig = finish_rig(rig, report["K"])
+    report["warnings"] = record_notes + report["warnings"]
+    report["units"] = {**report.get("units", {}), **report_units(rig)}
+    report["rig"] = rig.to_dict()
     report["source"] = {"file": record.source, "columns": record.columns, "rpm_per_volt": record.rpm_per_volt}
     if args.plot:
         from servotune.plots.fit_p2d import plot_fit_p2d
@@ -150,10 +184,11 @@ def _summary_p2d(report: dict) -> str:
         return f"{p[key] * scale:.4g}" + (f" ± {1.96 * s * scale:.3g}" if s is not None else "") + unit
 
     lag = p["second_lag"]
+    k_unit, _ = _units(report)
     return "\n".join([
         f"G(s) = K·e^(−L·s)/((1 + T1·s)(1 + T2·s))   [p2d lsq, {report['n_samples']} samples from "
         f"{report['source']['file']}]",
-        f"  K      = {pm('K')} V/V",
+        f"  K      = {pm('K')} {k_unit}",
         f"  T1     = {pm('T1', 1.0, ' s')}",
         f"  T2     = {pm('T2', 1.0, ' s')}",
         f"  L      = {pm('L', 1000.0, ' ms')}",

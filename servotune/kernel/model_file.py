@@ -1,9 +1,11 @@
 """The model file ``servotune identify -o`` writes and ``design``/``simulate``/``run`` read.
 
-Schema ``servotune.model/1``: a JSON object with ``K``, ``T`` [s], ``L`` [s] (the FOPDT model) and
+Schema ``servotune.model/2`` (``/1`` files still load: they are CE110 records): a JSON object with ``K``, ``T`` [s], ``L`` [s] (the FOPDT model) and
 whatever else the identification reported (``offset``, ``fit_percent``, ``std``, ``ci95``,
 ``method``, ``n_samples``, ``warnings`` …). Only the model keys are needed to load it; the
-uncertainty (``ci95``) is read by robust design when present.
+uncertainty (``ci95``) is read by robust design when present. ``/2`` adds ``rig``
+(``servotune.kernel.rig``): the actuator range and the sensor's unit, in which K is stated
+(``units.K``); a file without it is a CE110's.
 """
 
 from __future__ import annotations
@@ -15,8 +17,10 @@ from collections.abc import Callable
 from servotune.kernel.errors import InputError
 from servotune.kernel.jsonfile import read_json, write_json
 from servotune.kernel.model import FopdtModel, P2dModel, check_plausible
+from servotune.kernel.rig import CE110, Rig, rig_from_dict
 
-MODEL_SCHEMA = "servotune.model/1"
+MODEL_SCHEMA = "servotune.model/2"
+OLD_MODEL_SCHEMAS = ("servotune.model/1",)  # read as CE110 files (no ``rig``)
 # ``structure``: p1d (FOPDT, also when the key is absent) or p2d (two lags; then ``K``, ``T``, ``L``
 # hold its FOPDT equivalent by the half rule, and ``p2d`` the model itself: see servotune.sysid.identify_p2d).
 STRUCTURES = ("p1d", "p2d")
@@ -52,7 +56,11 @@ def load_model_file(path: str | os.PathLike, sample_time_s: float = 0.01, allow_
     InputError
         A missing or malformed file, an implausible model, or a bad ``structure``/``ci95``.
     """
-    data = read_json(path, MODEL_SCHEMA)
+    data = _read_model_json(path)
+    try:
+        rig_from_dict(data.get("rig"))
+    except ValueError as exc:
+        raise InputError(f"{path}: {exc}") from None
     try:
         model = FopdtModel.from_dict(data)
         for text in check_plausible(model, sample_time_s, allow_negative_gain):
@@ -73,6 +81,35 @@ def load_model_file(path: str | os.PathLike, sample_time_s: float = 0.01, allow_
         if not isinstance(ci, dict) or any(k in ci and not _is_interval(ci[k]) for k in ("K", "T", "L")):
             raise InputError(f"{path}: 'ci95' must map K, T, L to [low, high] pairs")
     return model, data
+
+
+def _read_model_json(path: str | os.PathLike) -> dict:
+    """The object of a ``/2`` file, or of an older one (which has no ``rig``: a CE110's)."""
+    try:
+        return read_json(path, MODEL_SCHEMA)
+    except InputError as exc:
+        old = next((schema for schema in OLD_MODEL_SCHEMAS if f"schema is {schema!r}" in str(exc)), None)
+        if old is None:
+            raise
+    data = read_json(path, old)
+    if "rig" in data:
+        raise InputError(f"{path}: a {old} file has no 'rig'; write it as {MODEL_SCHEMA}")
+    return data
+
+
+def model_rig(data: dict) -> Rig:
+    """The rig of a loaded model-file object (``load_model_file``'s ``data``): CE110 if it has none.
+
+    Parameters
+    ----------
+    data : dict
+        The validated object.
+
+    Returns
+    -------
+    Rig
+    """
+    return rig_from_dict(data.get("rig")) if data.get("rig") is not None else CE110
 
 
 def _is_interval(value) -> bool:
@@ -111,6 +148,10 @@ def load_model(path: str | os.PathLike, sample_time_s: float = 0.01, allow_negat
 
 
 def write_model_file(path: str | os.PathLike, report: dict) -> None:
-    """Write an identification report (must hold ``K``, ``T``, ``L``) as a model file, atomically."""
+    """Write an identification report (must hold ``K``, ``T``, ``L``) as a model file, atomically.
+
+    A report without ``rig`` is a CE110's, and says so in the file.
+    """
     FopdtModel.from_dict(report)  # refuse to write a file we could not read back
-    write_json(path, report, MODEL_SCHEMA)
+    rig_from_dict(report.get("rig"))
+    write_json(path, {**report, "rig": report.get("rig") or CE110.to_dict()}, MODEL_SCHEMA)

@@ -49,7 +49,7 @@ def test_out_file_is_a_model_file_with_the_same_object(tmp_path, capsys):
     assert code == 0
     printed = json.loads(out)
     model, data = load_model_file(target)
-    assert data["schema"] == "servotune.model/1"
+    assert data["schema"] == "servotune.model/2"  # /2 since the rig key (issue 22)
     assert {k: v for k, v in data.items() if k != "schema"} == printed
     assert model.dead_time_s == pytest.approx(0.0325, abs=0.003)
 

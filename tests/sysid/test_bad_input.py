@@ -52,7 +52,9 @@ def test_millivolt_input_is_converted(record):
     np.testing.assert_allclose(rec.u_v, u, rtol=1e-12)
 
 
-@pytest.mark.parametrize("units, role", [("s,V,degC", "output"), ("h,V,V", "time"), ("s,%,V", "input")])
+# °C, % and h were refused until issue 22 (a thermal rig's record); these are still unknown or misplaced.
+@pytest.mark.parametrize("units, role", [("s,V,furlong", "output"), ("fortnight,V,V", "time"), ("s,degC,V", "input"),
+                                         ("V,V,V", "time")])
 def test_unknown_unit_in_the_units_row_is_refused(record, units, role):
     t, u, y = record
     with pytest.raises(InputError, match=rf"units row .* {role} column .*accepted units"):

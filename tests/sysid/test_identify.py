@@ -61,7 +61,7 @@ def test_result_dict_and_model_file_round_trip(tmp_path):
     path = tmp_path / "m.json"
     r.write(path)
     model, data = load_model_file(path)
-    assert model == r.model and data["schema"] == "servotune.model/1"
+    assert model == r.model and data["schema"] == "servotune.model/2"  # /2 since the rig key (issue 22)
     back = IdentificationResult.read(path)
     assert back.model == r.model and back.std == r.std and back.fit_percent == r.fit_percent
     assert back.ci95 == {k: tuple(v) for k, v in r.ci95.items()}
