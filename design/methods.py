@@ -44,12 +44,16 @@ class DesignLoop:
         Actuator range [V].
     load_v : float or None
         Input-referred load step of the ``load`` scenario [V]; None: the scenarios' default.
+    anti_windup : {"conditional", "clamp", "back-calculation", "none"}
+        The PID's anti-windup scheme (``servotune.kernel.pid``), written into the file and used by
+        its simulated metrics.
     """
 
     sample_time_s: float = 0.01
     u_min_v: float = -10.0
     u_max_v: float = 10.0
     load_v: float | None = None
+    anti_windup: str = "conditional"
 
 
 def _check_controller(controller: str | None) -> None:
@@ -251,6 +255,11 @@ class DesignMethod:
 
 
 _ANTI_WINDUP_NOTE = "conditional integration and an integral clamped to the actuator range (servotune.kernel.pid)"
+_ANTI_WINDUP_NOTES = {
+    "clamp": "the integral clamped to the actuator range, no conditional integration (servotune.kernel.pid)",
+    "back-calculation": "back-calculation: the integral tracks the saturated command at Kt = tracking_gain_per_s, "
+                        "and is clamped to the actuator range (servotune.kernel.pid)",
+    "none": "no anti-windup: the linear PID, its integral unbounded (servotune.kernel.pid)"}
 
 
 def _pid_file(gains: Any, info: dict | None, loop: DesignLoop, form: str, paper_table1: bool = False) -> Designed:
@@ -438,6 +447,9 @@ def _file(ctrl: Controller, method: str, model: FopdtModel, form: str, extra: di
     from servotune.kernel.kinds import kind_of
 
     extra = {**extra, "scaling": kind_of(ctrl).scaling_note(ctrl)}
+    if loop.anti_windup != "conditional" and kind_of(ctrl).name == "pid":
+        ctrl = replace(ctrl, anti_windup=loop.anti_windup)
+        extra["anti_windup_note"] = _ANTI_WINDUP_NOTES[loop.anti_windup]
     extra["metrics"] = simulated_metrics(ctrl, model, u_min_v=loop.u_min_v, u_max_v=loop.u_max_v, load_v=loop.load_v)
     return controller_to_dict(ctrl, method, model, form, **extra)
 
@@ -453,7 +465,7 @@ def _reverse_acting_file(model: FopdtModel, spec: DesignMethod, loop: DesignLoop
 
     lo, hi = mirrored_range(loop.u_min_v, loop.u_max_v)
     load = DEFAULT_LOAD_V if loop.load_v is None else loop.load_v
-    mirrored_loop = DesignLoop(loop.sample_time_s, lo, hi, -load)
+    mirrored_loop = DesignLoop(loop.sample_time_s, lo, hi, -load, loop.anti_windup)
     mirrored = design_controller_file(mirrored_model(model), spec.name, mirrored_loop, options.mirrored(), form,
                                       progress)
     ctrl = inverted(controller_from_dict(mirrored), loop.u_min_v, loop.u_max_v)

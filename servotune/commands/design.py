@@ -4,7 +4,8 @@ Contract (other tools and tests rely on it)::
 
     servotune design MODEL.json --method kuhn|kuhn-fast|kuhn-pi|simc|amigo|zn|cohen-coon|imc|pidnn|pidnn-opt
                      [--robust [--robust-set grid|ci95]] [--form parallel|ideal] [--paper-table1]
-                     [--ts S] [--u-min V] [--u-max V]
+                     [--ts S] [--u-min V] [--u-max V] [--u-range MIN MAX]
+                     [--anti-windup conditional|clamp|back-calculation|none]
                      [--load V] [--controller pi|pid] [--lambda S] [--tau-c S]
                      [-o CTRL.json] [--mat CTRL.mat] [--json]
 
@@ -14,6 +15,10 @@ designed for, Ts, the actuator range, the method and rule, and its simulated met
 ``step``, ``profile`` and ``load`` scenarios (``metrics``: scenario → list of segment metrics).
 ``--json`` prints that object; otherwise a short summary. ``--mat`` writes the same controller
 for Simulink (see ``servotune.design.export_mat``). Files are written atomically, and only on success.
+
+The actuator range is the model file's rig (``servotune.kernel.rig``; the CE110's ±10 V), unless
+``--u-range`` (or ``--u-min``/``--u-max``) says otherwise; on another rig the gains are for its
+output unit and the metrics are in it (``servotune.design.on_rig``).
 """
 
 from __future__ import annotations
@@ -23,7 +28,9 @@ import math
 import sys
 
 from servotune.commands.loop_options import add_loop_options, check_loop_options
+from servotune.commands.rig_options import add_rig_options, rig_from_args
 from servotune.design.methods import METHOD_NAMES as METHODS  # the --method choices, registry order
+from servotune.kernel.pid import ANTI_WINDUP
 
 
 def register(subparsers) -> None:
@@ -55,6 +62,10 @@ def register(subparsers) -> None:
     p.add_argument("--tau-c", dest="tau_c_s", metavar="S", type=float, default=None,
                    help="simc: closed-loop time constant τc [s] (default L, Skogestad 2003's tight control)")
     add_loop_options(p)
+    add_rig_options(p, y_units=False)
+    p.add_argument("--anti-windup", choices=ANTI_WINDUP, default=None,
+                   help="PID anti-windup: conditional (default: conditional integration and a clamped integral), "
+                        "clamp (the integral clamped only), back-calculation (tracking), none")
     p.add_argument("-o", "--out", metavar="CTRL.json", help="write the controller file")
     p.add_argument("--mat", metavar="CTRL.mat", help="also write the controller as a .mat for Simulink")
     p.add_argument("--json", action="store_true", help="print the controller file as JSON")
@@ -75,6 +86,9 @@ def _check_args(args) -> None:
         raise InputError("--robust-set applies with --robust only")
     if args.form is not None and not kind_named(REGISTRY[args.method].kind).has_form:
         raise InputError("--form applies to PID methods; a PIDNN has weights, not a form")
+    if args.anti_windup is not None and REGISTRY[args.method].kind != "pid":
+        raise InputError(f"--anti-windup applies to the PID methods; --method {args.method} designs a "
+                         f"{REGISTRY[args.method].kind}")
     _check_rule_flags(args)
     if args.out and not args.out.lower().endswith(".json"):
         raise InputError(f"{args.out}: give the controller file a name ending in .json")
@@ -133,10 +147,17 @@ def run(args) -> int:
         sys.stderr.write(f"progress: {text}\n")
         sys.stderr.flush()
 
-    from servotune.design.methods import DesignLoop, design_controller_file
+    from servotune.design.methods import DesignLoop
+    from servotune.design.on_rig import design_on_rig
+    from servotune.kernel.model_file import model_rig
 
-    data = design_controller_file(model, args.method, DesignLoop(args.ts, args.u_min, args.u_max, args.load),
-                                  _options(args, model_data), args.form, progress)
+    rig = model_rig(model_data)
+    if args.u_range is None and (args.u_min, args.u_max) != (-10.0, 10.0):
+        args.u_range = [args.u_min, args.u_max]  # --u-min/--u-max given: they set the range
+    rig = rig_from_args(rig, args)
+    data = design_on_rig(model, rig, args.method,
+                         DesignLoop(args.ts, rig.u_min, rig.u_max, args.load, args.anti_windup or "conditional"),
+                         _options(args, model_data), args.form, progress)
     if model_data.get("structure") == "p2d":
         data["model_structure"] = {"structure": "p2d", "p2d": {k: model_data["p2d"][k] for k in ("K", "T1", "T2", "L")},
                                    "designed_on": "FOPDT equivalent by the half rule: T = T1 + T2/2, "
@@ -176,9 +197,13 @@ def summary(data: dict) -> str:
     """
     lines = []
     model = data.get("model", {})
-    lines.append(f"method {data['method']}  (model K {model.get('K', float('nan')):.4g}, "
+    rig = data.get("rig") or {}
+    k_unit = rig.get("K_unit", "V/V")
+    u_unit = (rig.get("actuator") or {}).get("unit", "V")
+    y_unit = (rig.get("sensor") or {}).get("unit", "V")
+    lines.append(f"method {data['method']}  (model K {model.get('K', float('nan')):.4g} {k_unit}, "
                  f"T {model.get('T', float('nan')):.4g} s, L {model.get('L', float('nan')):.4g} s; "
-                 f"Ts {data['sample_time_s']:g} s, u in [{data['u_min_v']:g}, {data['u_max_v']:g}] V)")
+                 f"Ts {data['sample_time_s']:g} s, u in [{data['u_min_v']:g}, {data['u_max_v']:g}] {u_unit})")
     if data.get("kind") == "pid":
         lines.append(f"{data['form']} form: Kp {data['Kp']:.5g}  Ki {data['Ki']:.5g}  Kd {data['Kd']:.5g}"
                      + (f"   [{data['rule']}]" if data.get("rule") else ""))
@@ -192,12 +217,14 @@ def summary(data: dict) -> str:
 
         keys = [k for k in kind_named(data.get("kind")).file_keys if k != "kind" and k in data]
         lines.append(f"{data.get('kind')}: " + "  ".join(f"{k} {data[k]}" for k in keys))
+    native = any("steady_state_error_y" in m for segs in data.get("metrics", {}).values() for m in segs)
+    unit, suffix = (y_unit, "_y") if native else ("RPM", "_rpm")
     lines.append(f"{'scenario':9} {'segment':11} {'overshoot %':>11} {'settle s':>9} {'limit s':>8} "
-                 f"{'ratio':>6} {'sse RPM':>8} {'peak dev RPM':>12} {'recover s':>9}")
+                 f"{'ratio':>6} {'sse ' + unit:>8} {'peak dev ' + unit:>12} {'recover s':>9}")
     for scenario, segments in data.get("metrics", {}).items():
         for m in segments:
             lines.append(f"{scenario:9} {m['name']:11} {_fmt(m['overshoot_percent']):>11} "
                          f"{_fmt(m['settling_time_s']):>9} {_fmt(m['bound_settling_time_s']):>8} "
-                         f"{_fmt(m['settling_ratio']):>6} {m['steady_state_error_rpm']:>8.3f} "
-                         f"{_fmt(m.get('peak_deviation_rpm')):>12} {_fmt(m.get('recovery_time_s')):>9}")
+                         f"{_fmt(m['settling_ratio']):>6} {m['steady_state_error' + suffix]:>8.3f} "
+                         f"{_fmt(m.get('peak_deviation' + suffix)):>12} {_fmt(m.get('recovery_time_s')):>9}")
     return "\n".join(lines)

@@ -10,7 +10,9 @@ Contract (other tools and tests rely on it)::
 segment metrics of ``servotune.design.metrics``: ``overshoot_percent``, ``settling_time_s``,
 ``steady_state_error_rpm``, ``bound_settling_time_s``, ``settling_ratio`` …). The simulation
 follows ``servotune.kernel.simulate`` (the order the runtime's simulated backend uses too), from rest, with
-the controller file's actuator range.
+the controller file's actuator range. On a rig other than the CE110 (the model file's ``rig``) the
+scenario runs in the design frame of ``servotune.design.on_rig`` and the segments are given with
+``*_y`` keys in the rig's output unit (``y_unit``); ``--noise`` is then in that unit too.
 """
 
 from __future__ import annotations
@@ -38,7 +40,8 @@ def register(subparsers) -> None:
     p.add_argument("--load", metavar="V", type=real(-10.0, 10.0, unit="V"), default=None,
                    help="input-referred load step of the load scenario [V, added to the motor input] (default 0.3)")
     p.add_argument("--noise", metavar="RPM", type=real(*NOISE_RANGE_RPM, unit="RPM"), default=0.0,
-                   help="white measurement noise, standard deviation [RPM] (default 0)")
+                   help="white measurement noise, standard deviation [RPM; on another rig, its output unit] "
+                        "(default 0)")
     p.add_argument("--seed", metavar="N", type=seed(), default=None, help="noise seed (with --noise; default 0)")
     p.add_argument("--allow-negative-gain", action="store_true",
                    help="accept a model with K < 0 (reverse-acting plant)")
@@ -53,7 +56,6 @@ def run(args) -> int:
     from servotune.design.metrics import response_metrics
     from servotune.kernel.controller_file import load_controller_file
     from servotune.kernel.errors import InputError
-    from servotune.kernel.model_file import load_model
     from servotune.kernel.scenarios import DEFAULT_LOAD_V, make_scenario
     from servotune.kernel.simulate import simulate_closed_loop
 
@@ -76,21 +78,37 @@ def run(args) -> int:
     from servotune.outputs import guard_outputs
 
     guard_outputs([args.model, args.controller], [args.plot])
+    from servotune.design.on_rig import controller_in_frame
+    from servotune.kernel.model import RPM_PER_VOLT
+    from servotune.kernel.model_file import load_model_file, model_rig
+    from servotune.kernel.rig import metrics_in_rig_units, rig_from_dict
+
     ctrl, data = load_controller_file(args.controller)
-    model = load_model(args.model, ctrl.sample_time_s, args.allow_negative_gain,
-                       warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
+    model, model_data = load_model_file(args.model, ctrl.sample_time_s, args.allow_negative_gain,
+                                        warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
+    rig = model_rig(model_data)
+    ctrl_rig = _controller_rig(data, args.controller, rig_from_dict)
+    if ctrl_rig is not None and ctrl_rig.y_unit != rig.y_unit:
+        raise InputError(f"{args.controller} acts on an output in {ctrl_rig.y_unit}, the model {args.model} "
+                         f"is in {rig.y_unit}: design the controller for this model")
+    scale = rig.design_scale()
     load_v = DEFAULT_LOAD_V if args.load is None else args.load
     scenario = make_scenario(args.scenario, load_v=load_v)
-    res = simulate_closed_loop(ctrl, model, scenario, u_min_v=ctrl.u_min_v, u_max_v=ctrl.u_max_v,
-                               noise_rpm=args.noise, seed=args.seed or 0)
-    segments = response_metrics(res, scenario, model, ctrl.u_min_v, ctrl.u_max_v)
+    frame_model = rig.to_design(model)
+    noise_frame_rpm = args.noise if rig.y_unit == "V" else args.noise / scale * RPM_PER_VOLT
+    res = simulate_closed_loop(controller_in_frame(ctrl, rig), frame_model, scenario, u_min_v=ctrl.u_min_v,
+                               u_max_v=ctrl.u_max_v, noise_rpm=noise_frame_rpm, seed=args.seed or 0)
+    segments = response_metrics(res, scenario, frame_model, ctrl.u_min_v, ctrl.u_max_v)
     out = {
         "scenario": args.scenario, "model": model.to_dict(), "method": data.get("method"),
         "kind": data.get("kind"), "sample_time_s": ctrl.sample_time_s, "u_min_v": ctrl.u_min_v,
         "u_max_v": ctrl.u_max_v, "noise_rpm": args.noise,
         "load_v": load_v if args.scenario == "load" else 0.0,
-        "segments": [m.to_dict() for m in segments],
+        "segments": metrics_in_rig_units([m.to_dict() for m in segments], rig),
     }
+    if rig.y_unit != "V":
+        out["units"] = {"K": rig.k_unit, "y": rig.y_unit, "u": rig.u_unit, "noise": rig.y_unit}
+        out["rig"] = rig.to_dict()
     if data.get("model") and data["model"] != model.to_dict():
         out["note"] = (f"the controller was designed for K {data['model'].get('K')}, T {data['model'].get('T')}, "
                        f"L {data['model'].get('L')}, not this model")
@@ -98,6 +116,12 @@ def run(args) -> int:
         from servotune.plots.response import Trace, save_response_figure
 
         key = {"pid": "kuhn", "pidnn": "pidnn"}.get(str(data.get("kind")), "")
+        if rig.y_unit != "V":  # the figure in the rig's unit: the frame's RPM are scale/200 of it
+            import dataclasses
+
+            per = scale / RPM_PER_VOLT
+            segments = [dataclasses.replace(m, **{f: getattr(m, f) * per for f in ("from_rpm", "to_rpm", "band_rpm")
+                                                  if getattr(m, f, None) is not None}) for m in segments]
         save_response_figure(
             args.plot,
             [Trace(str(data.get("method")), res.t_s, res.r_v, res.y_v, res.u_v, key)],
@@ -107,6 +131,7 @@ def run(args) -> int:
             u_min_v=ctrl.u_min_v,
             u_max_v=ctrl.u_max_v,
             zoom_s=args.zoom,
+            **({} if rig.y_unit == "V" else {"rpm_per_volt": scale}),
         )
     if args.json:
         from servotune.kernel.jsonfile import json_safe  # the same NaN/inf → null rule as the files
@@ -119,8 +144,21 @@ def run(args) -> int:
             print(f"note: {out['note']}")
         print(summary({"method": out["method"], "model": out["model"], "sample_time_s": out["sample_time_s"],
                        "u_min_v": out["u_min_v"], "u_max_v": out["u_max_v"], **_gains(data),
+                       **({"rig": out["rig"]} if "rig" in out else {}),
                        "metrics": {args.scenario: out["segments"]}}))
     return 0
+
+
+def _controller_rig(data: dict, where: str, parse):
+    """The rig a controller file names (None: a CE110 file, which has none)."""
+    from servotune.kernel.errors import InputError
+
+    if data.get("rig") is None:
+        return None
+    try:
+        return parse(data["rig"])
+    except ValueError as exc:
+        raise InputError(f"{where}: {exc}") from None
 
 
 def _gains(data: dict) -> dict:

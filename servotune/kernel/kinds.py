@@ -247,6 +247,8 @@ def _pid_from_dict(data: dict, where: str, common: Common) -> PidController:
         setpoint_weight_d=file_number(data, "setpoint_weight_d", where, 1.0),
         derivative_filter_n=None if n is None else file_number(data, "derivative_filter_n", where),
         anti_windup=anti_windup,
+        tracking_gain_per_s=(None if data.get("tracking_gain_per_s") is None
+                             else file_number(data, "tracking_gain_per_s", where)),
     )
     if form == "ideal":
         return PidController.from_ideal(kp, ki, kd, **extra)
@@ -258,11 +260,14 @@ def _pid_to_dict(controller: PidController, form: str) -> dict:
         raise ValueError(f"form must be one of {FORMS}")
     kp, ki, kd = (controller.ideal_gains() if form == "ideal"
                   else (controller.kp, controller.ki_per_s, controller.kd_s))
-    return dict(kind="pid", form=form, Kp=kp, Ki=ki, Kd=kd,
-                setpoint_weight_p=controller.setpoint_weight_p,
-                setpoint_weight_d=controller.setpoint_weight_d,
-                derivative_filter_n=controller.derivative_filter_n,
-                anti_windup=controller.anti_windup)
+    out = dict(kind="pid", form=form, Kp=kp, Ki=ki, Kd=kd,
+               setpoint_weight_p=controller.setpoint_weight_p,
+               setpoint_weight_d=controller.setpoint_weight_d,
+               derivative_filter_n=controller.derivative_filter_n,
+               anti_windup=controller.anti_windup)
+    if controller.anti_windup == "back-calculation":  # only then: the other schemes' files stay as they were
+        out["tracking_gain_per_s"] = controller.tracking_gain()
+    return out
 
 
 def _pid_parameters(controller: PidController) -> dict:
@@ -292,7 +297,7 @@ def _pid_scaling(controller: PidController) -> dict:
 PID = register_kind(ControllerKind(
     name="pid", type=PidController, from_dict=_pid_from_dict, to_dict=_pid_to_dict,
     file_keys=("kind", "form", "Kp", "Ki", "Kd", "setpoint_weight_p", "setpoint_weight_d",
-               "derivative_filter_n", "anti_windup"),
+               "derivative_filter_n", "anti_windup", "tracking_gain_per_s"),
     parameters_key="gains", parameters=_pid_parameters, mat_variables=_pid_mat, inverted=_pid_inverted,
     scaling_note=_pid_scaling, learnable=False, has_form=True))
 

@@ -1,6 +1,7 @@
 """The model file ``servotune identify -o`` writes and ``design``/``simulate``/``run`` read.
 
-Schema ``servotune.model/2`` (``/1`` files still load: they are CE110 records): a JSON object with ``K``, ``T`` [s], ``L`` [s] (the FOPDT model) and
+Schema ``servotune.model/2`` (``/1`` files still load: they are CE110 records): a JSON object
+with ``K``, ``T`` [s], ``L`` [s] (the FOPDT model) and
 whatever else the identification reported (``offset``, ``fit_percent``, ``std``, ``ci95``,
 ``method``, ``n_samples``, ``warnings`` …). Only the model keys are needed to load it; the
 uncertainty (``ci95``) is read by robust design when present. ``/2`` adds ``rig``

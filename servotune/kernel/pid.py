@@ -9,7 +9,9 @@ derivative:
 with set-point weights b (proportional) and c (derivative; c = 0 is derivative on measurement),
 an optional first-order derivative filter, output clamped to [u_min, u_max], and anti-windup by
 conditional integration (the integral is frozen while the output is saturated in the direction the
-error pushes) with the integral itself kept inside the actuator range.
+error pushes) with the integral itself kept inside the actuator range (the default), by that clamp
+alone, by back-calculation (the integral is driven back by Kt·Ts·(sat(v) − v), Åström & Hägglund's
+tracking with Tt = √(Ti·Td) for a PID, Ti for a PI), or not at all ("none").
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 
 from servotune.kernel.saturation import clip
 
-ANTI_WINDUP = ("conditional", "clamp", "none")
+ANTI_WINDUP = ("conditional", "clamp", "back-calculation", "none")
 FORMS = ("parallel", "ideal")
 
 
@@ -50,8 +52,11 @@ class PidController:
         b and c above (1 and 1: the textbook PID on the error).
     derivative_filter_n : float or None
         N of the filter Kd·s/(1 + Kd/(Kp·N)·s); None for the pure backward difference.
-    anti_windup : {"conditional", "clamp", "none"}
-        "clamp" only keeps the integral inside the actuator range; "none" is the linear PID.
+    anti_windup : {"conditional", "clamp", "back-calculation", "none"}
+        "clamp" only keeps the integral inside the actuator range; "back-calculation" also tracks
+        the saturated output with ``tracking_gain_per_s``; "none" is the linear PID.
+    tracking_gain_per_s : float or None
+        Kt [1/s] of back-calculation; None: 1/Tt with Tt = √(Ti·Td) (PID) or Ti (PI), Ti = Kp/Ki.
     """
 
     kp: float
@@ -64,6 +69,7 @@ class PidController:
     setpoint_weight_d: float = 1.0
     derivative_filter_n: float | None = None
     anti_windup: str = "conditional"
+    tracking_gain_per_s: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("kp", "ki_per_s", "kd_s", "sample_time_s", "u_min_v", "u_max_v",
@@ -80,6 +86,27 @@ class PidController:
         n = self.derivative_filter_n
         if n is not None and (not math.isfinite(n) or n <= 0.0):
             raise ValueError(f"derivative_filter_n must be > 0 or None, got {n!r}")
+        kt = self.tracking_gain_per_s
+        if kt is not None and (isinstance(kt, bool) or not isinstance(kt, (int, float)) or not math.isfinite(kt)
+                               or kt < 0.0):
+            raise ValueError(f"tracking_gain_per_s must be >= 0 or None, got {kt!r}")
+
+    def tracking_gain(self) -> float:
+        """Kt [1/s] of back-calculation: the given one, else 1/√(Ti·Td) (PID) or 1/Ti (PI); 0 for a P or PD.
+
+        Returns
+        -------
+        float
+        """
+        if self.tracking_gain_per_s is not None:
+            return float(self.tracking_gain_per_s)
+        if self.ki_per_s == 0.0 or self.kp == 0.0:
+            return 0.0
+        ti = abs(self.kp / self.ki_per_s)
+        td = abs(self.kd_s / self.kp)
+        tt = math.sqrt(ti * td) if td > 0.0 else ti
+        # Tt no shorter than one sample: a faster tracking loop would ring at the Nyquist rate.
+        return 1.0 / max(tt, self.sample_time_s)
 
     @classmethod
     def from_ideal(cls, kp: float, ki_ideal_per_s: float, kd_ideal_s: float, **kwargs) -> PidController:
@@ -153,7 +180,9 @@ class PidController:
         """
         u, integral, e_d, d = pid_law(self.kp, self.ki_per_s, self.kd_s, self.setpoint_weight_p,
                                       self.setpoint_weight_d, self.sample_time_s, self._filter_time_s(),
-                                      self.u_min_v, self.u_max_v, self.anti_windup, state, r, y)
+                                      self.u_min_v, self.u_max_v, self.anti_windup, state, r, y,
+                                      tracking_gain_per_s=(self.tracking_gain()
+                                                           if self.anti_windup == "back-calculation" else 0.0))
         return _scalar(u), PidState(_scalar(integral), e_d, d)
 
 
@@ -175,7 +204,7 @@ def pid_start(kp: Any, ki_per_s: Any, weight_p: Any, weight_d: Any, sample_time_
         Ts [s].
     u_min_v, u_max_v : float
         Actuator range [V].
-    anti_windup : {"conditional", "clamp", "none"}
+    anti_windup : {"conditional", "clamp", "back-calculation", "none"}
         As :class:`PidController`.
     r, y, u : float or ndarray
         Set-point, measurement and command of the first sample [V].
@@ -195,7 +224,7 @@ def pid_start(kp: Any, ki_per_s: Any, weight_p: Any, weight_d: Any, sample_time_
 
 def pid_law(kp: Any, ki_per_s: Any, kd_s: Any, weight_p: Any, weight_d: Any, sample_time_s: float,
             filter_time_s: float, u_min_v: float, u_max_v: float, anti_windup: str, state: PidState,
-            r: Any, y: Any) -> tuple:
+            r: Any, y: Any, tracking_gain_per_s: Any = 0.0) -> tuple:
     """One sample of the discrete PID, the one definition :class:`PidController` and the design's
     vectorised PID loop both run (elementwise: gains, state and signals may be arrays).
 
@@ -211,12 +240,14 @@ def pid_law(kp: Any, ki_per_s: Any, kd_s: Any, weight_p: Any, weight_d: Any, sam
         Time constant of the derivative filter [s]; 0 for the pure backward difference.
     u_min_v, u_max_v : float
         Actuator range [V].
-    anti_windup : {"conditional", "clamp", "none"}
+    anti_windup : {"conditional", "clamp", "back-calculation", "none"}
         As :class:`PidController`.
     state : PidState
         Integral, previous derivative error and previous derivative term.
     r, y : float or ndarray
         Set-point and measurement [V].
+    tracking_gain_per_s : float or ndarray
+        Kt [1/s] of back-calculation (read only when ``anti_windup`` is "back-calculation").
 
     Returns
     -------
@@ -240,9 +271,14 @@ def pid_law(kp: Any, ki_per_s: Any, kd_s: Any, weight_p: Any, weight_d: Any, sam
         integral = ((state.integral_v if winding else integral) if type(winding) is bool
                     else np.where(winding, state.integral_v, integral))
         v = p + integral + d
+    u = clip(v, u_min_v, u_max_v)
+    if anti_windup == "back-calculation":
+        # This sample's output is v clipped; the next sample's integral is pulled back by how far
+        # v went beyond the actuator, at the tracking rate.
+        integral = integral + tracking_gain_per_s * ts * (u - v)
     if anti_windup != "none":
         integral = clip(integral, u_min_v, u_max_v)
-    return clip(v, u_min_v, u_max_v), integral, e_d, d
+    return u, integral, e_d, d
 
 
 def _scalar(x: Any) -> Any:

@@ -15,13 +15,16 @@ frame, so a 0–24 V drive in RPM is designed with the same code as the CE110 an
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, replace
+from typing import Any
 
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.units import parse_unit
 
-__all__ = ["CE110", "QUANTITY_OF_UNIT", "Rig", "nice_step", "rig_from_dict"]
+__all__ = ["CE110", "QUANTITY_OF_UNIT", "Rig", "controller_scaled", "metrics_in_rig_units", "nice_step",
+           "rig_from_dict"]
 
 # What each accepted sensor unit measures.
 QUANTITY_OF_UNIT = {"V": "voltage", "rpm": "speed", "rad/s": "speed", "degC": "temperature", "%": "percent"}
@@ -306,3 +309,100 @@ def with_step_from_model(rig: Rig, gain: float) -> Rig:
     if rig.is_ce110 or not (math.isfinite(gain) and gain != 0):
         return rig
     return replace(rig, step_y=nice_step(abs(gain) * (rig.u_max - rig.u_min) / 10.0))
+
+
+def controller_scaled(controller: Any, factor: float) -> Any:
+    """The same control law for an output measured in units ``factor`` times smaller.
+
+    A controller acting on y' = y/factor acts on y as ``controller_scaled(c, 1/factor)`` does:
+    the PID's three gains are multiplied by ``factor`` (its integral, clamp and tracking are in
+    command units and do not change), a PIDNN's ``y_scale_v`` is divided by it. So the design
+    frame's controller (``Rig.design_scale``) and the file's, in the rig's units, are one law.
+
+    Parameters
+    ----------
+    controller : object on the step contract
+        A ``PidController``, or a controller with a ``y_scale_v`` field (the PIDNN).
+    factor : float
+        > 0: multiply the gains by it.
+
+    Returns
+    -------
+    object
+        The scaled controller (``controller`` itself when ``factor`` is 1).
+
+    Raises
+    ------
+    ValueError
+        A controller kind with neither gains nor an output scale.
+    """
+    if factor == 1.0:
+        return controller
+    if not (math.isfinite(factor) and factor > 0):
+        raise ValueError(f"scale factor must be positive and finite, got {factor!r}")
+    if dataclasses.is_dataclass(controller) and all(hasattr(controller, f) for f in ("kp", "ki_per_s", "kd_s")):
+        return replace(controller, kp=controller.kp * factor, ki_per_s=controller.ki_per_s * factor,
+                       kd_s=controller.kd_s * factor)
+    if dataclasses.is_dataclass(controller) and hasattr(controller, "y_scale_v"):
+        return replace(controller, y_scale_v=controller.y_scale_v / factor)  # type: ignore[arg-type]
+    raise ValueError(f"a {type(controller).__name__} cannot be rescaled to another output unit")
+
+
+_ERROR_INTEGRALS = {"iae": 1, "itae": 1, "ise": 2}  # the power of the output scale in each
+
+
+def metrics_in_rig_units(segments: list, rig: Rig) -> list:
+    """Segment metrics (``servotune.design.metrics`` dicts, in the design frame's RPM) in the rig's unit.
+
+    The CE110's are returned as they are. Elsewhere every ``*_rpm`` key becomes ``*_y`` in
+    ``rig.y_unit`` (``steady_state_error_rpm`` → ``steady_state_error_y``), since an RPM of the
+    CE110 tacho is no unit of a heater or an encoder; the error integrals ``iae``, ``itae`` (in
+    y·s) and ``ise`` (y²·s) are rescaled too.
+
+    Parameters
+    ----------
+    segments : list of dict
+        Segment metrics.
+    rig : Rig
+        The rig.
+
+    Returns
+    -------
+    list of dict
+    """
+    if rig.is_ce110 or rig.y_unit == "V":
+        return segments
+    out = []
+    for seg in segments:
+        item = {}
+        for key, value in seg.items():
+            if key.endswith("_rpm"):
+                item[key[:-4] + "_y"] = rig.from_design_rpm(value)
+            elif key in _ERROR_INTEGRALS and value is not None:
+                item[key] = value * rig.design_scale() ** _ERROR_INTEGRALS[key]
+            else:
+                item[key] = value
+        item["y_unit"] = rig.y_unit
+        out.append(item)
+    return out
+
+
+@dataclass(frozen=True)
+class ScaledSignals:
+    """A scenario (or measured schedule) with its set-point multiplied by ``factor``: the design
+    frame's tacho volts into the rig's unit (``simulate_closed_loop`` reads it as a scenario)."""
+
+    scenario: Any
+    factor: float
+
+    def time_s(self, sample_time_s: float):
+        """The scenario's sample instants [s]."""
+        return self.scenario.time_s(sample_time_s)
+
+    def reference_v(self, sample_time_s: float):
+        """The set-point in the rig's unit."""
+        return self.scenario.reference_v(sample_time_s) * self.factor
+
+    def load_v(self, sample_time_s: float):
+        """The input-referred load [command units], unchanged."""
+        return self.scenario.load_v(sample_time_s)
