@@ -14,18 +14,32 @@ the speed and of the command. Disagreements beyond ``THRESHOLDS`` give warnings 
 causes, which the open-loop replay helps tell apart: a gain ratio (least-squares scale of the
 replayed response onto the measured one), a delay shift (the whole-sample shift of the replay
 that fits best), and commands at the actuator limits.
+
+On a real run (issue 22) the prediction starts from the measured state: when the log starts
+settled at its first set-point, that set-point is the initial condition (not a step from 0), the
+replay is in deviation variables from the measured command, and the command that holds the first
+speed is held against the model's own, offset included (``offset_v``). A P2D model is simulated
+as a P2D (``p2d``), not as its half-rule FOPDT. The controller is the one the file holds, with
+its anti-windup scheme.
+
+Each cause is checked against the others before it is named (``diagnose_replay``): the measured
+command is replayed on the model with one change at a time — K, L, T, a second lag, a dead band
+— each fitted to the log, and a change is named only when it alone explains most of the misfit,
+clearly better than the next; a gain change only when re-identifying K from the log agrees. An
+offset is read from the holding command of a settled start, after what the named change explains.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from servotune.design.metrics import segment_metrics
-from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
-from servotune.kernel.plant import discretise, simulate
+from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
+from servotune.kernel.saturation import clip
 from servotune.kernel.scenarios import Scenario
 from servotune.kernel.simulate import simulate_closed_loop
 
@@ -87,6 +101,16 @@ class ValidationResult:
         Share of samples where the measured command sits at the controller's limits.
     warnings : tuple of str
         Disagreements beyond ``THRESHOLDS`` and their likely causes.
+    thresholds : dict
+        ``THRESHOLDS`` as applied.
+    causes : tuple of str
+        The causes named (``gain``, ``delay``, ``time_constant``, ``second_lag``, ``dead_band``,
+        ``offset``, ``ripple``, ``structure``, ``saturation``, ``clamp``, ``controller``), empty
+        when the run agrees.
+    diagnosis : dict
+        Per candidate change: the fitted value and the share of the replay's misfit it explains.
+    initial : dict
+        How the prediction started: ``settled`` (at the first set-point), the holding commands.
     """
 
     t_s: np.ndarray
@@ -103,6 +127,9 @@ class ValidationResult:
     saturated_fraction: float
     warnings: tuple = ()
     thresholds: dict = field(default_factory=lambda: dict(THRESHOLDS))
+    causes: tuple = ()
+    diagnosis: dict = field(default_factory=dict)
+    initial: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """The JSON object of ``servotune validate --json`` (without the signals)."""
@@ -112,19 +139,22 @@ class ValidationResult:
                 "max_abs_command_error_v": float(np.max(np.abs(self.u_v - self.u_predicted_v))),
                 "gain_ratio": self.gain_ratio, "delay_shift_s": self.delay_shift_s,
                 "saturated_fraction": self.saturated_fraction, "thresholds": dict(self.thresholds),
+                "causes": list(self.causes), "diagnosis": dict(self.diagnosis), "initial": dict(self.initial),
                 "warnings": list(self.warnings)}
 
 
 def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
-                 u_limit_v: float | None = None) -> ValidationResult:
+                 u_limit_v: float | None = None, offset_v: float = 0.0,
+                 p2d: P2dModel | None = None, y_per_v: float = 1.0, y_unit: str = "V",
+                 u_unit: str = "V") -> ValidationResult:
     """Compare a measured closed-loop run with the model's prediction.
 
     Parameters
     ----------
     controller : object on the step contract of ``servotune.kernel.contract``
-        The controller that ran (its Ts and actuator range are used).
+        The controller that ran (its Ts, actuator range and anti-windup are used).
     model : FopdtModel
-        The model to check.
+        The model to check (the FOPDT keys of the file).
     t_s : array_like
         Sample instants [s], uniform at the controller's Ts.
     r_v, u_v, y_v : array_like
@@ -132,6 +162,13 @@ def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
     u_limit_v : float, optional
         The run's output clamp ±V (``servotune run --u-limit``), narrowing the controller's
         actuator range in the prediction as it did on the run.
+    offset_v : float
+        The model's output offset (``offset`` of the model file): y = offset + K·u in steady state.
+    p2d : P2dModel, optional
+        The model's P2D, simulated as it is (the FOPDT keys are then only its summary).
+    y_per_v, y_unit, u_unit : float, str, str
+        For the messages only: output units per volt of the signals given (a rig's design frame,
+        ``servotune.design.on_rig``), and the names of the output's and the command's units.
 
     Returns
     -------
@@ -150,6 +187,8 @@ def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
         raise ValueError(f"{t.size} samples; need at least 10")
     if not all(np.all(np.isfinite(a)) for a in (t, r, u, y)):
         raise ValueError("the log has non-finite values (a sensor fault?); cut the run before them")
+    if not math.isfinite(offset_v):
+        raise ValueError(f"the model's offset must be finite, got {offset_v!r}")
     ts = float(controller.sample_time_s)
     dt = np.diff(t)
     if np.max(np.abs(dt - ts)) > 0.01 * ts:
@@ -160,42 +199,436 @@ def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
         if not u_limit_v > 0:
             raise ValueError(f"the output clamp must be > 0 V, got {u_limit_v}")
         lo, hi = max(lo, -u_limit_v), min(hi, u_limit_v)
-    # Settled at the first measured speed before the log starts (0: from rest, as `servotune run`).
+    plant = _PlantSpec.of(model, p2d)
+    sigma = noise_sigma(y)
+    start = initial_condition(r, u, y, sigma)
     y0 = float(y[0])
-    sim = simulate_closed_loop(controller, model, _MeasuredReference(t, r), u_min_v=lo, u_max_v=hi,
-                               initial_output_v=y0)
-    replay = simulate(discretise(model, ts), u, u0_v=y0 / model.gain, gain=model.gain)
+    # The command that holds y0 in the model (its offset included), which the prediction starts from.
+    u_model_hold = (y0 - offset_v) / model.gain
+    if p2d is None and offset_v == 0.0:
+        # Settled at the first measured speed before the log starts (0: from rest, as `servotune run`).
+        sim = simulate_closed_loop(controller, model, _MeasuredReference(t, r), u_min_v=lo, u_max_v=hi,
+                                   initial_output_v=y0)
+        y_pred, u_pred = sim.y_v, sim.u_v
+    else:
+        y_pred, u_pred = _closed_loop(controller, plant.sampled(ts), r, y0, u_model_hold, lo, hi)
+    u_hold = start["u_before_v"] if start["u_before_v"] is not None else u_model_hold
+    replay = replay_response(plant, ts, u, u_hold, y0)
 
     from servotune.sysid.identify import fit_percent
 
-    fits = {"speed": fit_percent(y, sim.y_v), "command": fit_percent(u, sim.u_v),
+    fits = {"speed": fit_percent(y, y_pred), "command": fit_percent(u, u_pred),
             "speed_open_loop": fit_percent(y, replay)}
-    steps = _step_table(t, r, u, y, sim.u_v, sim.y_v, model, lo, hi)
+    steps = _step_table(t, r, u, y, u_pred, y_pred, model, lo, hi, start["settled"])
     dy, dr = y - y0, replay - y0
     gain_ratio = float(dy @ dr / (dr @ dr)) if dr @ dr > 0 else float("nan")
     shift = _best_shift(y, replay)
     span = max(hi - lo, 1e-12)
     saturated = float(np.mean((u <= lo + 1e-3 * span) | (u >= hi - 1e-3 * span)))
-    sat_predicted = float(np.mean((sim.u_v <= lo + 1e-3 * span) | (sim.u_v >= hi - 1e-3 * span)))
-    clamp = _flat_extreme(u, sim.u_v)
-    warnings = _warnings(fits, steps, gain_ratio, shift * ts, saturated, sat_predicted, ts, clamp)
-    return ValidationResult(t, r, u, y, sim.u_v, sim.y_v, replay, fits, steps, gain_ratio, shift * ts,
-                            saturated, tuple(warnings))
+    sat_predicted = float(np.mean((u_pred <= lo + 1e-3 * span) | (u_pred >= hi - 1e-3 * span)))
+    clamp = _flat_extreme(u, u_pred)
+    diag = diagnose_replay(t, u, y, plant, u_hold, sigma)
+    units = _Units(y_per_v, y_unit, u_unit)
+    findings = _named_findings(diag, t, u, y, plant, start, offset_v, u_hold, sigma, units)
+    start = {**start, "u_model_hold_v": u_model_hold, "noise_sigma": sigma}
+    warnings, causes = _warnings(fits, steps, gain_ratio, shift * ts, saturated, sat_predicted, ts, clamp, findings,
+                                 units)
+    return ValidationResult(t, r, u, y, u_pred, y_pred, replay, fits, steps, gain_ratio, shift * ts,
+                            saturated, tuple(warnings), causes=tuple(causes), diagnosis=diag, initial=start)
 
 
-def _setpoint_steps(r: np.ndarray, sample_time_s: float) -> Scenario | None:
-    """The measured set-point as a Scenario of steps (None: no change, or a trajectory)."""
-    prev = np.concatenate([[0.0], r[:-1]])
+# --- plants as they are: FOPDT or P2D, sampled exactly ------------------------------------------
+
+@dataclass(frozen=True)
+class _PlantSpec:
+    """K·e^(−Ls)/((1 + T1·s)(1 + T2·s)); T2 = 0 for an FOPDT."""
+
+    gain: float
+    lag1_s: float
+    lag2_s: float
+    dead_time_s: float
+
+    @classmethod
+    def of(cls, model: FopdtModel, p2d: P2dModel | None) -> _PlantSpec:
+        if p2d is not None:
+            return cls(p2d.gain, p2d.lag1_s, p2d.lag2_s, p2d.dead_time_s)
+        return cls(model.gain, model.time_constant_s, 0.0, model.dead_time_s)
+
+    def sampled(self, ts: float) -> _Sampled:
+        return _sample(self, ts)
+
+    def name(self) -> str:
+        return "P2D" if self.lag2_s > 0 else "FOPDT"
+
+
+@dataclass(frozen=True)
+class _Sampled:
+    phi: np.ndarray
+    g_new: np.ndarray
+    g_old: np.ndarray
+    c: np.ndarray
+    delay_samples: int
+    gain: float
+
+
+def _zoh_integral(a: np.ndarray, b: np.ndarray, h: float) -> np.ndarray:
+    """∫₀ʰ e^(Aτ) dτ · B, through the exponential of the augmented matrix."""
+    from scipy.linalg import expm
+
+    n = a.shape[0]
+    aug = np.zeros((n + 1, n + 1))
+    aug[:n, :n], aug[:n, n] = a * h, b * h
+    return expm(aug)[:n, n]
+
+
+def _sample(plant: _PlantSpec, ts: float) -> _Sampled:
+    """Exact sampling of the plant under a held input, for a real-valued delay L = (d + f)·Ts."""
+    from scipy.linalg import expm
+
+    k, t1, t2 = plant.gain, plant.lag1_s, plant.lag2_s
+    if t2 > 0:
+        a = np.array([[-1.0 / t1, 0.0], [1.0 / t2, -1.0 / t2]])
+        b = np.array([k / t1, 0.0])
+        c = np.array([0.0, 1.0])
+    else:
+        a, b, c = np.array([[-1.0 / t1]]), np.array([k / t1]), np.array([1.0])
+    d = int(math.floor(plant.dead_time_s / ts + 1e-9))
+    f = plant.dead_time_s / ts - d
+    f = 0.0 if f < 1e-9 else f
+    phi = expm(a * ts)
+    g_new = _zoh_integral(a, b, (1.0 - f) * ts)
+    g_old = expm(a * (1.0 - f) * ts) @ _zoh_integral(a, b, f * ts) if f > 0 else np.zeros_like(b)
+    return _Sampled(phi, g_new, g_old, c, d, k)
+
+
+def _response(sp: _Sampled, v: np.ndarray) -> np.ndarray:
+    """Output deviation at the sample instants for the input deviation ``v`` (0 before the start)."""
+    n, d = v.size, sp.delay_samples
+    ext = np.concatenate([np.zeros(d + 1), v])
+    if sp.phi.shape == (1, 1):
+        from scipy.signal import lfilter
+
+        # y[k+1] = φ·y[k] + g_new·v[k−d] + g_old·v[k−d−1]: one filter over the shifted input
+        drive = sp.g_new[0] * ext[1:n + 1] + sp.g_old[0] * ext[:n]
+        out = lfilter([0.0, 1.0], [1.0, -sp.phi[0, 0]], drive)
+        return out
+    p = sp.phi.tolist()
+    gn, go, c = sp.g_new.tolist(), sp.g_old.tolist(), sp.c.tolist()
+    x1 = x2 = 0.0
+    out = np.empty(n)
+    ext_l = ext.tolist()
+    for i in range(n):
+        out[i] = c[0] * x1 + c[1] * x2
+        un, uo = ext_l[i + 1], ext_l[i]
+        x1, x2 = (p[0][0] * x1 + p[0][1] * x2 + gn[0] * un + go[0] * uo,
+                  p[1][0] * x1 + p[1][1] * x2 + gn[1] * un + go[1] * uo)
+    return out
+
+
+def dead_zone(u: np.ndarray, width: float) -> np.ndarray:
+    """The command past a symmetric dead band: sign(u)·max(|u| − width, 0).
+
+    Parameters
+    ----------
+    u : array_like
+        Command.
+    width : float
+        Half-width of the band, >= 0, in the command's unit.
+
+    Returns
+    -------
+    numpy.ndarray
+    """
+    u = np.asarray(u, dtype=float)
+    return np.sign(u) * np.maximum(np.abs(u) - width, 0.0)
+
+
+def replay_response(plant: _PlantSpec, ts: float, u: np.ndarray, u_hold: float, y0: float,
+                    dead_band: float = 0.0) -> np.ndarray:
+    """The plant fed the measured command, in deviation from the settled state (u_hold, y0)."""
+    v = dead_zone(u, dead_band) - float(dead_zone(np.array([u_hold]), dead_band)[0]) if dead_band > 0 else u - u_hold
+    return y0 + _response(plant.sampled(ts), np.asarray(v, dtype=float))
+
+
+def _closed_loop(controller: Any, sp: _Sampled, r: np.ndarray, y0: float, u0: float, lo: float,
+                 hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """The controller on the sampled plant (any order), started settled at (u0, y0), in the order
+    of ``servotune.kernel.simulate``: read y, step the controller, clip, advance the plant."""
+    n, d = r.size, sp.delay_samples
+    hist = [u0] * (d + 2)  # u[k−d−1] … u[k]
+    x = np.linalg.solve(np.eye(sp.phi.shape[0]) - sp.phi, (sp.g_new + sp.g_old) * u0)  # settled at u0
+    y_base = y0 - float(sp.c @ x)  # the output offset that puts the settled state at y0
+    state = controller.initial_state(y0, y0, u0)
+    ys, us = np.empty(n), np.empty(n)
+    for k in range(n):
+        yk = float(sp.c @ x) + y_base
+        ys[k] = yk
+        uk, state = controller.step(state, float(r[k]), yk)
+        uk = float(clip(float(uk), lo, hi))
+        us[k] = uk
+        hist.append(uk)
+        hist.pop(0)
+        x = sp.phi @ x + sp.g_new * hist[-1 - d] + sp.g_old * hist[-2 - d]
+    return ys, us
+
+
+# --- the measured state, the noise, and which change explains the log -----------------------------
+
+def noise_sigma(y: np.ndarray) -> float:
+    """Standard deviation of white measurement noise, from the second differences (robust: MAD).
+
+    A smooth response has second differences near zero; white noise of σ gives var(Δ²y) = 6σ².
+
+    Parameters
+    ----------
+    y : numpy.ndarray
+        Measured output.
+
+    Returns
+    -------
+    float
+    """
+    d2 = np.diff(np.asarray(y, dtype=float), 2)
+    if d2.size < 3:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
+
+
+def initial_condition(r: np.ndarray, u: np.ndarray, y: np.ndarray, sigma: float) -> dict:
+    """How the log starts: ``settled`` at its first set-point (then that is the initial condition
+    and the first command held it), or not (a step from there, as a run from rest).
+
+    Parameters
+    ----------
+    r, u, y : numpy.ndarray
+        Set-point, command and output.
+    sigma : float
+        Noise standard deviation of y.
+
+    Returns
+    -------
+    dict
+        ``settled`` (bool), ``u_before_v`` (the command before the log, or None when unknown),
+        ``from_rest`` (bool).
+    """
+    r0, y0 = float(r[0]), float(y[0])
+    scale = max(float(np.max(np.abs(y))), float(np.max(np.abs(r))), 1e-12)
+    tol = 0.02 * abs(r0) + 4.0 * sigma + 1e-9 * scale
+    n_hold = min(5, r.size - 1)
+    settled = bool(abs(y0 - r0) <= tol and np.all(r[: n_hold + 1] == r0) and r0 != 0.0)
+    from_rest = bool(not settled and abs(y0) <= 4.0 * sigma + 1e-9 * scale)
+    u_before = float(np.mean(u[: max(1, n_hold)])) if settled else (0.0 if from_rest else None)
+    return {"settled": settled, "from_rest": from_rest, "u_before_v": u_before}
+
+
+# A named change must explain this share of the replay's squared misfit, and beat the next by this factor.
+EXPLAINED_MIN = 0.6
+CLEARLY_BETTER = 1.5
+MISFIT_NOISE_FACTOR = 3.0  # the replay's RMS misfit below 3 σ of the noise: nothing to explain
+MISFIT_FLOOR = 2e-3        # … or below 0.2 % of the output's span (rounding, quantisation)
+CANDIDATES = ("gain", "delay", "time_constant", "second_lag", "dead_band")
+
+
+def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSpec, u_hold: float,
+                    sigma: float) -> dict:
+    """Fit each one-parameter change of the model to the replay of the measured command.
+
+    Parameters
+    ----------
+    t, u, y : numpy.ndarray
+        The log's time, command and output.
+    plant : _PlantSpec
+        The model.
+    u_hold : float
+        The command before the log (the replay's settled start).
+    sigma : float
+        Noise standard deviation.
+
+    Returns
+    -------
+    dict
+        ``misfit_rms`` of the model as it is, ``significant`` (beyond noise and floor), and per
+        candidate ``value`` (the fitted change) and ``explained`` (share of the squared misfit
+        removed); ``best`` and ``clear`` when one change stands out.
+    """
+    from scipy.optimize import minimize_scalar
+
+    ts = float(np.median(np.diff(t)))
+    y0 = float(y[0])
+    span = float(np.ptp(y)) or 1.0
+
+    def sse(p: _PlantSpec, band: float = 0.0) -> float:
+        e = y - replay_response(p, ts, u, u_hold, y0, band)
+        return float(e @ e)
+
+    base = sse(plant)
+    n = y.size
+    rms0 = math.sqrt(base / n)
+    out: dict = {"misfit_rms": rms0, "noise_sigma": sigma,
+                 "significant": bool(rms0 > MISFIT_NOISE_FACTOR * sigma and rms0 > MISFIT_FLOOR * span)}
+    if not out["significant"]:
+        return out
+
+    def fit1(fun, lo: float, hi: float, log: bool = False) -> tuple[float, float]:
+        grid = np.geomspace(lo, hi, 25) if log else np.linspace(lo, hi, 25)
+        costs = [fun(g) for g in grid]
+        i = int(np.argmin(costs))
+        a, b = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+        if a == b:
+            return float(grid[i]), float(costs[i])
+        res = minimize_scalar(fun, bounds=(a, b), method="bounded", options={"xatol": 1e-6 * max(abs(b), 1e-9)})
+        return (float(res.x), float(res.fun)) if res.fun <= costs[i] else (float(grid[i]), float(costs[i]))
+
+    v = replay_response(plant, ts, u, u_hold, 0.0)  # deviation response, linear in K
+    g = float((y - y0) @ v / (v @ v)) if v @ v > 0 else 1.0
+    e = y - y0 - g * v
+    cand = {"gain": (g, float(e @ e))}
+    cand["delay"] = fit1(lambda dl: sse(replace(plant, dead_time_s=max(plant.dead_time_s + dl, 0.0))),
+                         -plant.dead_time_s, max(0.5 * plant.lag1_s, 20 * ts))
+    def scaled_lag(factor: float) -> float:
+        t1 = plant.lag1_s * factor
+        return sse(replace(plant, lag1_s=max(t1, plant.lag2_s), lag2_s=min(plant.lag2_s, t1)))
+    cand["time_constant"] = fit1(scaled_lag, 0.33, 3.0, log=True)
+    if plant.lag2_s == 0.0:
+        def lag(t2: float) -> float:
+            t1, t2b = max(plant.lag1_s, t2), min(plant.lag1_s, t2)
+            return sse(replace(plant, lag1_s=t1, lag2_s=t2b))
+        cand["second_lag"] = fit1(lag, ts / 4, plant.lag1_s, log=True)
+    u_span = float(np.max(np.abs(u))) or 1.0
+    cand["dead_band"] = fit1(lambda b: sse(plant, b), 0.0, 0.5 * u_span)
+    out["candidates"] = {name: {"value": value, "explained": 1.0 - c / base} for name, (value, c) in cand.items()}
+    order = sorted(cand, key=lambda k: cand[k][1])
+    best, second = order[0], order[1]
+    out["best"] = best
+    out["clear"] = bool(1.0 - cand[best][1] / base >= EXPLAINED_MIN
+                        and cand[second][1] >= CLEARLY_BETTER * cand[best][1])
+    return out
+
+
+@dataclass(frozen=True)
+class _Units:
+    """How the messages state output values: units per volt of the signals, and the unit names."""
+
+    y_per_v: float = 1.0
+    y_unit: str = "V"
+    u_unit: str = "V"
+
+    def k_text(self, k: float) -> str:
+        return f"{k * self.y_per_v:.4g}" + ("" if self.y_unit == "V" else f" {self.y_unit}/{self.u_unit}")
+
+    def y_text(self, y: float) -> str:
+        return f"{y * self.y_per_v:.4g}" + ("" if self.y_unit == "V" else f" {self.y_unit}")
+
+
+def _named_findings(diag: dict, t, u, y, plant: _PlantSpec, start: dict, offset_v: float, u_hold: float,
+                    sigma: float, units: _Units = _Units()) -> list:
+    """(cause, text) for each change the evidence names, checked against the others."""
+    found = []
+    best = diag.get("best") if diag.get("significant") else None
+    cands = diag.get("candidates", {})
+    k = plant.gain
+    unit = units.u_unit
+    static_explained = 0.0  # the part of the holding command's offset the named change accounts for
+    if best is not None and not diag.get("clear"):
+        top = sorted(cands, key=lambda c: -cands[c]["explained"])[:2]
+        found.append(("structure", "model structure: no single change of the model explains the replay (best "
+                      + ", ".join(f"{c.replace('_', ' ')} {100 * cands[c]['explained']:.0f} %" for c in top)
+                      + " of the misfit); compare 'servotune identify --structure p2d' on a step and record a "
+                        "staircase ('servotune experiment staircase') for a dead band"))
+    elif best == "gain":
+        g = cands["gain"]["value"]
+        confirmed, k_id = _gain_confirmed(t, u, y, start, u_hold, k, g)
+        if confirmed:
+            found.append(("gain", f"the plant's gain looks {g:.3g}× the model's (least-squares scale of the model fed "
+                                  f"the measured command onto the measured speed; re-identifying from the log gives "
+                                  f"K = {units.k_text(k_id)}): re-identify K"))
+            static_explained = (g - 1.0) * k * u_hold
+        else:
+            found.append(("structure", f"the replay scales best by {g:.3g}×, but re-identifying from the log gives K = "
+                          f"{units.k_text(k_id)} against the model's {units.k_text(k)}: not a gain change; model "
+                          "structure (compare 'servotune identify --structure p2d')"))
+    elif best == "delay":
+        dl = cands["delay"]["value"]
+        found.append(("delay", f"the measured speed is {'later' if dl > 0 else 'earlier'} than the model's by about "
+                               f"{1000 * abs(dl):.0f} ms: {'more' if dl > 0 else 'less'} delay than modelled "
+                               "(or a filter in the measurement)"))
+    elif best == "time_constant":
+        f = cands["time_constant"]["value"]
+        found.append(("time_constant", f"the plant's lag looks {f:.3g}× the model's (T = {plant.lag1_s * f:.4g} s "
+                                       f"against {plant.lag1_s:.4g} s): re-identify T"))
+    elif best == "second_lag":
+        t2 = cands["second_lag"]["value"]
+        found.append(("second_lag", f"a second lag of about {1000 * t2:.3g} ms that the model lacks (a tacho or "
+                                    "sensor filter?): identify with --structure p2d"))
+    elif best == "dead_band":
+        b = cands["dead_band"]["value"]
+        found.append(("dead_band", f"a dead band of about ±{b:.3g} {unit} at zero command (the plant does not move "
+                                   "inside it): record a staircase ('servotune experiment staircase') and "
+                                   "compensate it"))
+        static_explained = k * (float(dead_zone(np.array([u_hold]), b)[0]) - u_hold)
+    if start.get("settled"):
+        # The plant holds y0 with the measured command; the model needs (y0 − offset)/K.
+        y0 = float(y[0])
+        delta = y0 - (offset_v + k * u_hold) - static_explained
+        tol = max(4.0 * sigma, 5e-3 * max(abs(y0), float(np.ptp(y))))
+        if abs(delta) > tol and not any(c == "gain" for c, _ in found):
+            du = delta / k
+            found.append(("offset", f"the plant holds {units.y_text(y0)} with a command of {u_hold:.4g} {unit} where "
+                                    f"the model needs {(y0 - offset_v) / k:.4g} {unit}: it needs {abs(du):.3g} {unit} "
+                                    f"{'less' if du * k > 0 else 'more'} command than the model, an offset at the "
+                                    "input (a drive offset, or friction at this operating point): compensate it, or "
+                                    "re-identify at this operating point"))
+    return found
+
+
+def _gain_confirmed(t, u, y, start: dict, u_hold: float, k: float, g: float) -> tuple[bool, float]:
+    """Re-identify K from the log (output-error FOPDT with its own T, L and offset) and say whether
+    it agrees with the replay's gain ratio ``g``: moved from the model's K the same way, by at
+    least half as much."""
+    from servotune.kernel.errors import InputError
+    from servotune.sysid.identify import identify
+
+    ts = float(np.median(np.diff(t)))
+    # The log's settled start as one sample before it, so the fit starts from the state the plant was in.
+    tt = np.concatenate([[t[0] - ts], t])
+    uu = np.concatenate([[u_hold], u])
+    yy = np.concatenate([[y[0]], y])
+    try:
+        with np.errstate(all="ignore"):
+            k_id = identify(tt, uu, yy, converter_range_v=0.0, initial_state="settled",
+                            check_second_lag=False).model.gain
+    except InputError:
+        return False, float("nan")
+    ratio = k_id / k
+    return bool((ratio - 1.0) * (g - 1.0) > 0 and abs(ratio - 1.0) >= 0.5 * abs(g - 1.0)), float(k_id)
+
+
+@dataclass(frozen=True)
+class _FromInitial(Scenario):
+    """A measured schedule whose first set-point is the initial condition: its first segment (the
+    level held from the start) is not a step and is dropped."""
+
+    def segments(self) -> list:
+        return super().segments()[1:]
+
+
+def _setpoint_steps(r: np.ndarray, sample_time_s: float, settled: bool = False) -> Scenario | None:
+    """The measured set-point as a Scenario of steps (None: no change, or a trajectory).
+
+    ``settled``: the log starts settled at r[0], which is then the initial level, not a step from 0."""
+    prev = np.concatenate([[r[0] if settled else 0.0], r[:-1]])
     changes = np.flatnonzero(r != prev)
     if changes.size == 0 or changes.size > MAX_STEPS:
         return None
-    return Scenario("measured", r.size * sample_time_s,
-                    tuple((float(k * sample_time_s), float(r[k] * RPM_PER_VOLT)) for k in changes))
+    events = tuple((float(k * sample_time_s), float(r[k] * RPM_PER_VOLT)) for k in changes)
+    if settled:
+        return _FromInitial("measured", r.size * sample_time_s, ((0.0, float(r[0] * RPM_PER_VOLT)),) + events)
+    return Scenario("measured", r.size * sample_time_s, events)
 
 
-def _step_table(t, r, u, y, u_pred, y_pred, model, lo, hi) -> list:
+def _step_table(t, r, u, y, u_pred, y_pred, model, lo, hi, settled: bool = False) -> list:
     ts = float(np.median(np.diff(t)))
-    scenario = _setpoint_steps(r, ts)
+    scenario = _setpoint_steps(r, ts, settled)
     if scenario is None:
         return []
     tt = t - t[0]  # the scenario's time axis starts at the first sample
@@ -245,7 +678,8 @@ def _flat_extreme(u: np.ndarray, u_pred: np.ndarray) -> tuple[float, int, float]
     return None
 
 
-def _warnings(fits, steps, gain_ratio, shift_s, saturated, sat_predicted, sample_time_s, clamp=None) -> list:
+def _warnings(fits, steps, gain_ratio, shift_s, saturated, sat_predicted, sample_time_s, clamp=None,
+              findings=None, units: _Units = _Units()) -> tuple[list, list]:
     th = THRESHOLDS
     found = []
     for step in steps:
@@ -260,7 +694,9 @@ def _warnings(fits, steps, gain_ratio, shift_s, saturated, sat_predicted, sample
                 found.append(f"{where}: {label} {step['measured'][key]:.3g} s measured, {p[key]:.3g} s predicted "
                              f"(differs by more than {100 * th['time_relative']:g} %)")
         if d["iae"] is not None and p["iae"] and abs(d["iae"]) > th["iae_relative"] * p["iae"]:
-            found.append(f"{where}: IAE {step['measured']['iae']:.3g} measured, {p['iae']:.3g} predicted "
+            iae_unit = "" if units.y_unit == "V" else f" {units.y_unit}·s"
+            found.append(f"{where}: IAE {step['measured']['iae'] * units.y_per_v:.3g}{iae_unit} measured, "
+                         f"{p['iae'] * units.y_per_v:.3g}{iae_unit} predicted "
                          f"(differs by more than {100 * th['iae_relative']:g} %)")
     if fits["speed"] < th["fit_percent"]:
         found.append(f"speed fit {fits['speed']:.1f} % (closed loop) is below {th['fit_percent']:g} %")
@@ -269,30 +705,26 @@ def _warnings(fits, steps, gain_ratio, shift_s, saturated, sat_predicted, sample
     if fits["speed_open_loop"] < th["fit_percent"]:
         found.append(f"the model replaying the measured command fits the speed at {fits['speed_open_loop']:.1f} % "
                      f"(below {th['fit_percent']:g} %): the model itself is off, whatever the controller")
-    model_findings = []
-    if np.isfinite(gain_ratio) and abs(gain_ratio - 1.0) > th["gain_ratio"]:
-        model_findings.append(f"the plant's gain looks {gain_ratio:.3g}× the model's (least-squares scale of the "
-                              "model fed the measured command onto the measured speed): re-identify K")
-    if abs(shift_s) >= th["delay_shift_samples"] * sample_time_s:
-        model_findings.append(
-            f"the measured speed is {'later' if shift_s > 0 else 'earlier'} than the model's by about "
-            f"{1000 * abs(shift_s):.0f} ms: {'more' if shift_s > 0 else 'less'} delay than modelled "
-            "(or a filter in the measurement)")
+    # The model's findings come from diagnose_replay: each change checked against the others.
+    model_findings = list(findings or [])
     if clamp is not None:
-        model_findings.append(f"the measured command sits at exactly {clamp[0]:.4g} V at {clamp[1]} samples while the "
-                              f"prediction reaches {clamp[2]:.4g} V: a clamp or actuator limit the controller file "
-                              "does not have (a run's --u-limit? then pass it to validate) or amplifier saturation")
+        model_findings.append(("clamp", f"the measured command sits at exactly {clamp[0]:.4g} V at {clamp[1]} samples "
+                                        f"while the prediction reaches {clamp[2]:.4g} V: a clamp or actuator limit the "
+                                        "controller file does not have (a run's --u-limit? then pass it to validate) "
+                                        "or amplifier saturation"))
     if saturated > sat_predicted + 0.01:
-        model_findings.append(f"the command sits at its limits {100 * saturated:.0f} % of the time against "
-                              f"{100 * sat_predicted:.0f} % predicted: unmodelled saturation or a larger load")
+        model_findings.append(("saturation", f"the command sits at its limits {100 * saturated:.0f} % of the time "
+                                             f"against {100 * sat_predicted:.0f} % predicted: unmodelled saturation "
+                                             "or a larger load"))
     if not found and not model_findings:
-        return []
+        return [], []
     if model_findings:
-        return found + ["likely cause: " + m for m in model_findings]
+        return found + ["likely cause: " + m for _, m in model_findings], [c for c, _ in model_findings]
     if fits["speed_open_loop"] >= th["fit_percent"] and fits["speed"] < th["fit_percent"]:
-        cause = ("the model replays the measured command well: the controller that ran may differ from the "
-                 "controller file (gains, Ts, anti-windup) or the set-point was not the one logged")
+        cause = ("controller", "the model replays the measured command well: the controller that ran may differ "
+                               "from the controller file (gains, Ts, anti-windup) or the set-point was not the one "
+                               "logged")
     else:
-        cause = ("model structure (a second lag, friction or a nonlinearity the FOPDT lacks); compare "
-                 "'servotune identify --structure p2d' on an open-loop step")
-    return found + ["likely cause: " + cause]
+        cause = ("structure", "model structure (a second lag, friction or a nonlinearity the FOPDT lacks); compare "
+                              "'servotune identify --structure p2d' on an open-loop step")
+    return found + ["likely cause: " + cause[1]], [cause[0]]

@@ -42,7 +42,7 @@ class ClosedLoopRecord:
 
 def read_closed_loop_record(path: str | os.PathLike, time: str | None = None, setpoint: str | None = None,
                             input: str | None = None, output: str | None = None,
-                            rpm_per_volt: float | None = None) -> ClosedLoopRecord:
+                            rpm_per_volt: float | None = None, y_unit: str = "V") -> ClosedLoopRecord:
     """Read a closed-loop record; ``InputError`` for a missing column or a non-finite sample.
 
     Parameters
@@ -53,6 +53,10 @@ def read_closed_loop_record(path: str | os.PathLike, time: str | None = None, se
         Column, variable or channel name or 0-based index; None: detected by name.
     rpm_per_volt : float, optional
         Set-point and speed are in RPM: divide by this; None: 200 when the names or units say RPM.
+    y_unit : str
+        The unit the model's output is in (its rig's, ``servotune.kernel.rig``): ``V`` reads RPM
+        columns as CE110 tacho volts (above); another unit keeps set-point and speed in it,
+        converting a column that states another unit of the same quantity (rad/s for rpm).
 
     Returns
     -------
@@ -60,7 +64,7 @@ def read_closed_loop_record(path: str | os.PathLike, time: str | None = None, se
     """
     from servotune.kernel.errors import InputError
     from servotune.kernel.model import RPM_PER_VOLT
-    from servotune.sysid.csvload import _says_rpm
+    from servotune.sysid.csvload import _says_rpm, _text_unit
     from servotune.sysid.records import read_table, select
 
     table = read_table(path)
@@ -74,6 +78,18 @@ def read_closed_loop_record(path: str | os.PathLike, time: str | None = None, se
             values = {role: v[keep] for role, v in values.items()}
     for role in ("setpoint", "output"):
         unit = table.units[table.names.index(label[role])]
+        if y_unit != "V":
+            stated = _text_unit(unit) or _text_unit(label[role])
+            if stated is not None and stated.quantity not in ("time", "voltage") and stated.symbol != y_unit:
+                from servotune.kernel.units import parse_unit
+
+                want = parse_unit(y_unit)
+                if want is None or want.quantity != stated.quantity:
+                    raise InputError(f"{table.source}: {role} {label[role]!r} is in {stated.symbol}, the model's "
+                                     f"output in {y_unit}")
+                values[role] = values[role] * stated.factor / want.factor
+                notes.append(f"{role} {label[role]!r} is in {stated.symbol}: converted to {y_unit}")
+            continue
         if rpm_per_volt is not None or _says_rpm(label[role].replace("_", " "), unit):  # Drehzahl_rpm
             factor = rpm_per_volt or RPM_PER_VOLT
             values[role] = values[role] / factor

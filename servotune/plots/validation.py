@@ -9,7 +9,8 @@ from servotune.kernel.model import RPM_PER_VOLT
 from servotune.plots.style import COLORS, FIGSIZE, pyplot, save_figure
 
 
-def plot_validation(result, path: str | os.PathLike, title: str = "") -> None:
+def plot_validation(result, path: str | os.PathLike, title: str = "", y_scale: float = RPM_PER_VOLT,
+                    y_label: str = "speed [RPM]") -> None:
     """Write a PNG: speed [RPM] (set-point, measured, predicted, replay) and command [V].
 
     Parameters
@@ -20,17 +21,21 @@ def plot_validation(result, path: str | os.PathLike, title: str = "") -> None:
         PNG file, written atomically.
     title : str
         Figure title (the log's name).
+    y_scale : float
+        Output units per volt of the result's signals (the CE110 tacho: 200 RPM).
+    y_label : str
+        The output axis' label.
     """
     plt = pyplot()
     fig, (ax_y, ax_u) = plt.subplots(2, 1, figsize=FIGSIZE, sharex=True, gridspec_kw={"height_ratios": [3, 2]})
     t = result.t_s
-    ax_y.step(t, result.r_v * RPM_PER_VOLT, where="post", color=COLORS["setpoint"], lw=0.8, label="set-point")
-    ax_y.plot(t, result.y_v * RPM_PER_VOLT, color=COLORS["data"], lw=1.2, label="measured")
-    ax_y.plot(t, result.y_predicted_v * RPM_PER_VOLT, color=COLORS["model"], lw=1.0, ls="--",
+    ax_y.step(t, result.r_v * y_scale, where="post", color=COLORS["setpoint"], lw=0.8, label="set-point")
+    ax_y.plot(t, result.y_v * y_scale, color=COLORS["data"], lw=1.2, label="measured")
+    ax_y.plot(t, result.y_predicted_v * y_scale, color=COLORS["model"], lw=1.0, ls="--",
               label=f"predicted, closed loop (fit {result.fit_percent['speed']:.1f} %)")
-    ax_y.plot(t, result.y_replay_v * RPM_PER_VOLT, color=COLORS["kuhn"], lw=0.8, ls=":",
+    ax_y.plot(t, result.y_replay_v * y_scale, color=COLORS["kuhn"], lw=0.8, ls=":",
               label=f"model fed the measured command (fit {result.fit_percent['speed_open_loop']:.1f} %)")
-    ax_y.set_ylabel("speed [RPM]")
+    ax_y.set_ylabel(y_label)
     ax_y.set_title(title or "measured against predicted")
     ax_y.legend(loc="best", fontsize=8)
     ax_u.step(t, result.u_v, where="post", color=COLORS["u"], lw=1.0, label="measured")
