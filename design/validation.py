@@ -202,7 +202,7 @@ def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
     plant = _PlantSpec.of(model, p2d)
     sigma = noise_sigma(y)
     start = initial_condition(r, u, y, sigma)
-    y0 = float(y[0])
+    y0 = float(start["y_before_v"])
     # The command that holds y0 in the model (its offset included), which the prediction starts from.
     u_model_hold = (y0 - offset_v) / model.gain
     if p2d is None and offset_v == 0.0:
@@ -227,7 +227,7 @@ def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
     saturated = float(np.mean((u <= lo + 1e-3 * span) | (u >= hi - 1e-3 * span)))
     sat_predicted = float(np.mean((u_pred <= lo + 1e-3 * span) | (u_pred >= hi - 1e-3 * span)))
     clamp = _flat_extreme(u, u_pred)
-    diag = diagnose_replay(t, u, y, plant, u_hold, sigma)
+    diag = diagnose_replay(t, u, y, plant, u_hold, sigma, y0)
     units = _Units(y_per_v, y_unit, u_unit)
     findings = _named_findings(diag, t, u, y, plant, start, offset_v, u_hold, sigma, units)
     start = {**start, "u_model_hold_v": u_model_hold, "noise_sigma": sigma}
@@ -409,16 +409,21 @@ def initial_condition(r: np.ndarray, u: np.ndarray, y: np.ndarray, sigma: float)
     -------
     dict
         ``settled`` (bool), ``u_before_v`` (the command before the log, or None when unknown),
-        ``from_rest`` (bool).
+        ``y_before_v`` (the output it held), ``from_rest`` (bool).
     """
     r0, y0 = float(r[0]), float(y[0])
     scale = max(float(np.max(np.abs(y))), float(np.max(np.abs(r))), 1e-12)
     tol = 0.02 * abs(r0) + 4.0 * sigma + 1e-9 * scale
-    n_hold = min(5, r.size - 1)
-    settled = bool(abs(y0 - r0) <= tol and np.all(r[: n_hold + 1] == r0) and r0 != 0.0)
+    changes = np.flatnonzero(r != r0)
+    # The stretch held at the first set-point (up to its first change), averaged: one noisy sample
+    # is no estimate of the state the plant was in.
+    n_hold = int(min(changes[0] if changes.size else r.size, 200))
+    settled = bool(n_hold >= 5 and r0 != 0.0 and abs(float(np.mean(y[:n_hold])) - r0) <= tol
+                   and abs(y0 - r0) <= tol + 4.0 * sigma)
     from_rest = bool(not settled and abs(y0) <= 4.0 * sigma + 1e-9 * scale)
-    u_before = float(np.mean(u[: max(1, n_hold)])) if settled else (0.0 if from_rest else None)
-    return {"settled": settled, "from_rest": from_rest, "u_before_v": u_before}
+    u_before = float(np.mean(u[:n_hold])) if settled else (0.0 if from_rest else None)
+    y_before = float(np.mean(y[:n_hold])) if settled else y0
+    return {"settled": settled, "from_rest": from_rest, "u_before_v": u_before, "y_before_v": y_before}
 
 
 # A named change must explain this share of the replay's squared misfit, and beat the next by this factor.
@@ -430,7 +435,7 @@ CANDIDATES = ("gain", "delay", "time_constant", "second_lag", "dead_band")
 
 
 def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSpec, u_hold: float,
-                    sigma: float) -> dict:
+                    sigma: float, y0: float | None = None) -> dict:
     """Fit each one-parameter change of the model to the replay of the measured command.
 
     Parameters
@@ -443,6 +448,8 @@ def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSp
         The command before the log (the replay's settled start).
     sigma : float
         Noise standard deviation.
+    y0 : float, optional
+        The output the plant was settled at (default the first sample).
 
     Returns
     -------
@@ -454,7 +461,7 @@ def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSp
     from scipy.optimize import minimize_scalar
 
     ts = float(np.median(np.diff(t)))
-    y0 = float(y[0])
+    y0 = float(y[0]) if y0 is None else float(y0)
     span = float(np.ptp(y)) or 1.0
 
     def sse(p: _PlantSpec, band: float = 0.0) -> float:
@@ -568,7 +575,7 @@ def _named_findings(diag: dict, t, u, y, plant: _PlantSpec, start: dict, offset_
         static_explained = k * (float(dead_zone(np.array([u_hold]), b)[0]) - u_hold)
     if start.get("settled"):
         # The plant holds y0 with the measured command; the model needs (y0 − offset)/K.
-        y0 = float(y[0])
+        y0 = float(start["y_before_v"])
         delta = y0 - (offset_v + k * u_hold) - static_explained
         tol = max(4.0 * sigma, 5e-3 * max(abs(y0), float(np.ptp(y))))
         if abs(delta) > tol and not any(c == "gain" for c, _ in found):
@@ -592,7 +599,7 @@ def _gain_confirmed(t, u, y, start: dict, u_hold: float, k: float, g: float) -> 
     # The log's settled start as one sample before it, so the fit starts from the state the plant was in.
     tt = np.concatenate([[t[0] - ts], t])
     uu = np.concatenate([[u_hold], u])
-    yy = np.concatenate([[y[0]], y])
+    yy = np.concatenate([[start.get("y_before_v", y[0])], y])
     try:
         with np.errstate(all="ignore"):
             k_id = identify(tt, uu, yy, converter_range_v=0.0, initial_state="settled",
