@@ -94,6 +94,8 @@ def run(args) -> int:
         raise InputError(f"--rpm-per-volt converts the output to tacho volts; it cannot go with "
                          f"--y-units {args.y_units}")
     keep = None if args.y_units is None else args.y_units != "V"
+    if keep is None and args.u_range is not None and (args.u_range[0] < -10.0 or args.u_range[1] > 10.0):
+        keep = True  # a drive beyond the CE110's ±10 V: the output is not its tacho either
     record = read_step_record(args.csv, time=args.time, input=args.input, output=args.output,
                               rpm_per_volt=args.rpm_per_volt, keep_units=keep)
     rig, rig_notes = record_rig(record, tuple(args.u_range) if args.u_range else None, args.y_units)

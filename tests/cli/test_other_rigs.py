@@ -1,0 +1,140 @@
+"""Rigs that are not the CE110, from records generated here from stated models: a 0–24 V drive
+with speed in RPM, a thermal plant in °C with a 0–100 % heater, a quadrature-encoder speed in
+rad/s. Each goes identify → design → simulate → validate with one set of units, no spurious
+warning, and validate of the designed controller run on its own plant says AGREE."""
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from servotune.cli import main
+from servotune.kernel.controller_file import load_controller_file
+from tests.cli.rig_plants import Plant, closed_loop_log, step_record
+
+
+@dataclass(frozen=True)
+class Case:
+    plant: Plant
+    ts_s: float
+    header: str
+    u_levels: tuple
+    hold_s: float
+    noise: float
+    y_unit: str
+    u_unit: str
+    u_range: tuple
+    setpoints: tuple
+    design_args: tuple = ()
+
+
+CASES = {
+    # a DC motor on a 0–24 V drive, speed in RPM, with the affine offset of an operating-point fit
+    "drive-24V-rpm": Case(Plant(150.0, 0.30, 0.02, offset=-161.0), 0.01, "Zeit,Spannung,Geschwindigkeit_rpm",
+                          (12.0, 16.0), 3.0, 2.0, "rpm", "V", (0.0, 24.0), (2000.0, 2500.0, 2000.0)),
+    # a small heater element: ambient 23 °C, 0.6 °C per %, 0–100 %; TCLab-style names. (Lags of
+    # minutes, as a TCLab's, outlast the design's 5–15 s scenarios: see docs/guide/other-rigs.md.)
+    "thermal-degC-percent": Case(Plant(0.6, 0.8, 0.1, offset=23.0), 0.02, "Time (s),Q1 (%),T1 (°C)",
+                                 (20.0, 40.0), 6.0, 0.005, "degC", "%", (0.0, 100.0), (40.0, 46.0, 42.0),
+                                 ("--ts", "0.02")),
+    # an encoder speed in rad/s on a ±12 V drive
+    "encoder-rad-s": Case(Plant(25.0, 0.12, 0.006), 0.01, "t,u,omega (rad/s)", (4.0, 6.0), 1.5, 0.05,
+                          "rad/s", "V", (-12.0, 12.0), (100.0, 150.0, 120.0)),
+}
+
+
+def _cli(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def rig(request, tmp_path_factory):
+    case = CASES[request.param]
+    root = tmp_path_factory.mktemp(request.param)
+    t, u, y = step_record(case.plant, case.ts_s, case.u_levels, case.hold_s, noise=case.noise, seed=1)
+    (root / "step.csv").write_text(case.header + "\n" + "\n".join(
+        f"{float(a)!r},{float(b)!r},{float(c)!r}" for a, b, c in zip(t, u, y)) + "\n")
+    return request.param, case, root
+
+
+def test_identify_design_simulate_validate_in_one_set_of_units(rig, capsys):
+    name, case, root = rig
+    lo, hi = case.u_range
+    code, out, err = _cli(capsys, "identify", root / "step.csv", "--u-range", lo, hi, "-o", root / "m.json", "--json")
+    assert code == 0, err
+    report = json.loads(out)
+    k_unit = f"{case.y_unit}/{case.u_unit}"
+    assert report["units"]["K"] == k_unit and report["rig"]["K_unit"] == k_unit
+    assert report["K"] == pytest.approx(case.plant.gain, rel=0.02)
+    assert report["T"] == pytest.approx(case.plant.lag_s, rel=0.05)
+    assert report["offset"] == pytest.approx(case.plant.offset, abs=0.02 * case.plant.gain * max(case.u_levels) + 1e-9)
+    # no spurious warning: no ±10 V range, no tacho conversion, no positional guess
+    assert err == "", err
+    assert f"{k_unit}" in _cli(capsys, "identify", root / "step.csv", "--u-range", lo, hi)[1]
+
+    code, out, err = _cli(capsys, "design", root / "m.json", *case.design_args, "-o", root / "c.json")
+    assert code == 0, err
+    assert err == "" and f"K {report['K']:.4g} {k_unit}" in out and f"u in [{lo:g}, {hi:g}] {case.u_unit}" in out
+    data = json.loads((root / "c.json").read_text())
+    assert (data["u_min_v"], data["u_max_v"]) == (lo, hi) and data["rig"]["sensor"]["unit"] == case.y_unit
+    assert data["model"]["K"] == pytest.approx(report["K"], rel=1e-12)  # K in the rig's units, as identified
+
+    code, out, err = _cli(capsys, "simulate", root / "m.json", root / "c.json", "--json")
+    assert code == 0 and err == "", err
+    sim = json.loads(out)
+    step = sim["segments"][0]
+    assert step["y_unit"] == case.y_unit and "steady_state_error_rpm" not in step
+    assert step["to_y"] == pytest.approx(data["rig"]["step"])  # the scenario step in the rig's unit
+    assert abs(step["steady_state_error_y"]) < 0.01 * step["to_y"]
+    assert step["overshoot_percent"] < 25.0
+
+    controller, _ = load_controller_file(root / "c.json")
+    t, r, u, y = closed_loop_log(controller, case.plant, case.ts_s, case.setpoints, 8 * case.hold_s / 3,
+                                 noise=case.noise, seed=3)
+    (root / "run.csv").write_text("t,r,u,y\n" + "\n".join(
+        f"{float(a)!r},{float(b)!r},{float(c)!r},{float(d)!r}" for a, b, c, d in zip(t, r, u, y)) + "\n")
+    code, out, err = _cli(capsys, "validate", root / "m.json", root / "c.json", root / "run.csv", "--json")
+    assert code == 0, err
+    result = json.loads(out)
+    assert result["agrees"], result["warnings"]
+    assert err == "" and result["initial"]["settled"]
+    assert result["units"]["y"] == case.y_unit and "max_abs_speed_error_y" in result
+    assert [s["name"] for s in result["steps"]] == ["accelerate" if case.setpoints[1] > case.setpoints[0]
+                                                    else "decelerate", "decelerate"]
+    assert result["steps"][0]["from_y"] == pytest.approx(case.setpoints[0])  # the initial condition, not 0
+    code, out, err = _cli(capsys, "validate", root / "m.json", root / "c.json", root / "run.csv")
+    assert "agree within the thresholds" in out and f"K={report['K']:.4g} {k_unit}" in out
+
+
+def test_a_plant_other_than_the_model_is_named_in_the_rig_units(rig, capsys):
+    name, case, root = rig
+    if not (root / "c.json").exists():
+        pytest.skip("needs the design of the first test")
+    controller, _ = load_controller_file(root / "c.json")
+    slower = Plant(case.plant.gain * 1.25, case.plant.lag_s, case.plant.dead_time_s, offset=case.plant.offset)
+    t, r, u, y = closed_loop_log(controller, slower, case.ts_s, case.setpoints, 8 * case.hold_s / 3,
+                                 noise=case.noise, seed=4)
+    (root / "gain.csv").write_text("t,r,u,y\n" + "\n".join(
+        f"{float(a)!r},{float(b)!r},{float(c)!r},{float(d)!r}" for a, b, c, d in zip(t, r, u, y)) + "\n")
+    code, out, err = _cli(capsys, "validate", root / "m.json", root / "c.json", root / "gain.csv", "--json")
+    result = json.loads(out)
+    assert result["causes"] == ["gain"], result["warnings"]
+    assert f"{case.y_unit}/{case.u_unit}" in err  # the re-identified K, in the rig's units
+
+
+def test_the_ce110_record_still_gives_a_ce110_model(tmp_path, capsys):
+    t, u, y = step_record(Plant(0.946, 0.4425, 0.0325), 0.01, (1.0, 2.0), 3.0, noise=0.005, seed=2)
+    (tmp_path / "step.csv").write_text("t,u,y\n" + "\n".join(
+        f"{float(a)!r},{float(b)!r},{float(c)!r}" for a, b, c in zip(t, u, y)) + "\n")
+    code, out, err = _cli(capsys, "identify", tmp_path / "step.csv", "--json")
+    report = json.loads(out)
+    assert code == 0 and report["units"]["K"] == "V/V" and report["rig"]["name"] == "ce110"
+
+
+def test_an_empty_u_range_is_one_error_line(tmp_path, capsys):
+    (tmp_path / "m.json").write_text("{}")
+    code, out, err = _cli(capsys, "design", tmp_path / "m.json", "--u-range", "5", "5")
+    assert code == 2 and err.startswith("error: ") and err.count("\n") == 1
