@@ -271,33 +271,30 @@ class _Sampled:
     gain: float
 
 
-def _zoh_integral(a: np.ndarray, b: np.ndarray, h: float) -> np.ndarray:
-    """∫₀ʰ e^(Aτ) dτ · B, through the exponential of the augmented matrix."""
-    from scipy.linalg import expm
-
-    n = a.shape[0]
-    aug = np.zeros((n + 1, n + 1))
-    aug[:n, :n], aug[:n, n] = a * h, b * h
-    return expm(aug)[:n, n]
+def _lag_maps(a: float, b: float, k: float, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """(e^(A·h), ∫₀ʰ e^(Aτ)dτ·B) in closed form for x1' = a(K·u − x1), x2' = b(x1 − x2); b = 0: first order."""
+    ea = math.exp(-a * h)
+    if b == 0.0:
+        return np.array([[ea]]), np.array([k * (1.0 - ea)])
+    if abs(b - a) < 1e-9 * max(a, b):
+        b = b * (1.0 + 1e-6)  # equal lags: the closed form's limit, approached
+    eb = math.exp(-b * h)
+    phi = np.array([[ea, 0.0], [b * (ea - eb) / (b - a), eb]])
+    gamma = np.array([k * (1.0 - ea), k * (1.0 - (b * ea - a * eb) / (b - a))])
+    return phi, gamma
 
 
 def _sample(plant: _PlantSpec, ts: float) -> _Sampled:
     """Exact sampling of the plant under a held input, for a real-valued delay L = (d + f)·Ts."""
-    from scipy.linalg import expm
-
     k, t1, t2 = plant.gain, plant.lag1_s, plant.lag2_s
-    if t2 > 0:
-        a = np.array([[-1.0 / t1, 0.0], [1.0 / t2, -1.0 / t2]])
-        b = np.array([k / t1, 0.0])
-        c = np.array([0.0, 1.0])
-    else:
-        a, b, c = np.array([[-1.0 / t1]]), np.array([k / t1]), np.array([1.0])
+    a, b = 1.0 / t1, (1.0 / t2 if t2 > 0 else 0.0)
+    c = np.array([0.0, 1.0]) if t2 > 0 else np.array([1.0])
     d = int(math.floor(plant.dead_time_s / ts + 1e-9))
     f = plant.dead_time_s / ts - d
     f = 0.0 if f < 1e-9 else f
-    phi = expm(a * ts)
-    g_new = _zoh_integral(a, b, (1.0 - f) * ts)
-    g_old = expm(a * (1.0 - f) * ts) @ _zoh_integral(a, b, f * ts) if f > 0 else np.zeros_like(b)
+    phi, g_full = _lag_maps(a, b, k, ts)
+    phi_rest, g_new = _lag_maps(a, b, k, (1.0 - f) * ts)
+    g_old = phi_rest @ _lag_maps(a, b, k, f * ts)[1] if f > 0 else np.zeros_like(g_full)
     return _Sampled(phi, g_new, g_old, c, d, k)
 
 

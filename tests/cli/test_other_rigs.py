@@ -6,7 +6,6 @@ warning, and validate of the designed controller run on its own plant says AGREE
 import json
 from dataclasses import dataclass
 
-import numpy as np
 import pytest
 
 from servotune.cli import main
