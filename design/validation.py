@@ -232,7 +232,7 @@ def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
     findings = _named_findings(diag, t, u, y, plant, start, offset_v, u_hold, sigma, units)
     start = {**start, "u_model_hold_v": u_model_hold, "noise_sigma": sigma}
     warnings, causes = _warnings(fits, steps, gain_ratio, shift * ts, saturated, sat_predicted, ts, clamp, findings,
-                                 units)
+                                 units, replay_ok=not diag["significant"])
     return ValidationResult(t, r, u, y, u_pred, y_pred, replay, fits, steps, gain_ratio, shift * ts,
                             saturated, tuple(warnings), causes=tuple(causes), diagnosis=diag, initial=start)
 
@@ -683,7 +683,7 @@ def _flat_extreme(u: np.ndarray, u_pred: np.ndarray) -> tuple[float, int, float]
 
 
 def _warnings(fits, steps, gain_ratio, shift_s, saturated, sat_predicted, sample_time_s, clamp=None,
-              findings=None, units: _Units = _Units()) -> tuple[list, list]:
+              findings=None, units: _Units = _Units(), replay_ok: bool = False) -> tuple[list, list]:
     th = THRESHOLDS
     found = []
     for step in steps:
@@ -716,7 +716,13 @@ def _warnings(fits, steps, gain_ratio, shift_s, saturated, sat_predicted, sample
                                         f"while the prediction reaches {clamp[2]:.4g} V: a clamp or actuator limit the "
                                         "controller file does not have (a run's --u-limit? then pass it to validate) "
                                         "or amplifier saturation"))
-    if saturated > sat_predicted + 0.01:
+    if saturated > sat_predicted + 0.01 and replay_ok and clamp is None:
+        # The model replays the command as measured: it is the controller that held the limit longer.
+        model_findings.append(("controller", f"the command sits at its limits {100 * saturated:.0f} % of the time "
+                                             f"against {100 * sat_predicted:.0f} % predicted while the model replays "
+                                             "the measured command well: the controller that ran differs from the "
+                                             "file (its anti-windup scheme, its gains or its limits)"))
+    elif saturated > sat_predicted + 0.01:
         model_findings.append(("saturation", f"the command sits at its limits {100 * saturated:.0f} % of the time "
                                              f"against {100 * sat_predicted:.0f} % predicted: unmodelled saturation "
                                              "or a larger load"))
