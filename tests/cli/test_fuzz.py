@@ -279,7 +279,7 @@ CASES = {
     "simulate-model-is-ctrl": (_nothing, ["simulate", "ctrl.json", "ctrl.json"], "schema"),
     # --- CSV files ---
     "csv-unknown-unit": (
-        _write("bad.csv", lambda ws: (ws / "rec.csv").read_text().replace("t,u,y\n", "t,u,y\ns,V,degC\n", 1)),
+        _write("bad.csv", lambda ws: (ws / "rec.csv").read_text().replace("t,u,y\n", "t,u,y\ns,V,furlong\n", 1)),
         ["identify", "bad.csv"],
         "accepted units",
     ),
