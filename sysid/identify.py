@@ -300,6 +300,16 @@ def identify(t_s, u_v, y_v, method: str = "lsq", converter_range_v: float = 10.0
 
     if initial_state not in ("auto", "settled", "free"):
         raise InputError(f"unknown initial state {initial_state!r}; choose auto, settled or free")
+    period = input_period(u)
+    periodic_note = None
+    if period is not None:
+        # A record tiled from one test: a delay can lock onto a whole number of periods (the same
+        # input, later), so one period from the settled start is fitted.
+        n_periods = u.size // period
+        periodic_note = (f"the input repeats every {period} samples ({t[period] - t[0]:.4g} s, {n_periods} periods): "
+                         "a delay equal to a number of periods fits such a record as well as the true one; "
+                         "fitted on the first period only")
+        t, u, y = t[:period], u[:period], y[:period]
     biggest = max(float(np.max(np.abs(t))), float(np.max(np.abs(u))), float(np.max(np.abs(y))))
     if biggest > 1e150:
         raise InputError(f"values up to {biggest:.3g} are beyond any time, voltage or speed; check the columns")
@@ -316,7 +326,10 @@ def identify(t_s, u_v, y_v, method: str = "lsq", converter_range_v: float = 10.0
         raise InputError(f"{method}: the data give no valid FOPDT model (K = {p[0]:.4g}, T = {p[1]:.4g} s, "
                          f"L = {p[2]:.4g} s); the output does not respond to the input like a lag")
     model = FopdtModel(float(p[0]), float(p[1]), float(p[2]))
-    warnings = list(notes)
+    warnings = list(notes) + ([periodic_note] if periodic_note else [])
+    if period is not None:
+        extra = {**extra, "periodic": {"period_samples": int(period), "period_s": float(t[-1] - t[0] + (t[1] - t[0])),
+                                       "fitted_samples": int(t.size)}}
     for w in (diagnostics.clipped_output(y, converter_range_v),
               diagnostics.flat_plateau(t, y),
               diagnostics.negative_gain(model),
@@ -435,4 +448,36 @@ def swapped_columns_warning(t_s, u, y, fit: float, method: str = "lsq") -> str |
         return (f"the input and output were taken by position, and the other way round fits far better "
                 f"({swapped.fit_percent:.1f} % against {fit:.1f} %): the columns are probably swapped; "
                 "choose them with --input/--output")
+    return None
+
+
+MIN_PERIODS = 2
+
+
+def input_period(u_v) -> int | None:
+    """The repeat period of a tiled input, in samples (None when it does not repeat).
+
+    The input must repeat exactly, at least ``MIN_PERIODS`` whole times, with at least two
+    changes per period (a step up and back): a single step, a staircase or a noisy input does not.
+
+    Parameters
+    ----------
+    u_v : array_like
+        The input samples.
+
+    Returns
+    -------
+    int or None
+    """
+    u = np.asarray(u_v, dtype=float)
+    changes = np.flatnonzero(np.diff(u) != 0.0) + 1
+    if changes.size < 2 * MIN_PERIODS or changes.size > u.size // 4:
+        return None
+    gaps = np.diff(changes)
+    for m in range(2, min(64, gaps.size // (MIN_PERIODS - 1)) + 1):
+        period = int(changes[m] - changes[0])
+        if period <= 0 or u.size < MIN_PERIODS * period:
+            break
+        if np.array_equal(u[period:], u[:-period]):
+            return period
     return None
