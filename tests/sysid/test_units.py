@@ -152,3 +152,21 @@ def test_sensor_unit_and_nice_step():
     with pytest.raises(ValueError):
         sensor_unit("ms")
     assert [nice_step(v) for v in (360.0, 6.0, 1.0, 0.03, 19.9)] == [200.0, 5.0, 1.0, 0.02, 10.0]
+
+
+def test_a_positional_guess_that_fits_far_worse_than_the_swap_says_so(tmp_path, capsys):
+    from servotune.cli import main
+    from tests.cli.rig_plants import Plant, step_record
+
+    # TCLab-like: the heater's temperature logged before the heater power, under unknown names
+    t, u, y = step_record(Plant(0.6, 0.8, 0.1, offset=23.0), 0.02, (20.0, 40.0), 6.0, noise=0.005, seed=1)
+    (tmp_path / "rec.csv").write_text("a,b,c\n" + "\n".join(
+        f"{float(a)!r},{float(c)!r},{float(b)!r}" for a, b, c in zip(t, u, y)) + "\n")
+    main(["identify", str(tmp_path / "rec.csv")])
+    err = capsys.readouterr().err
+    assert "taken by position" in err and "probably swapped" in err
+    (tmp_path / "named.csv").write_text("a,b,c\n" + "\n".join(
+        f"{float(a)!r},{float(b)!r},{float(c)!r}" for a, b, c in zip(t, u, y)) + "\n")
+    main(["identify", str(tmp_path / "named.csv")])
+    err = capsys.readouterr().err
+    assert "taken by position" in err and "swapped" not in err
