@@ -229,7 +229,7 @@ def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
     clamp = _flat_extreme(u, u_pred)
     diag = diagnose_replay(t, u, y, plant, u_hold, sigma, y0)
     units = _Units(y_per_v, y_unit, u_unit)
-    findings = _named_findings(diag, t, u, y, plant, start, offset_v, u_hold, sigma, units)
+    findings = _named_findings(diag, t, u, y, plant, start, offset_v, u_hold, diag["noise_sigma"], units)
     start = {**start, "u_model_hold_v": u_model_hold, "noise_sigma": sigma}
     warnings, causes = _warnings(fits, steps, gain_ratio, shift * ts, saturated, sat_predicted, ts, clamp, findings,
                                  units, replay_ok=not diag["significant"])
@@ -428,12 +428,18 @@ EXPLAINED_MIN = 0.6
 CLEARLY_BETTER = 1.5
 MISFIT_NOISE_FACTOR = 3.0  # the replay's RMS misfit below 3 σ of the noise: nothing to explain
 MISFIT_FLOOR = 2e-3        # … or below 0.2 % of the output's span (rounding, quantisation)
-CANDIDATES = ("gain", "delay", "time_constant", "second_lag", "dead_band")
+RIPPLE_SHARE = 0.5      # a ripple: one sinusoid holds half the replay's misfit at 10 standard errors of
+RIPPLE_SE_FACTOR = 10.0  # amplitude, or a quarter at 20 (white noise's best sinusoid: about 4)
+CANDIDATES = ("gain", "delay", "time_constant", "second_lag", "dead_band", "ripple")
 
 
 def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSpec, u_hold: float,
                     sigma: float, y0: float | None = None) -> dict:
     """Fit each one-parameter change of the model to the replay of the measured command.
+
+    The changes: K, L, T scaled, a second lag, a dead band at zero command, and a ripple (one
+    sinusoid on the measurement, :func:`periodic_component`), whose second differences would
+    otherwise pass for noise.
 
     Parameters
     ----------
@@ -468,8 +474,22 @@ def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSp
     base = sse(plant)
     n = y.size
     rms0 = math.sqrt(base / n)
+    e0 = y - replay_response(plant, ts, u, u_hold, y0)
+    ripple_f, ripple_amp, ripple_fit = periodic_component(e0, ts)
+    # A ripple's second differences pass for noise: σ is read again with the sinusoid removed.
+    sigma_wo = noise_sigma(y - ripple_fit)
+    if sigma_wo < 0.7 * sigma:
+        sigma = sigma_wo
+    centred = e0 - e0.mean()
+    ripple_share = 1.0 - float((centred - ripple_fit) @ (centred - ripple_fit)) / max(float(centred @ centred), 1e-300)
+    # A sinusoid is told from white noise far below 3 σ of RMS: its amplitude's standard error is σ·√(2/n).
+    se = sigma * math.sqrt(2.0 / n)
+    ripple_seen = bool((ripple_share >= RIPPLE_SHARE and ripple_amp > RIPPLE_SE_FACTOR * se
+                        or ripple_share >= 0.5 * RIPPLE_SHARE and ripple_amp > 2 * RIPPLE_SE_FACTOR * se)
+                       and ripple_amp > 0.5 * MISFIT_FLOOR * span)
     out: dict = {"misfit_rms": rms0, "noise_sigma": sigma,
-                 "significant": bool(rms0 > MISFIT_NOISE_FACTOR * sigma and rms0 > MISFIT_FLOOR * span)}
+                 "significant": bool((rms0 > MISFIT_NOISE_FACTOR * sigma and rms0 > MISFIT_FLOOR * span)
+                                     or ripple_seen)}
     if not out["significant"]:
         return out
 
@@ -500,11 +520,17 @@ def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSp
         cand["second_lag"] = fit1(lag, ts / 4, plant.lag1_s, log=True)
     u_span = float(np.max(np.abs(u))) or 1.0
     cand["dead_band"] = fit1(lambda b: sse(plant, b), 0.0, 0.5 * u_span)
-    out["candidates"] = {name: {"value": value, "explained": 1.0 - c / base} for name, (value, c) in cand.items()}
+    e_r = e0 - ripple_fit
+    cand["ripple"] = (ripple_f, float(e_r @ e_r))
+    out["ripple_amplitude"] = ripple_amp
+    # Shares of the misfit beyond the noise (n·σ²): a change that leaves only noise explains all of it.
+    floor = n * sigma * sigma
+    excess = max(base - floor, 1e-12 * base, 1e-300)
+    out["candidates"] = {name: {"value": value, "explained": (base - c) / excess} for name, (value, c) in cand.items()}
     order = sorted(cand, key=lambda k: cand[k][1])
     best, second = order[0], order[1]
     out["best"] = best
-    out["clear"] = bool(1.0 - cand[best][1] / base >= EXPLAINED_MIN
+    out["clear"] = bool((base - cand[best][1]) / excess >= EXPLAINED_MIN
                         and cand[second][1] >= CLEARLY_BETTER * cand[best][1])
     return out
 
@@ -522,6 +548,42 @@ class _Units:
 
     def y_text(self, y: float) -> str:
         return f"{y * self.y_per_v:.4g}" + ("" if self.y_unit == "V" else f" {self.y_unit}")
+
+
+def periodic_component(e: np.ndarray, ts: float) -> tuple[float, float, np.ndarray]:
+    """The one sinusoid that fits ``e`` best: (frequency [Hz], amplitude, its samples).
+
+    The periodogram's highest peak above the two lowest bins (slow trends are not a ripple), then
+    the frequency refined within ± one bin by least squares on sine, cosine and a constant.
+
+    Parameters
+    ----------
+    e : numpy.ndarray
+        A residual.
+    ts : float
+        Its sample time [s].
+
+    Returns
+    -------
+    (float, float, numpy.ndarray)
+    """
+    n = e.size
+    centred = e - e.mean()
+    spectrum = np.abs(np.fft.rfft(centred))
+    if spectrum.size < 5:
+        return 0.0, 0.0, np.zeros_like(e)
+    k = 2 + int(np.argmax(spectrum[2:]))
+    tk = np.arange(n) * ts
+    best = (0.0, 0.0, np.zeros_like(e), float(centred @ centred))
+    for f in np.linspace((k - 1) / (n * ts), (k + 1) / (n * ts), 41):
+        basis = np.column_stack([np.sin(2 * np.pi * f * tk), np.cos(2 * np.pi * f * tk), np.ones(n)])
+        coef = np.linalg.lstsq(basis, e, rcond=None)[0]
+        fit = basis[:, :2] @ coef[:2]
+        rest = centred - fit
+        cost = float(rest @ rest)
+        if cost < best[3]:
+            best = (float(f), float(np.hypot(coef[0], coef[1])), fit, cost)
+    return best[0], best[1], best[2]
 
 
 def _named_findings(diag: dict, t, u, y, plant: _PlantSpec, start: dict, offset_v: float, u_hold: float,
@@ -564,6 +626,12 @@ def _named_findings(diag: dict, t, u, y, plant: _PlantSpec, start: dict, offset_
         t2 = cands["second_lag"]["value"]
         found.append(("second_lag", f"a second lag of about {1000 * t2:.3g} ms that the model lacks (a tacho or "
                                     "sensor filter?): identify with --structure p2d"))
+    elif best == "ripple":
+        f = cands["ripple"]["value"]
+        amp = diag.get("ripple_amplitude", 0.0)
+        found.append(("ripple", f"a periodic component of about ±{units.y_text(amp)} at {f:.3g} Hz in the measured "
+                                "output (ripple: a commutator, an encoder, mains), not a model error: estimate and "
+                                "remove it rather than read it as noise; the model is otherwise consistent"))
     elif best == "dead_band":
         b = cands["dead_band"]["value"]
         found.append(("dead_band", f"a dead band of about ±{b:.3g} {unit} at zero command (the plant does not move "

@@ -17,7 +17,8 @@ SUBSTEPS = 20
 
 @dataclass(frozen=True)
 class Plant:
-    """offset + K·e^(−Ls)/((1 + T·s)(1 + T2·s)) driven by dz_b(u + input_offset)."""
+    """offset + K·e^(−Ls)/((1 + T·s)(1 + T2·s)) driven by dz_b(u + input_offset); the sensor adds
+    ``ripple_amp``·sin(2π·``ripple_hz``·t)."""
 
     gain: float
     lag_s: float
@@ -26,6 +27,11 @@ class Plant:
     lag2_s: float = 0.0
     dead_band: float = 0.0
     input_offset: float = 0.0
+    ripple_amp: float = 0.0
+    ripple_hz: float = 0.0
+
+    def ripple(self, t_s: np.ndarray) -> np.ndarray:
+        return self.ripple_amp * np.sin(2 * np.pi * self.ripple_hz * np.asarray(t_s))
 
     def static(self, u: float) -> float:
         v = u + self.input_offset
@@ -70,7 +76,8 @@ def step_record(plant: Plant, ts: float, u_levels: tuple, hold_s: float, noise: 
     for k, uk in enumerate(u):
         y[k] = sim.output()
         sim.advance(float(uk))
-    return np.arange(u.size) * ts, u, y + noise * rng.standard_normal(u.size)
+    t = np.arange(u.size) * ts
+    return t, u, y + noise * rng.standard_normal(u.size) + plant.ripple(t)
 
 
 def closed_loop_log(controller, plant: Plant, ts: float, setpoints: tuple, hold_s: float, noise: float = 0.0,
@@ -92,7 +99,7 @@ def closed_loop_log(controller, plant: Plant, ts: float, setpoints: tuple, hold_
         state = controller.initial_state(float(r[0]), sim.output(), u0)
     n = r.size
     y, u = np.empty(n), np.empty(n)
-    noise_seq = noise * rng.standard_normal(n)
+    noise_seq = noise * rng.standard_normal(n) + plant.ripple(np.arange(n) * ts)
     for k in range(n):
         y[k] = sim.output() + noise_seq[k]
         uk, state = controller.step(state, float(r[k]), float(y[k]))

@@ -1,7 +1,8 @@
 """``validate`` on runs as a lab logs them (issue 22, and issue 20's "validate names the real cause").
 
 Logs are generated here by an independent simulator (tests/cli/rig_plants.py) from the model with
-one known change drawn from a seeded stream — K, L, T, a second lag, an input offset, a dead band —
+one known change drawn from a seeded stream — K, L, T, a second lag, an input offset, a dead band,
+a ripple on the measurement —
 and validate must name that change and no other. The run of the designed controller on its own
 plant agrees; a log that starts settled at its first set-point has no step from 0; the model's
 offset and a P2D are used as they are.
@@ -23,7 +24,7 @@ from tests.cli.rig_plants import Plant, closed_loop_log
 K, T, L = 0.946, 0.4425, 0.0325
 MODEL = FopdtModel(K, T, L)
 TS = 0.01
-CHANGES = ("gain", "delay", "time_constant", "second_lag", "offset", "dead_band")
+CHANGES = ("gain", "delay", "time_constant", "second_lag", "offset", "dead_band", "ripple")
 
 
 @pytest.fixture(scope="module")
@@ -47,10 +48,12 @@ def _changed_plant(kind: str, rng) -> Plant:
         p["input_offset"] = sign * rng.uniform(0.15, 0.4)
     elif kind == "dead_band":
         p["dead_band"] = rng.uniform(0.15, 0.4)
+    elif kind == "ripple":  # 0.5–2 % of the 1 V level, between 3 and 20 Hz
+        p["ripple_amp"], p["ripple_hz"] = rng.uniform(0.005, 0.02), rng.uniform(3.0, 20.0)
     return Plant(**p)
 
 
-@pytest.mark.parametrize("seed", range(12))
+@pytest.mark.parametrize("seed", range(14))
 def test_one_known_change_is_named_and_no_other(controller, seed):
     rng = np.random.default_rng(1000 + seed)
     kind = CHANGES[int(rng.integers(len(CHANGES)))]
