@@ -428,6 +428,9 @@ EXPLAINED_MIN = 0.6
 CLEARLY_BETTER = 1.5
 MISFIT_NOISE_FACTOR = 3.0  # the replay's RMS misfit below 3 σ of the noise: nothing to explain
 MISFIT_FLOOR = 2e-3        # … or below 0.2 % of the output's span (rounding, quantisation)
+SIGNIFICANT_DROP = 100.0  # a change must lower the squared misfit by 100 σ² (white noise: about 1)
+MATERIAL = {"gain": 0.03, "time_constant": 0.05, "delay_samples": 0.5, "delay_relative": 0.1,
+            "second_lag_samples": 1.0, "dead_band_relative": 0.01}
 RIPPLE_SHARE = 0.5      # a ripple: one sinusoid holds half the replay's misfit at 10 standard errors of
 RIPPLE_SE_FACTOR = 10.0  # amplitude, or a quarter at 20 (white noise's best sinusoid: about 4)
 CANDIDATES = ("gain", "delay", "time_constant", "second_lag", "dead_band", "ripple")
@@ -490,7 +493,7 @@ def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSp
     out: dict = {"misfit_rms": rms0, "noise_sigma": sigma,
                  "significant": bool((rms0 > MISFIT_NOISE_FACTOR * sigma and rms0 > MISFIT_FLOOR * span)
                                      or ripple_seen)}
-    if not out["significant"]:
+    if not out["significant"] and rms0 <= MISFIT_FLOOR * span:
         return out
 
     def fit1(fun, lo: float, hi: float, log: bool = False) -> tuple[float, float]:
@@ -527,11 +530,31 @@ def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSp
     floor = n * sigma * sigma
     excess = max(base - floor, 1e-12 * base, 1e-300)
     out["candidates"] = {name: {"value": value, "explained": (base - c) / excess} for name, (value, c) in cand.items()}
+    # A change too small to matter is not named, however well it fits (an identification's own error).
+    material = {name: _material(name, value, plant, ts, u_span) for name, (value, _) in cand.items()}
+    significant_drop = SIGNIFICANT_DROP * sigma * sigma
+    material["ripple"] = bool(ripple_seen or (base - cand["ripple"][1] > significant_drop
+                                              and ripple_amp > RIPPLE_SE_FACTOR * se
+                                              and ripple_amp > 0.5 * MISFIT_FLOOR * span))
+    if not out["significant"]:
+        out["significant"] = any(material[c] and base - cand[c][1] > max(significant_drop, 0.5 * excess)
+                                 for c in cand)
+    if not out["significant"]:
+        del out["candidates"]
+        return out
     order = sorted(cand, key=lambda k: cand[k][1])
-    best, second = order[0], order[1]
+    best = next((c for c in order if material[c]), None)
+    if best is None:
+        out["best"], out["clear"] = order[0], False
+        return out
+    second = next(c for c in order if c != best)
     out["best"] = best
+    gap = cand[second][1] - cand[best][1]
+    # Clearly better: the next leaves half again what the best leaves beyond the noise, and the
+    # difference is far beyond what noise alone would make.
     out["clear"] = bool((base - cand[best][1]) / excess >= EXPLAINED_MIN
-                        and cand[second][1] >= CLEARLY_BETTER * cand[best][1])
+                        and gap >= (CLEARLY_BETTER - 1.0) * max(cand[best][1] - floor, 0.0)
+                        and gap >= significant_drop)
     return out
 
 
@@ -548,6 +571,21 @@ class _Units:
 
     def y_text(self, y: float) -> str:
         return f"{y * self.y_per_v:.4g}" + ("" if self.y_unit == "V" else f" {self.y_unit}")
+
+
+def _material(name: str, value: float, plant: _PlantSpec, ts: float, u_span: float) -> bool:
+    """Whether a fitted change is large enough to name (``MATERIAL``)."""
+    if name == "gain":
+        return abs(value - 1.0) >= MATERIAL["gain"]
+    if name == "time_constant":
+        return abs(value - 1.0) >= MATERIAL["time_constant"]
+    if name == "delay":
+        return abs(value) >= max(MATERIAL["delay_samples"] * ts, MATERIAL["delay_relative"] * plant.dead_time_s)
+    if name == "second_lag":
+        return value >= MATERIAL["second_lag_samples"] * ts
+    if name == "dead_band":
+        return value >= MATERIAL["dead_band_relative"] * u_span
+    return True
 
 
 def periodic_component(e: np.ndarray, ts: float) -> tuple[float, float, np.ndarray]:

@@ -53,13 +53,15 @@ def _changed_plant(kind: str, rng) -> Plant:
     return Plant(**p)
 
 
-@pytest.mark.parametrize("seed", range(14))
-def test_one_known_change_is_named_and_no_other(controller, seed):
+@pytest.mark.parametrize("seed, noise", [(s, 0.005) for s in range(14)] + [(s, 0.01) for s in range(100, 107)],
+                         ids=lambda v: str(v))
+def test_one_known_change_is_named_and_no_other(controller, seed, noise):
+    # noise of 0.005 and 0.01 V: 1 and 2 RPM on the CE110's tacho
     rng = np.random.default_rng(1000 + seed)
     kind = CHANGES[int(rng.integers(len(CHANGES)))]
     plant = _changed_plant(kind, rng)
     # A dead band shows only where the command passes through zero: that log starts from rest.
-    t, r, u, y = closed_loop_log(controller, plant, TS, (1.0, 2.0, 1.0), 4.0, noise=0.005, seed=seed,
+    t, r, u, y = closed_loop_log(controller, plant, TS, (1.0, 2.0, 1.0), 4.0, noise=noise, seed=seed,
                                  from_rest=kind == "dead_band")
     result = validate_run(controller, MODEL, t, r, u, y)
     assert list(result.causes) == [kind], (plant, result.warnings)
