@@ -448,7 +448,7 @@ def _file(ctrl: Controller, method: str, model: FopdtModel, form: str, extra: di
 
     extra = {**extra, "scaling": kind_of(ctrl).scaling_note(ctrl)}
     if loop.anti_windup != "conditional" and kind_of(ctrl).name == "pid":
-        ctrl = replace(ctrl, anti_windup=loop.anti_windup)
+        ctrl = replace(cast(Any, ctrl), anti_windup=loop.anti_windup)
         extra["anti_windup_note"] = _ANTI_WINDUP_NOTES[loop.anti_windup]
     extra["metrics"] = simulated_metrics(ctrl, model, u_min_v=loop.u_min_v, u_max_v=loop.u_max_v, load_v=loop.load_v)
     return controller_to_dict(ctrl, method, model, form, **extra)

@@ -92,7 +92,7 @@ class StepRecord:
 
 def _says_rpm(*texts: str) -> bool:
     """A name or unit text states RPM (``speed_rpm``, ``Speed (RPM)``, ``U/min``): the one units parser."""
-    return any(_text_unit(t) is not None and _text_unit(t).symbol == "rpm" for t in texts)
+    return any(getattr(_text_unit(t), "symbol", None) == "rpm" for t in texts)
 
 
 def _text_unit(text: str | None) -> Unit | None:
@@ -417,7 +417,7 @@ def checked_step_record(source: str, t, u, y, label: dict, rpm_per_volt, in_rpm:
             raise InputError(f"--rpm-per-volt must be a positive number, got {factor!r}")
     out_unit = "V"
     if y_unit in ("rpm", "rad/s", "rps"):
-        to_rpm = parse_unit(y_unit).factor
+        to_rpm = {"rpm": 1.0, "rad/s": 60.0 / (2.0 * math.pi), "rps": 60.0}[y_unit]
         y_rpm = y * to_rpm
         beyond = (factor is None and keep_units is None
                   and (float(np.max(np.abs(y_rpm))) / RPM_PER_VOLT > CE110_ADC_RANGE_V

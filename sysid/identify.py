@@ -410,7 +410,7 @@ def record_rig(record, u_range: tuple[float, float] | None = None, y_unit: str |
     if unit == "V" and record.u_unit == "V" and tuple(u_range) == (CE110.u_min, CE110.u_max):
         return CE110, notes
     if unit == "V":
-        return CE110.with_overrides(u_range=tuple(u_range)), notes
+        return CE110.with_overrides(u_range=(float(u_range[0]), float(u_range[1]))), notes
     return rig_for_record(unit, u_range[0], u_range[1], record.u_unit), notes
 
 

@@ -72,14 +72,14 @@ def run(args) -> int:
 
     model, model_data = load_model_file(args.model, warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
     rig = rig_from_args(model_rig(model_data), args)
-    notes = []
+    notes: list[str] = []
     p2d = P2dModel.from_dict(model_data["p2d"]) if model_data.get("structure") == "p2d" else None
     controller, ctrl_data = load_controller(args.controller)
     if ctrl_data.get("rig") and (ctrl_data["rig"].get("sensor") or {}).get("unit", "V") != rig.y_unit:
         raise InputError(f"{args.controller} acts on an output in {ctrl_data['rig']['sensor']['unit']}, the model "
                          f"{args.model} is in {rig.y_unit}")
     if args.u_range is not None:
-        controller = dataclasses.replace(controller, u_min_v=rig.u_min, u_max_v=rig.u_max)
+        controller = dataclasses.replace(controller, u_min_v=rig.u_min, u_max_v=rig.u_max)  # type: ignore[type-var]
     from servotune.validation import read_closed_loop_record
 
     rec = read_closed_loop_record(args.log, args.time, args.setpoint, args.input, args.output, args.rpm_per_volt,
@@ -107,8 +107,11 @@ def run(args) -> int:
     if args.plot:
         from servotune.plots.validation import plot_validation
 
-        plot_validation(result, args.plot, title=f"{args.log}: measured against the model",
-                        **({} if rig.y_unit == "V" else {"y_scale": scale, "y_label": f"output [{rig.y_unit}]"}))
+        if rig.y_unit == "V":
+            plot_validation(result, args.plot, title=f"{args.log}: measured against the model")
+        else:
+            plot_validation(result, args.plot, title=f"{args.log}: measured against the model", y_scale=scale,
+                            y_label=f"output [{rig.y_unit}]")
     for w in report["warnings"]:
         sys.stderr.write(f"warning: {w}\n")
     if args.json:

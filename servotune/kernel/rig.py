@@ -15,7 +15,6 @@ frame, so a 0–24 V drive in RPM is designed with the same code as the CE110 an
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, replace
 from typing import Any
@@ -255,7 +254,7 @@ def rig_from_dict(data: dict | None) -> Rig:
     if not isinstance(act, dict) or not isinstance(sensor, dict):
         raise ValueError("'rig': 'actuator' and 'sensor' must be objects")
     try:
-        return Rig(name=str(data.get("name", "custom")), u_min=act.get("min"), u_max=act.get("max"),
+        return Rig(name=str(data.get("name", "custom")), u_min=act.get("min"), u_max=act.get("max"),  # type: ignore[arg-type]
                    u_unit=act.get("unit", "V"), y_unit=sensor.get("unit", "V"),
                    y_quantity=sensor.get("quantity", "speed"), rpm_per_y=sensor.get("rpm_per_unit"),
                    y_per_adc_volt=sensor.get("per_adc_volt"), y_min=sensor.get("min"), y_max=sensor.get("max"),
@@ -340,11 +339,11 @@ def controller_scaled(controller: Any, factor: float) -> Any:
         return controller
     if not (math.isfinite(factor) and factor > 0):
         raise ValueError(f"scale factor must be positive and finite, got {factor!r}")
-    if dataclasses.is_dataclass(controller) and all(hasattr(controller, f) for f in ("kp", "ki_per_s", "kd_s")):
-        return replace(controller, kp=controller.kp * factor, ki_per_s=controller.ki_per_s * factor,
-                       kd_s=controller.kd_s * factor)
-    if dataclasses.is_dataclass(controller) and hasattr(controller, "y_scale_v"):
-        return replace(controller, y_scale_v=controller.y_scale_v / factor)  # type: ignore[arg-type]
+    c: Any = controller
+    if hasattr(c, "__dataclass_fields__") and all(hasattr(c, f) for f in ("kp", "ki_per_s", "kd_s")):
+        return replace(c, kp=c.kp * factor, ki_per_s=c.ki_per_s * factor, kd_s=c.kd_s * factor)
+    if hasattr(c, "__dataclass_fields__") and hasattr(c, "y_scale_v"):
+        return replace(c, y_scale_v=c.y_scale_v / factor)
     raise ValueError(f"a {type(controller).__name__} cannot be rescaled to another output unit")
 
 
@@ -374,7 +373,7 @@ def metrics_in_rig_units(segments: list, rig: Rig) -> list:
         return segments
     out = []
     for seg in segments:
-        item = {}
+        item: dict[str, Any] = {}
         for key, value in seg.items():
             if key.endswith("_rpm"):
                 item[key[:-4] + "_y"] = rig.from_design_rpm(value)

@@ -161,9 +161,9 @@ def unit_in_name(name: str) -> Unit | None:
     if not name:
         return None
     text = str(name)
-    for match in _BRACKET.finditer(text):
+    for bracket in _BRACKET.finditer(text):
         try:
-            unit = parse_unit(match.group(1))
+            unit = parse_unit(bracket.group(1))
         except ValueError:
             return None
         if unit is not None:
