@@ -686,7 +686,8 @@ def _named_findings(diag: dict, t, u, y, plant: _PlantSpec, start: dict, offset_
             found.append(("offset", f"the plant holds {units.y_text(y0)} with a command of {u_hold:.4g} {unit} where "
                                     f"the model needs {(y0 - offset_v) / k:.4g} {unit}: it needs {abs(du):.3g} {unit} "
                                     f"{'less' if du * k > 0 else 'more'} command than the model, an offset at the "
-                                    "input (a drive offset, or friction at this operating point): compensate it, or "
+                                    "input (a drive offset, friction at this operating point, or a load such as a "
+                                    "brake): compensate it, or "
                                     "re-identify at this operating point"))
     return found
 
