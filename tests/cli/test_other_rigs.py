@@ -110,15 +110,16 @@ def test_identify_design_simulate_validate_in_one_set_of_units(rig, capsys):
 
 def test_a_plant_other_than_the_model_is_named_in_the_rig_units(rig, capsys):
     name, case, root = rig
-    if not (root / "c.json").exists():
-        pytest.skip("needs the design of the first test")
-    controller, _ = load_controller_file(root / "c.json")
+    lo, hi = case.u_range
+    assert _cli(capsys, "identify", root / "step.csv", "--u-range", lo, hi, "-o", root / "m2.json")[0] == 0
+    assert _cli(capsys, "design", root / "m2.json", *case.design_args, "-o", root / "c2.json")[0] == 0
+    controller, _ = load_controller_file(root / "c2.json")
     slower = Plant(case.plant.gain * 1.25, case.plant.lag_s, case.plant.dead_time_s, offset=case.plant.offset)
     t, r, u, y = closed_loop_log(controller, slower, case.ts_s, case.setpoints, 8 * case.hold_s / 3,
                                  noise=case.noise, seed=4)
     (root / "gain.csv").write_text("t,r,u,y\n" + "\n".join(
         f"{float(a)!r},{float(b)!r},{float(c)!r},{float(d)!r}" for a, b, c, d in zip(t, r, u, y)) + "\n")
-    code, out, err = _cli(capsys, "validate", root / "m.json", root / "c.json", root / "gain.csv", "--json")
+    code, out, err = _cli(capsys, "validate", root / "m2.json", root / "c2.json", root / "gain.csv", "--json")
     result = json.loads(out)
     assert result["causes"] == ["gain"], result["warnings"]
     assert f"{case.y_unit}/{case.u_unit}" in err  # the re-identified K, in the rig's units
