@@ -309,17 +309,14 @@ def _response(sp: _Sampled, v: np.ndarray) -> np.ndarray:
         drive = sp.g_new[0] * ext[1:n + 1] + sp.g_old[0] * ext[:n]
         out = lfilter([0.0, 1.0], [1.0, -sp.phi[0, 0]], drive)
         return out
-    p = sp.phi.tolist()
-    gn, go, c = sp.g_new.tolist(), sp.g_old.tolist(), sp.c.tolist()
-    x1 = x2 = 0.0
-    out = np.empty(n)
-    ext_l = ext.tolist()
-    for i in range(n):
-        out[i] = c[0] * x1 + c[1] * x2
-        un, uo = ext_l[i + 1], ext_l[i]
-        x1, x2 = (p[0][0] * x1 + p[0][1] * x2 + gn[0] * un + go[0] * uo,
-                  p[1][0] * x1 + p[1][1] * x2 + gn[1] * un + go[1] * uo)
-    return out
+    from scipy.signal import lfilter, ss2tf
+
+    # y = (Hn(z) + z⁻¹·Ho(z))·v[k−d], Hn and Ho the transfer functions of the state-space through
+    # g_new and g_old: one filter, not a Python loop over the samples.
+    num_n, den = ss2tf(sp.phi, sp.g_new.reshape(-1, 1), sp.c.reshape(1, -1), np.zeros((1, 1)))
+    num_o, _ = ss2tf(sp.phi, sp.g_old.reshape(-1, 1), sp.c.reshape(1, -1), np.zeros((1, 1)))
+    b = np.r_[num_n[0], 0.0] + np.r_[0.0, num_o[0]]
+    return lfilter(b, den, ext[1:n + 1])
 
 
 def dead_zone(u: np.ndarray, width: float) -> np.ndarray:
