@@ -214,11 +214,12 @@ def _run_closed_loop(args) -> int:
                                       ("--initial", args.initial != "auto"), ("--plot", args.plot),
                                       ("--time", args.time), ("--input", args.input), ("--output", args.output),
                                       ("--rpm-per-volt", args.rpm_per_volt),
-                                      ("--structure p2d", args.structure != "p1d")) if value]
+                                      ("--structure p2d", args.structure != "p1d"), ("--u-range", args.u_range),
+                                      ("--y-units", args.y_units)) if value]
     if given:
         raise InputError(f"--closed-loop reads a servotune run log as it is; it takes no {', '.join(given)}")
     guard_outputs([args.csv, args.closed_loop], [args.out])
-    controller, _ = load_controller_file(args.closed_loop)
+    controller, ctrl_data = load_controller_file(args.closed_loop)
     log = read_log(args.csv)
     try:
         fit = fit_closed_loop(log["t"], log["r"], log["y"], controller, u_v=log["u"])
@@ -230,6 +231,15 @@ def _run_closed_loop(args) -> int:
         method="closed-loop", n_samples=int(log["t"].size), uncertainty="closed-loop sandwich",
         extra={"controller_file": str(args.closed_loop), "used_input": fit.used_input})
     report = result.to_dict()
+    if ctrl_data.get("rig"):  # the rig the controller ran on (a CE110 file has none)
+        from servotune.kernel.rig import rig_from_dict
+        from servotune.sysid.identify import report_units
+
+        try:
+            rig = rig_from_dict(ctrl_data["rig"])
+        except ValueError as exc:
+            raise InputError(f"{args.closed_loop}: {exc}") from None
+        report["rig"], report["units"] = rig.to_dict(), report_units(rig)
     report["source"] = {"file": str(args.csv), "columns": {"time": "t", "setpoint": "r", "input": "u", "output": "y"}}
     return _emit(args, report, _summary)
 
