@@ -47,14 +47,17 @@ class DesignLoop:
         Input-referred load step of the ``load`` scenario [V]; None: the scenarios' default.
     envelope : Envelope or None
         The operating envelope the controller file's check covers
-        (:mod:`servotune.design.envelope`); None: the default envelope of the K ±20 %, T ±20 %,
-        L ±30 % box around the model.
+        (:mod:`servotune.design.envelope`); None: no envelope check.
+    anti_windup : {"conditional", "clamp", "back-calculation", "none"}
+        The PID's anti-windup scheme (``servotune.kernel.pid``), written into the file and used by
+        its simulated metrics.
     """
 
     sample_time_s: float = 0.01
     u_min_v: float = -10.0
     u_max_v: float = 10.0
     load_v: float | None = None
+    anti_windup: str = "conditional"
     envelope: Envelope | None = None
 
 
@@ -266,6 +269,11 @@ class DesignMethod:
 
 
 _ANTI_WINDUP_NOTE = "conditional integration and an integral clamped to the actuator range (servotune.kernel.pid)"
+_ANTI_WINDUP_NOTES = {
+    "clamp": "the integral clamped to the actuator range, no conditional integration (servotune.kernel.pid)",
+    "back-calculation": "back-calculation: the integral tracks the saturated command at Kt = tracking_gain_per_s, "
+                        "and is clamped to the actuator range (servotune.kernel.pid)",
+    "none": "no anti-windup: the linear PID, its integral unbounded (servotune.kernel.pid)"}
 
 
 def _pid_file(gains: Any, info: dict | None, loop: DesignLoop, form: str, paper_table1: bool = False) -> Designed:
@@ -458,6 +466,9 @@ def _file(ctrl: Controller, method: str, model: FopdtModel, form: str, extra: di
     from servotune.kernel.kinds import kind_of
 
     extra = {**extra, "scaling": kind_of(ctrl).scaling_note(ctrl)}
+    if loop.anti_windup != "conditional" and kind_of(ctrl).name == "pid":
+        ctrl = replace(cast(Any, ctrl), anti_windup=loop.anti_windup)
+        extra["anti_windup_note"] = _ANTI_WINDUP_NOTES[loop.anti_windup]
     extra["metrics"] = simulated_metrics(ctrl, model, u_min_v=loop.u_min_v, u_max_v=loop.u_max_v, load_v=loop.load_v)
     extra.update(robustness_summary(ctrl, model, loop.envelope if "envelope" not in extra else
                                     Envelope.from_dict(extra["envelope"])))
@@ -513,7 +524,7 @@ def _reverse_acting_file(model: FopdtModel, spec: DesignMethod, loop: DesignLoop
 
     lo, hi = mirrored_range(loop.u_min_v, loop.u_max_v)
     load = DEFAULT_LOAD_V if loop.load_v is None else loop.load_v
-    mirrored_loop = DesignLoop(loop.sample_time_s, lo, hi, -load)
+    mirrored_loop = DesignLoop(loop.sample_time_s, lo, hi, -load, loop.anti_windup)
     mirrored = design_controller_file(mirrored_model(model), spec.name, mirrored_loop, options.mirrored(), form,
                                       progress)
     ctrl = inverted(controller_from_dict(mirrored), loop.u_min_v, loop.u_max_v)
