@@ -39,6 +39,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from servotune.design.margins import frequency_grid, pidnn_pid_terms, plant_response, return_difference
 from servotune.kernel.pidnn import integral_need, pidnn_forward, rest_nets, state_before
 from servotune.kernel.plant import DiscreteFopdt, delayed_inputs, fopdt_next, history_length
 from servotune.kernel.saturation import Ops, clip
@@ -160,8 +161,6 @@ def _window_rows(win: MarginWindow, w, limits, eps):
 
 def _return_difference_sq(model, w, sample_time_s: float, u_scale: float, y_scale: float):
     """|1 + C·G|² on :func:`servotune.design.margins.frequency_grid`, symbolic in the weights."""
-    from servotune.design.margins import frequency_grid, pidnn_pid_terms, plant_response, return_difference
-
     omega = frequency_grid(sample_time_s)
     gw = plant_response(model, sample_time_s, omega)
     p, i, d = pidnn_pid_terms(w, u_scale, y_scale)

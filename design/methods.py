@@ -17,7 +17,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING, Any, cast
 
-from servotune.design.envelope import Envelope
+from servotune.design.envelope import Envelope, box_corners, check_envelope
+from servotune.design.margins import margins_over
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import FopdtModel
@@ -344,12 +345,18 @@ def _build_pidnn_opt(model: FopdtModel, loop: DesignLoop, options: PidnnOptOptio
                             robust=options.robust, model_set=options.model_set, progress=progress,
                             ci95=None if options.ci95 is None else dict(options.ci95), settings=options.settings,
                             load_v=DEFAULT_LOAD_V if loop.load_v is None else loop.load_v,
-                            envelope=options.envelope, tracking_gain=options.tracking_gain,
-                            initial=options.initial)
+                            **_shape_options(options))
     extra: dict = {"optimisation": result.to_dict()}
     if options.envelope is not None:
         extra["envelope"] = options.envelope.to_dict()
     return Designed(result.controller, "parallel", extra)
+
+
+def _shape_options(options: PidnnOptOptions) -> dict:
+    # Only what is set: a paper-only design makes the very call it always made (tests/golden).
+    given = {"envelope": options.envelope, "tracking_gain": options.tracking_gain or None,
+             "initial": options.initial}
+    return {k: v for k, v in given.items() if v is not None}
 
 
 _KUHN = 'U. Kuhn, "Eine praxisnahe Einstellregel für PID-Regler: Die T-Summen-Regel", atp 37 (1995) 5, 10–16'
@@ -496,9 +503,6 @@ def robustness_summary(ctrl: Controller, model: FopdtModel, envelope: Envelope |
         ``margins`` (absent for a kind without a small-signal form) and, with an envelope,
         ``envelope_check``.
     """
-    from servotune.design.envelope import box_corners, check_envelope
-    from servotune.design.margins import margins_over
-
     out: dict = {}
     if model.gain <= 0.0:
         return out  # a reverse-acting design is checked on its mirrored plant

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from servotune.design.exact_loop import judge
+from servotune.design.margins import pidnn_ms
 from servotune.design.problem import ROBUST_OVERSHOOT_HARD, ROBUST_OVERSHOOT_TARGET, TuningProblem
 from servotune.design.spaces import _distinct_best
 
@@ -183,8 +184,6 @@ def _with_ms(j, params: np.ndarray, problem: TuningProblem):
     """The judgement with each candidate's sensitivity peaks over their bounds folded into its
     margin (and, for the miss, into every window's non-settling part); only candidates still in
     the running (margin < 1.5) are computed, the rest keep their margin."""
-    from servotune.design.margins import pidnn_ms
-
     alive = np.flatnonzero(j.margin < 1.5)
     ratio = np.zeros(params.shape[0])
     for i, ms_max in problem.ms_bounds:

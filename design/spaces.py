@@ -13,6 +13,7 @@ import numpy as np
 
 from servotune.design import cmaes
 from servotune.design.kuhn import kuhn_pid
+from servotune.design.rules import amigo_pid
 from servotune.kernel.model import FopdtModel
 from servotune.kernel.pidnn import PidnnController, integral_need, rest_nets
 
@@ -136,8 +137,6 @@ def envelope_starts(model: FopdtModel, sample_time_s: float, limits: tuple) -> n
     the actuator range (so the I path holds the top speed whatever the set-point weight) and a
     few set-point weights b on P and c on D. Small steps decide b and c; the back-calculation
     anti-windup lets the I path be this wide without winding up on the large steps."""
-    from servotune.design.rules import amigo_pid
-
     g = amigo_pid(model)
     kp, ki, kd = g.kp, g.kp * g.ki, g.kp * g.kd  # ideal form -> parallel
     span = limits[3] - limits[2]

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from servotune.design.metrics import segment_metrics
+from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
 from servotune.kernel.saturation import clip
 from servotune.kernel.scenarios import Scenario
@@ -693,7 +694,6 @@ def _gain_confirmed(t, u, y, start: dict, u_hold: float, k: float, g: float) -> 
     """Re-identify K from the log (output-error FOPDT with its own T, L and offset) and say whether
     it agrees with the replay's gain ratio ``g``: moved from the model's K the same way, by at
     least half as much."""
-    from servotune.kernel.errors import InputError
     from servotune.sysid.identify import identify
 
     ts = float(np.median(np.diff(t)))

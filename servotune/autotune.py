@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from servotune.design.envelope import TRACKING_GAIN, check_envelope, default_envelope
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 
 AUTOTUNE_SCHEMA = "servotune.autotune/1"
@@ -399,7 +400,6 @@ def design_pidnn(model: FopdtModel, box: ModelBox, robust: bool, settings: Autot
     (controller, data) : PidnnController, dict
         The controller and its controller-file object (``servotune design``'s schema).
     """
-    from servotune.design.envelope import TRACKING_GAIN, default_envelope
     from servotune.design.metrics import simulated_metrics
     from servotune.design.optimise import optimise_pidnn
     from servotune.design.search import SearchSettings
@@ -462,8 +462,6 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
     if settings.envelope:
         # The whole envelope on the box's centre at the nominal targets: what the written
         # controller promises beyond the run's own profile (reported; the profile decides ok).
-        from servotune.design.envelope import check_envelope, default_envelope
-
         check = check_envelope(controller, box.centre, default_envelope(models, u))
         out["envelope"] = {"ok": check.ok, **check.worst()}
     return out

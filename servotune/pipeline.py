@@ -38,7 +38,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from servotune.design.envelope import TRACKING_GAIN, Envelope, build_envelope
+from servotune.design.envelope import (
+    TRACKING_GAIN,
+    Envelope,
+    EnvelopeTargets,
+    box_corners,
+    build_envelope,
+    check_envelope,
+)
+from servotune.design.margins import margins_over
 from servotune.design.methods import DesignLoop, PidnnOptOptions, design_controller_file
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
@@ -550,9 +558,6 @@ def envelope_summary(ctrls: Mapping[str, Controller], model: FopdtModel, env: En
         ``envelope``, ``targets`` and, per controller, ``nominal`` and ``corners`` rows by step size,
         ``worst`` of each, ``ok`` of each and ``margins``.
     """
-    from servotune.design.envelope import EnvelopeTargets, box_corners, check_envelope
-    from servotune.design.margins import margins_over
-
     corners = box_corners(model, dict(spreads))
     out: dict = {"envelope": env.to_dict(),
                  "targets": {"nominal": dataclasses.asdict(EnvelopeTargets()),

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from servotune.kernel.units import parse_unit
+
 __all__ = ["ClosedLoopRecord", "read_closed_loop_record"]
 
 
@@ -81,8 +83,6 @@ def read_closed_loop_record(path: str | os.PathLike, time: str | None = None, se
         if y_unit != "V":
             stated = _text_unit(unit) or _text_unit(label[role])
             if stated is not None and stated.quantity not in ("time", "voltage") and stated.symbol != y_unit:
-                from servotune.kernel.units import parse_unit
-
                 want = parse_unit(y_unit)
                 if want is None or want.quantity != stated.quantity:
                     raise InputError(f"{table.source}: {role} {label[role]!r} is in {stated.symbol}, the model's "

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from servotune.kernel.model import RPM_PER_VOLT
+from servotune.sysid.static_curve import settled_windows
 
 SIGNIFICANCE = 1e-3  # Fisher's g test, the chance that white noise alone gives such a peak
 MIN_SAMPLES = 64
@@ -216,7 +217,6 @@ def record_ripple(t_s, u_v, y_v) -> RippleReport:
     ValueError
         No held level long enough (``MIN_SAMPLES`` settled samples).
     """
-    from servotune.sysid.static_curve import settled_windows
 
     t = np.asarray(t_s, dtype=float)
     ts = float(np.median(np.diff(t)))

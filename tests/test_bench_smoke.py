@@ -30,6 +30,8 @@ RUNS = {
     "learning": (["--quick", "--reps", "2"], "frozen", 1800, True),
     "learning_bound": (["--quick", "--starts", "2", "--boxes", "guard", "--learned-reps", "1"], "frozen", 3600, True),
     "autotune": (["--quick"], "K", 1800, True),
+    "motor": (["--seeds", "1"], "dead band error", 600, True),
+    "envelope": (["--nominal", "--random-steps", "2"], "pipeline time: baseline", 1800, True),
 }
 
 

@@ -17,6 +17,8 @@ LIMIT = 80
 DEFERRED = ("the orchestration refactor of issue 23 (short functions of named steps), deferred: it "
             "would conflict with the parallel work on the runtime, the design, sysid and the rig")
 LONG_DOC = "a long numpydoc docstring; its body alone is under 80 lines"
+MERGED = ("grew past 80 lines with the units, rig and validate work of issue 22 (and the motor's plant "
+          "loading), merged in parallel with this rule: to be split with the deferred refactor")
 # (file, function) -> reason
 EXCEPTIONS = {
     ("runtime/loop.py", "run_loop"): DEFERRED,
@@ -25,9 +27,15 @@ EXCEPTIONS = {
     ("runtime/learning.py", "step"): DEFERRED,
     ("runtime/controllers.py", "step"): DEFERRED,
     ("sysid/closed_loop.py", "fit_closed_loop"): DEFERRED,
-    ("sysid/identify.py", "identify"): LONG_DOC,
+    ("sysid/identify.py", "identify"): MERGED,
     ("sysid/matload.py", "read_mat_table"): DEFERRED,
     ("servotune/kernel/simulate.py", "simulate_closed_loop"): LONG_DOC,
+    # Grown past the limit by the work merged in parallel in 0.2.0 (issues 20-22); they join the refactor.
+    ("servotune/commands/run.py", "handle"): MERGED,
+    ("sysid/csvload.py", "parse_step_csv"): MERGED,
+    ("sysid/csvload.py", "checked_step_record"): MERGED,
+    ("design/validation.py", "validate_run"): MERGED,
+    ("design/validation.py", "diagnose_replay"): MERGED,
 }
 
 

@@ -36,7 +36,7 @@ LAZY_PACKAGE = "the layer package's lazy __all__ table, imported from a module o
 
 # module -> (reason, the modules it imports inside functions that the rule does not allow).
 EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
-    "servotune.autotune": (APP, frozenset({
+    "servotune.autotune": (APP, frozenset({"servotune.sysid.ripple",
         "servotune.design.metrics", "servotune.design.optimise", "servotune.design.search", "servotune.interrupts",
         "servotune.kernel.controller_file", "servotune.kernel.errors", "servotune.kernel.model_file",
         "servotune.kernel.scenarios", "servotune.kernel.simulate", "servotune.runtime.experiment",
@@ -64,35 +64,42 @@ EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
         "servotune.autotune", "servotune.autotune_report", "servotune.commands.loop_options",
         "servotune.kernel.errors", "servotune.kernel.jsonfile", "servotune.kernel.model_file",
         "servotune.runtime.backends", "servotune.runtime.timing"})),
-    "servotune.commands.design": (COMMAND, frozenset({
+    "servotune.commands.design": (COMMAND, frozenset({"servotune.design.envelope", "servotune.design.on_rig",
+    "servotune.design.windows",
         "servotune.design.export_mat", "servotune.design.methods", "servotune.kernel.controller_file",
         "servotune.kernel.errors", "servotune.kernel.jsonfile", "servotune.kernel.kinds", "servotune.kernel.model_file",
         "servotune.outputs"})),
-    "servotune.commands.experiment": (COMMAND, frozenset({
+    "servotune.commands.experiment": (COMMAND, frozenset({"json", "servotune.kernel.controller_file",
+    "servotune.kernel.jsonfile", "servotune.plots.static_curve", "servotune.plots.style",
+    "servotune.runtime.compensation", "servotune.sysid.csvload", "servotune.sysid.static_curve",
         "servotune.commands.loop_options", "servotune.kernel.errors", "servotune.kernel.model",
         "servotune.kernel.model_file", "servotune.outputs", "servotune.runtime.backends",
         "servotune.runtime.experiment", "servotune.runtime.log", "servotune.runtime.timing"})),
-    "servotune.commands.identify": (COMMAND, frozenset({
+    "servotune.commands.identify": (COMMAND, frozenset({"servotune.kernel.rig",
         "servotune.kernel.controller_file", "servotune.kernel.errors", "servotune.kernel.model_file",
         "servotune.outputs", "servotune.plots.fit", "servotune.plots.fit_p2d", "servotune.plots.style",
         "servotune.runtime.log", "servotune.sysid.closed_loop", "servotune.sysid.identify",
         "servotune.sysid.identify_p2d", "servotune.sysid.records", "servotune.sysid.response"})),
     "servotune.commands.loop_options": (COMMAND, frozenset({"servotune.kernel.errors"})),
-    "servotune.commands.pipeline": (COMMAND, frozenset({"servotune.kernel.errors", "servotune.pipeline",
+    "servotune.commands.pipeline": (COMMAND, frozenset({"servotune.design.envelope", "servotune.kernel.errors",
+    "servotune.pipeline",
                                                         "servotune.report"})),
     "servotune.commands.reproduce": (COMMAND, frozenset({"servotune.design.reproduce", "servotune.reproduction"})),
-    "servotune.commands.run": (COMMAND, frozenset({
+    "servotune.commands.run": (COMMAND, frozenset({"servotune.runtime.compensation",
         "numpy", "servotune.commands.loop_options", "servotune.design.metrics", "servotune.kernel.errors",
         "servotune.kernel.jsonfile", "servotune.kernel.model_file", "servotune.outputs", "servotune.run_setup",
         "servotune.runtime.backends", "servotune.runtime.controllers", "servotune.runtime.daq_backend",
         "servotune.runtime.log", "servotune.runtime.loop", "servotune.runtime.safety", "servotune.runtime.timing",
         "signal"})),
-    "servotune.commands.simulate": (COMMAND, frozenset({
+    "servotune.commands.simulate": (COMMAND, frozenset({"dataclasses", "servotune.design.envelope",
+    "servotune.design.margins", "servotune.design.on_rig", "servotune.kernel.model", "servotune.kernel.rig",
+    "servotune.runtime.compensation", "servotune.runtime.reference",
         "servotune.commands.design", "servotune.design.metrics", "servotune.kernel.controller_file",
         "servotune.kernel.errors", "servotune.kernel.jsonfile", "servotune.kernel.kinds", "servotune.kernel.model_file",
         "servotune.kernel.scenarios", "servotune.kernel.simulate", "servotune.outputs", "servotune.plots.response",
         "servotune.plots.style"})),
-    "servotune.commands.validate": (COMMAND, frozenset({
+    "servotune.commands.validate": (COMMAND, frozenset({"dataclasses", "servotune.design.on_rig",
+    "servotune.kernel.model", "servotune.kernel.rig",
         "servotune.design.validation", "servotune.kernel.errors", "servotune.kernel.jsonfile",
         "servotune.kernel.model_file", "servotune.outputs", "servotune.plots.style", "servotune.plots.validation",
         "servotune.runtime.controllers", "servotune.validation"})),
@@ -123,6 +130,9 @@ EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
     "servotune.sysid.p2d": (LAYER, frozenset({"servotune.sysid.fit"})),
     "servotune.sysid.records": (CYCLE, frozenset({"servotune.sysid.csvtable", "servotune.sysid.matload",
                                                   "servotune.sysid.tdmsload"})),
+    "servotune.commands.motor": (COMMAND, frozenset({"dataclasses", "servotune.kernel.errors",
+    "servotune.kernel.model_file", "servotune.kernel.motor", "servotune.outputs"})),
+    "servotune.commands.rig_options": (COMMAND, frozenset({"servotune.kernel.errors"})),
 }
 
 # Cycles through imports inside functions (there is none through top-level imports alone).

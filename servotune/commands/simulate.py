@@ -63,13 +63,9 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    from servotune.design.metrics import response_metrics
-    from servotune.kernel.controller_file import load_controller_file
+def _check_args(args) -> None:
+    """Refuse option combinations that do not make sense, each with one line naming the option."""
     from servotune.kernel.errors import InputError
-    from servotune.kernel.model_file import load_plant, plant_kind
-    from servotune.kernel.scenarios import DEFAULT_LOAD_V, make_scenario
-    from servotune.kernel.simulate import simulate_closed_loop
 
     if not (math.isfinite(args.noise) and args.noise >= 0.0):
         raise InputError(f"--noise must be a number >= 0, got {args.noise:g}")
@@ -96,13 +92,16 @@ def run(args) -> int:
         raise InputError("--seed sets the noise: give --noise RPM with it")
     if args.zoom is not None and not args.plot:
         raise InputError("--zoom applies to the figure: give --plot F.png with it")
-    from servotune.outputs import guard_outputs
 
-    guard_outputs([args.model, args.controller, args.reference], [args.plot])
+
+def _load(args):
+    """The controller (compensated as its file says), the model and its rig, and what is simulated:
+    the file's own plant on a CE110 (a physical motor, a P2D), or the design frame on another rig."""
     from servotune.design.on_rig import controller_in_frame
-    from servotune.kernel.model import RPM_PER_VOLT
-    from servotune.kernel.model_file import load_model_file, model_rig
-    from servotune.kernel.rig import metrics_in_rig_units, rig_from_dict
+    from servotune.kernel.controller_file import load_controller_file
+    from servotune.kernel.errors import InputError
+    from servotune.kernel.model_file import load_model_file, load_plant, model_rig
+    from servotune.kernel.rig import rig_from_dict
     from servotune.runtime.compensation import compensated_from_file
 
     ctrl, data = load_controller_file(args.controller)
@@ -114,7 +113,6 @@ def run(args) -> int:
     if ctrl_rig is not None and ctrl_rig.y_unit != rig.y_unit:
         raise InputError(f"{args.controller} acts on an output in {ctrl_rig.y_unit}, the model {args.model} "
                          f"is in {rig.y_unit}: design the controller for this model")
-    scale = rig.design_scale()
     if rig.y_unit == "V":
         # The plant simulated is the file's own (a physical motor, a P2D); the bounds and metrics use its FOPDT.
         plant, _ = load_plant(args.model, ctrl.sample_time_s, args.allow_negative_gain)
@@ -122,6 +120,24 @@ def run(args) -> int:
     else:  # another rig: simulated in the design frame (servotune.design.on_rig)
         frame_model = rig.to_design(model)
         plant, frame_ctrl = frame_model, controller_in_frame(ctrl, rig)
+    return ctrl, data, model, rig, plant, frame_model, frame_ctrl
+
+
+def run(args) -> int:
+    from servotune.design.metrics import response_metrics
+    from servotune.kernel.model_file import plant_kind
+    from servotune.kernel.scenarios import DEFAULT_LOAD_V, make_scenario
+    from servotune.kernel.simulate import simulate_closed_loop
+
+    _check_args(args)
+    from servotune.outputs import guard_outputs
+
+    guard_outputs([args.model, args.controller, args.reference], [args.plot])
+    from servotune.kernel.model import RPM_PER_VOLT
+    from servotune.kernel.rig import metrics_in_rig_units
+
+    ctrl, data, model, rig, plant, frame_model, frame_ctrl = _load(args)
+    scale = rig.design_scale()
     if args.steps is not None:
         return _run_steps(args, frame_ctrl, data, frame_model, plant)
     load_v = DEFAULT_LOAD_V if args.load is None else args.load
