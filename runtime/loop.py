@@ -431,7 +431,9 @@ def _write_zero(backend: Any) -> tuple[bool, str]:
         except EmergencyStop:
             problems.append("interrupted by a signal")
         except Exception as exc:  # noqa: BLE001 - reported, and the backend is still closed
-            problems.append(f"{type(exc).__name__}: {exc}")
+            # The first line only: a driver's message runs over several lines, the reason is one.
+            text = str(exc).strip().splitlines()
+            problems.append(f"{type(exc).__name__}: {text[0] if text else ''}")
     return False, "; the final 0 V write failed (" + "; ".join(problems) + "): the output may still be driven"
 
 

@@ -4,8 +4,11 @@ The application layer above ``sysid``, ``design`` and ``runtime``: it sees the p
 the logs of the runs it makes (a simulated plant's truth stays inside its backend).
 
 Steps of :func:`autotune` (each rig step through :func:`servotune.runtime.loop.run`, the safe run path of
-``servotune run``: the loop's safety guard, 0 V at the end of every run, SIGINT/SIGTERM end the
-run at 0 V and the autotune with it):
+``servotune run``: the loop's safety guard, 0 V at the end of every run, SIGINT, SIGTERM, SIGHUP and
+SIGQUIT end the run at 0 V and the autotune with it). Every rig step's final 0 V write is checked
+(:func:`check_rig_step`): if it failed, the output may still be driven, nothing more is run (no
+rest, no experiment that would start from a motor that is not at rest) and the result says so
+(``AutotuneResult.output_may_be_v``, or ``RigStepFailed`` for the open-loop steps):
 
 1. *probe*: a short open-loop step of half the set-point's voltage (the gain is not known yet),
    identified roughly; from it the *step experiment*: a step from rest to the input that holds
@@ -321,10 +324,15 @@ class AutotuneResult:
     signal_number: int | None
     times_s: dict
     files: tuple
+    # Every rig step as it ended (``rig_step_record``), and the last value the card accepted when a
+    # final 0 V write failed (None: every rig step ended at 0 V).
+    rig_steps: tuple = ()
+    output_may_be_v: float | None = None
 
     def to_dict(self) -> dict:
         s = self.settings
-        return {"schema": AUTOTUNE_SCHEMA,
+        return {"schema": AUTOTUNE_SCHEMA, "rig_steps": [dict(r) for r in self.rig_steps],
+                "output_may_be_v": self.output_may_be_v,
                 "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in s.__dict__.items()},
                 "probe_model": self.probe_model.to_dict(), "step_identification": self.step_identification,
                 "iterations": [it.to_dict() for it in self.iterations], "final_iteration": self.final_index,
@@ -333,11 +341,67 @@ class AutotuneResult:
 
 
 class RigStepFailed(Exception):
-    """An open-loop rig step (probe or step experiment) did not end normally."""
+    """An open-loop rig step (probe or step experiment) did not end normally, or its final 0 V write failed.
 
-    def __init__(self, what: str, result: Any) -> None:
-        super().__init__(f"the {what} ended early: {result.reason}")
-        self.result = result
+    ``steps`` holds the ``rig_step_record`` of every rig step run so far (this one last);
+    ``output_may_be_v`` the last value the card accepted when the final 0 V write failed (None
+    when the output was set to 0 V).
+    """
+
+    def __init__(self, what: str, result: Any, steps: tuple = ()) -> None:
+        self.what, self.result, self.steps = what, result, tuple(steps)
+        self.output_may_be_v = None if result.safe_stop_ok else float(result.u_v[-1])
+        if result.ended == "completed" and not result.safe_stop_ok:
+            super().__init__(f"the {what}'s final 0 V write failed: {result.reason}")
+        else:
+            super().__init__(f"the {what} ended early: {result.reason}")
+
+
+def rig_step_record(step: str, log: str, result: Any) -> dict:
+    """What ``autotune.json`` and ``report.md`` record of one rig step: how it ended and its final write.
+
+    Parameters
+    ----------
+    step : str
+        Its name (``probe``, ``step experiment``, ``run 1`` …).
+    log : str
+        Its log file (in the output folder).
+    result : servotune.runtime.loop.RunResult
+        The run.
+
+    Returns
+    -------
+    dict
+        ``step``, ``log``, ``ended``, ``reason``, ``safe_stop_ok``, ``final_write_v`` (0.0 only
+        when the 0 V write succeeded, else None) and ``output_may_be_v`` (the last value the card
+        accepted when it failed, else None).
+    """
+    ok = bool(result.safe_stop_ok)
+    return {"step": step, "log": log, "ended": result.ended, "reason": result.reason, "safe_stop_ok": ok,
+            "final_write_v": float(result.u_v[-1]) if ok else None,
+            "output_may_be_v": None if ok else float(result.u_v[-1])}
+
+
+def check_rig_step(step: str, log: str, result: Any, steps: list) -> bool:
+    """Record a rig step in ``steps``; whether its final 0 V write succeeded (the next step may run).
+
+    Parameters
+    ----------
+    step, log : str
+        As for :func:`rig_step_record`.
+    result : servotune.runtime.loop.RunResult
+        The run.
+    steps : list
+        The records so far; this one is appended.
+
+    Returns
+    -------
+    bool
+        False if the output may still be driven: the autotune must stop before any rest or
+        further step (a rest that is not at 0 V would start the next record from a moving motor).
+    """
+    steps.append(rig_step_record(step, log, result))
+    return bool(result.safe_stop_ok)
 
 
 def _finite(x: float | None) -> float | None:
@@ -428,12 +492,10 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
 
 
 def _interrupt_signal(exc: KeyboardInterrupt) -> int:
-    """The signal behind a KeyboardInterrupt: SIGTERM (``servotune.interrupts``) or SIGINT."""
-    import signal
+    """The signal behind a KeyboardInterrupt: SIGTERM, SIGHUP, SIGQUIT (``servotune.interrupts``) or SIGINT."""
+    from servotune.interrupts import interrupt_signal
 
-    from servotune.interrupts import Terminated, sigterm_received
-
-    return int(signal.SIGTERM if isinstance(exc, Terminated) or sigterm_received() else signal.SIGINT)
+    return interrupt_signal(exc)
 
 
 def _design(designer: Designer, model: FopdtModel, box: ModelBox, robust: bool, settings: AutotuneSettings,
@@ -630,7 +692,8 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
     Raises
     ------
     RigStepFailed
-        The probe or the step experiment ended early (a fault or a signal): nothing was designed.
+        The probe or the step experiment ended early (a fault or a signal), or its final 0 V
+        write failed: nothing was designed.
     servotune.kernel.errors.InputError
         The records give no usable model, or the set-point cannot be held within the clamp.
     """
@@ -645,6 +708,8 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
     out = Path(out_dir)
     files: list[str] = []
     times: dict[str, float] = {}
+    rig_steps: list[dict] = []
+    output_may_be_v = None
     ts = settings.sample_time_s
     sp_v = settings.setpoint_v
     if 2 * sp_v >= 10.0:
@@ -658,8 +723,8 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
     probe = _open_loop(backend_factory, 0, probe_v, settings.step_at_s, settings.probe_s, settings,
                        out / "probe.csv", sleep)
     files.append("probe.csv")
-    if probe.ended != "completed":
-        raise RigStepFailed("probe", probe)
+    if not check_rig_step("probe", "probe.csv", probe, rig_steps) or probe.ended != "completed":
+        raise RigStepFailed("probe", probe, rig_steps)
     probe_model = _identify_record(probe).model
     if probe_model.gain <= 0:
         raise InputError(f"the probe gives K = {probe_model.gain:.4g} <= 0: check the wiring (a reverse-acting "
@@ -674,8 +739,8 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
         f"L {probe_model.dead_time_s:.4g} s; step experiment 0 -> {u_hold:.3g} V for {step_s:.3g} s")
     step = _open_loop(backend_factory, 1, u_hold, settings.step_at_s, step_s, settings, out / "step.csv", sleep)
     files.append("step.csv")
-    if step.ended != "completed":
-        raise RigStepFailed("step experiment", step)
+    if not check_rig_step("step experiment", "step.csv", step, rig_steps) or step.ended != "completed":
+        raise RigStepFailed("step experiment", step, rig_steps)
     ident = _identify_record(step, dead_time_max_s=max(0.3 * step_s, 5 * ts))
     write_model_file(out / "model_step.json", ident.to_dict())
     files.append("model_step.json")
@@ -716,6 +781,16 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
         stage_times = {"run_s": time.perf_counter() - t_run, "design_s": current.time_s}
         rows = result.control_rows()
         signals = (result.t_s[rows], result.r_v[rows], result.y_v[rows], result.u_v[rows])
+        if not check_rig_step(f"run {i}", f"{name}_run.csv", result, rig_steps):
+            # Not judged, not accepted: nothing more may run while the output may be driven.
+            output_may_be_v = float(result.u_v[-1])
+            signum = _signal_number(result)
+            outcome = (f"the final 0 V write failed: the output may still be driven at {output_may_be_v:g} V"
+                       + (": rolled back" if best else ""))
+            iterations.append(Iteration(i, current, f"{name}_run.csv", result.ended, result.reason, None, {}, (),
+                                        math.inf, None, math.nan, outcome, stage_times, signals))
+            stopped = f"run {i}: {outcome}"
+            break
         if result.ended != "completed":
             signum = _signal_number(result)
             outcome = ("stopped by a signal" if signum else f"failed ({result.ended})") + (
@@ -802,4 +877,5 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
         write_controller_file(out / "controller.json", final_data)
         files.append("controller.json")
     return AutotuneResult(settings, probe_model, ident.to_dict(), tuple(iterations),
-                          None if best is None else best.index, final_data, stopped, signum, times, tuple(files))
+                          None if best is None else best.index, final_data, stopped, signum, times, tuple(files),
+                          tuple(rig_steps), output_may_be_v)

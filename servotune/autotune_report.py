@@ -33,6 +33,9 @@ def report_text(result: AutotuneResult) -> str:
              f"±{s.u_limit_v:g} V, overshoot ceiling {s.overshoot_ceiling_percent:g} %, at most "
              f"{s.max_iterations} closed-loop runs.", "",
              f"**Stopped:** {result.stopped or '–'}. ",
+             *([f"**The output may still be driven at {result.output_may_be_v:g} V: a final 0 V write failed. "
+                "Switch the CE110 drive off and run `servotune zero --backend daq`.**", ""]
+               if result.output_may_be_v is not None else []),
              (f"**Final controller:** iteration {result.final_index} (`controller.json`)." if result.final_index
               else "**No controller ran safely: no `controller.json` was written.**"), "",
              "## Open-loop identification", "",
@@ -88,10 +91,59 @@ def report_text(result: AutotuneResult) -> str:
         w = [round(v, 4) for row in d.get("input_weights", []) for v in row] + \
             [round(v, 4) for v in d.get("output_weights", [])]
         lines.append(f"- run {it.index} ({it.design.stage}, designed in {it.design.time_s:.1f} s): {w}")
+    lines += rig_step_lines(result.rig_steps, result.output_may_be_v)
     lines += ["", "## Time per stage", "", "| stage | s |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in result.times_s.items()]
     lines += ["", "![autotune](autotune.png)", ""]
     return "\n".join(lines)
+
+
+def rig_step_lines(steps, output_may_be_v: float | None) -> list:
+    """The report's "Rig steps" section: how each rig step ended and whether its final 0 V write succeeded."""
+    lines = ["", "## Rig steps", "", "| step | log | ended | final write |", "|---|---|---|---|"]
+    for r in steps:
+        write = "0 V" if r["safe_stop_ok"] else f"**FAILED: the output may still be at {r['output_may_be_v']:g} V**"
+        lines.append(f"| {r['step']} | `{r['log']}` | {r['ended']} | {write} |")
+    if output_may_be_v is not None:
+        lines += ["", "The tuning stopped at the failed write: no rest or further step was run while the output "
+                      "may be driven."]
+    return lines
+
+
+def write_step_failure(exc, out_dir, signal_number: int | None = None) -> tuple:
+    """Write ``report.md`` and ``autotune.json`` for an autotune that stopped in an open-loop rig step.
+
+    Parameters
+    ----------
+    exc : servotune.autotune.RigStepFailed
+        The failure (its ``steps`` and ``output_may_be_v``).
+    out_dir : path-like
+        The autotune's folder.
+    signal_number : int, optional
+        The signal that stopped it.
+
+    Returns
+    -------
+    tuple of str
+        The files written.
+    """
+    from servotune.autotune import AUTOTUNE_SCHEMA
+    from servotune.kernel.jsonfile import json_safe, write_atomic
+
+    out = Path(out_dir)
+    stopped = str(exc)
+    summary = {"schema": AUTOTUNE_SCHEMA, "stopped": stopped, "signal_number": signal_number,
+               "rig_steps": [dict(r) for r in exc.steps], "output_may_be_v": exc.output_may_be_v,
+               "iterations": [], "final_iteration": None}
+    lines = ["# servotune autotune", "", f"**Stopped:** {stopped}.", "",
+             "**No controller was designed: no `controller.json` was written.**", ""]
+    if exc.output_may_be_v is not None:
+        lines += [f"**The output may still be driven at {exc.output_may_be_v:g} V: the {exc.what}'s final 0 V write "
+                  "failed. Switch the CE110 drive off and run `servotune zero --backend daq`.**", ""]
+    lines += rig_step_lines(exc.steps, exc.output_may_be_v)
+    write_atomic(out / "autotune.json", json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
+    write_atomic(out / "report.md", "\n".join(lines) + "\n")
+    return ("report.md", "autotune.json")
 
 
 def figure(result: AutotuneResult):

@@ -47,17 +47,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_usage(sys.stderr)
-        sys.stderr.write(f"error: no command given; choose one of {', '.join(COMMAND_MODULES)} "
-                         "(see 'servotune --help')\n")
-        return 2
-    from servotune.interrupts import sigterm_raises
+    from servotune.interrupts import stop_signals_raise
 
     try:
-        with sigterm_raises():  # SIGTERM unwinds like Ctrl-C: staging folders are removed
+        # SIGTERM, SIGHUP and SIGQUIT unwind like Ctrl-C (staging folders and locks are removed),
+        # from the first import of a command module on: a Ctrl-C there is no traceback either.
+        with stop_signals_raise():
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            if not getattr(args, "func", None):
+                parser.print_usage(sys.stderr)
+                sys.stderr.write(f"error: no command given; choose one of {', '.join(COMMAND_MODULES)} "
+                                 "(see 'servotune --help')\n")
+                return 2
             return int(args.func(args) or 0)
     except InputError as exc:
         # One line, whatever a file name or a cell held (a newline in a name would split it).
@@ -71,11 +73,14 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("error: out of memory; shorten the run or lower the sample rate\n")
         return 2
     except KeyboardInterrupt as exc:
-        from servotune.interrupts import Terminated, sigterm_received
+        import signal
 
-        if isinstance(exc, Terminated) or sigterm_received():
-            sys.stderr.write("error: terminated (SIGTERM)\n")
-            return 143
+        from servotune.interrupts import interrupt_signal
+
+        signum = interrupt_signal(exc)
+        if signum != signal.SIGINT:
+            sys.stderr.write(f"error: terminated ({signal.Signals(signum).name})\n")
+            return 128 + signum
         sys.stderr.write("error: interrupted\n")
         return 130
     except BrokenPipeError:

@@ -10,9 +10,13 @@ The library does the work (``servotune.autotune``); this parses, checks, and wri
 ``OUT`` must be new or empty (no file in it is replaced). It receives ``probe.csv``,
 ``step.csv``, ``model_step.json``, ``iterN_controller.json``, ``iterN_run.csv``,
 ``iterN_model.json``, ``controller.json`` (the final controller, ``servotune design``'s schema),
-``report.md``, ``autotune.png`` and ``autotune.json``. Every rig step ends at 0 V; SIGINT/SIGTERM
-during a run stop it at 0 V (during a design, the design), the report is written for what was
-done, and the exit status is 130/143 as for ``servotune run``. Exit 1 if no controller ran safely.
+``report.md``, ``autotune.png`` and ``autotune.json``. A second autotune into the same folder is
+refused while this one holds its lock. Every rig step ends with a final 0 V write that is checked:
+if one fails, the tuning stops there (no rest, no further step), stderr says that the output may
+still be driven, at which value, and to run ``servotune zero``; ``report.md`` and ``autotune.json``
+record it; exit status 1. SIGINT, SIGTERM, SIGHUP or SIGQUIT during a run stop it at 0 V (during a
+design, the design), the report is written for what was done, and the exit status is 128 + the
+signal's number as for ``servotune run``. Exit 1 if no controller ran safely.
 """
 
 from __future__ import annotations
@@ -94,12 +98,10 @@ def _check_out(out: Path) -> None:
 
 
 def run(args) -> int:
-    from servotune.autotune import AutotuneSettings, RigStepFailed, autotune
-    from servotune.autotune_report import write_report
+    from servotune.autotune import AutotuneSettings
     from servotune.commands.loop_options import check_range
     from servotune.kernel.errors import InputError
     from servotune.kernel.model_file import load_model
-    from servotune.runtime.timing import WindowsTimerResolution
 
     check_rig_arguments(args, AutotuneSettings.sample_time_s)  # the rig options' own messages first
     settings = _settings(args)
@@ -127,7 +129,29 @@ def run(args) -> int:
     out = Path(args.out)
     _check_out(out)
     priority = realtime_priority(args)
-    out.mkdir(parents=True, exist_ok=True)
+    from servotune.outputs import output_folder_lock
+
+    if out.parent != out and not out.parent.exists():
+        out.parent.mkdir(parents=True, exist_ok=True)
+    lock = output_folder_lock(out)  # a second autotune into this folder gets an error line
+    try:
+        _check_out(out)  # again under the lock: another autotune may have filled it meanwhile
+        out.mkdir(parents=True, exist_ok=True)
+        return _tune(args, factory, settings, out, priority)
+    finally:
+        lock.release()
+
+
+def _driven_line(what: str, value: float) -> str:
+    what = " ".join(what.split())  # one line, whatever the driver's message held
+    return (f"error: {what}: the output may still be driven at {value:g} V. Switch off the CE110 drive now, then "
+            "run 'servotune zero --backend daq' before another run\n")
+
+
+def _tune(args, factory, settings, out: Path, priority) -> int:
+    from servotune.autotune import RigStepFailed, autotune
+    from servotune.autotune_report import write_report, write_step_failure
+    from servotune.runtime.timing import WindowsTimerResolution
 
     def progress(text: str) -> None:
         sys.stderr.write(f"progress: {text}\n")
@@ -139,8 +163,12 @@ def run(args) -> int:
     except RigStepFailed as exc:
         from servotune.autotune import _signal_number
 
-        sys.stderr.write(f"error: {exc} (0 V written; logs in {out})\n")
         signum = _signal_number(exc.result)
+        write_step_failure(exc, out, signum)
+        if exc.output_may_be_v is not None:
+            sys.stderr.write(_driven_line(f"{exc} (the final 0 V write FAILED; logs in {out})", exc.output_may_be_v))
+            return 1
+        sys.stderr.write(f"error: {exc} (0 V written; logs and report in {out})\n")
         return 128 + signum if signum else 1
     write_report(result, out)
     if args.json:
@@ -156,6 +184,9 @@ def run(args) -> int:
         if result.final_index:
             sys.stdout.write(f"final controller: {out / 'controller.json'} (run {result.final_index})\n")
         sys.stdout.write(f"report: {out / 'report.md'}\n")
+    if result.output_may_be_v is not None:
+        sys.stderr.write(_driven_line(f"stopped: {result.stopped}; see {out / 'report.md'}", result.output_may_be_v))
+        return 1
     if result.signal_number:
         sys.stderr.write(f"error: stopped by a signal ({result.stopped}); the output is at 0 V\n")
         return 128 + result.signal_number

@@ -452,3 +452,114 @@ def test_the_rig_path_on_the_fake_card(tmp_path, monkeypatch):
                                (it.fit_model.gain, it.fit_model.time_constant_s, it.fit_model.dead_time_s)):
             assert est == pytest.approx(v, rel=tol)
     assert result.final_index is not None and (tmp_path / "controller.json").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# Each rig step's final 0 V write, checked (issue 21)
+
+RIG_STEPS = ["probe", "step experiment", "run 1", "run 2"]
+
+
+class LostAtFinalZero:
+    """The card is lost (-201003 on every write) from rig step ``target``'s final 0 V write on.
+
+    The final write is the first 0 V write of the step after a non-zero one: the probe and the step
+    experiment end at their step level, and the controllers here never write exactly 0 V.
+    """
+
+    def __init__(self, target):
+        self.target, self.step, self.nonzero, self.lost = target, None, False, False
+
+    def __call__(self, card, value):  # noqa: ARG002 - the FakeCard.write_fault signature
+        if self.lost:
+            return True
+        if self.step != self.target:
+            return False
+        if value != 0.0:
+            self.nonzero = True
+            return False
+        self.lost = self.nonzero
+        return self.lost
+
+
+def _card_factory(card, policy, calls):
+    from servotune.runtime.daq_backend import DaqBackend, DaqConfig
+
+    def factory(i):
+        calls.append(i)
+        policy.step = i
+        return DaqBackend(DaqConfig(), clock=card.clock)
+
+    return factory
+
+
+@pytest.mark.parametrize("target", range(len(RIG_STEPS)), ids=RIG_STEPS)
+def test_a_failed_final_write_of_any_rig_step_stops_the_tuning_there(tmp_path, monkeypatch, target):
+    pytest.importorskip("nidaqmx")
+    from tests.runtime.fake_daqmx import FakeCard, VirtualClock, install
+
+    policy, calls = LostAtFinalZero(target), []
+    card = FakeCard(PAPER_MODEL, clock=VirtualClock(), noise_rpm=0.5, seed=5, write_fault=policy)
+    install(monkeypatch, card)
+    settings = AutotuneSettings(segment_s=3.0, closed_loop_noise_draws=8, max_iterations=3)
+    factory = _card_factory(card, policy, calls)
+    if target < 2:
+        with pytest.raises(RigStepFailed) as info:
+            autotune(factory, settings, tmp_path, designer=kuhn_designer, sleep=card.clock.sleep)
+        exc = info.value
+        steps, driven = exc.steps, exc.output_may_be_v
+        assert "final 0 V write failed" in str(exc)
+    else:
+        result = autotune(factory, settings, tmp_path, designer=kuhn_designer, sleep=card.clock.sleep)
+        steps, driven = result.rig_steps, result.output_may_be_v
+        last = result.iterations[-1]
+        assert last.index == target - 1 and "0 V write failed" in last.outcome and last.outcome != "accepted"
+        assert result.final_index != last.index
+    # Nothing ran after the failure: no rest, no further experiment on a motor that may be driven.
+    assert calls == list(range(target + 1))
+    assert [s["step"] for s in steps] == RIG_STEPS[:target + 1]
+    assert all(s["safe_stop_ok"] for s in steps[:-1]) and not steps[-1]["safe_stop_ok"]
+    # The card really is still driven, at the value reported.
+    assert card.ao["Dev1/ao0"] != 0.0 and driven == pytest.approx(card.ao["Dev1/ao0"])
+    assert steps[-1]["output_may_be_v"] == driven and steps[-1]["final_write_v"] is None
+
+
+@pytest.mark.parametrize("target", range(len(RIG_STEPS)), ids=RIG_STEPS)
+def test_the_command_exits_1_and_says_the_output_may_still_be_driven(tmp_path, monkeypatch, capsys, target):
+    pytest.importorskip("nidaqmx")
+    import functools
+
+    import servotune.autotune
+    import servotune.commands.autotune as command
+    from servotune.runtime.daq_backend import DaqBackend
+    from tests.runtime.fake_daqmx import FakeCard, VirtualClock, install
+
+    policy = LostAtFinalZero(target)
+    card = FakeCard(PAPER_MODEL, clock=VirtualClock(), noise_rpm=0.5, seed=5, write_fault=policy)
+    install(monkeypatch, card)
+    steps_seen = []
+
+    def daq_backend(args, ts):
+        policy.step = len(steps_seen)
+        steps_seen.append(policy.step)
+        return DaqBackend(command.daq_backend.__wrapped__(args, ts).config, clock=card.clock)
+
+    daq_backend_real = command.daq_backend
+    daq_backend.__wrapped__ = daq_backend_real
+    monkeypatch.setattr(command, "daq_backend", daq_backend)
+    fast = functools.partial(servotune.autotune.autotune, designer=kuhn_designer, sleep=card.clock.sleep)
+    monkeypatch.setattr(servotune.autotune, "autotune", fast)
+    out = tmp_path / "out"
+    rc = main(["autotune", "--backend", "daq", "--setpoint", "200", "--max-iterations", "3", "-o", str(out)])
+    err = capsys.readouterr().err
+    driven = card.ao["Dev1/ao0"]
+    assert rc == 1 and driven != 0.0, err
+    errors = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "may still be driven" in errors[0] and f"{driven:g} V" in errors[0], err
+    assert "servotune zero" in errors[0] and "0 V written" not in err and "output is at 0 V" not in err
+    summary = json.loads((out / "autotune.json").read_text())
+    assert summary["output_may_be_v"] == pytest.approx(driven)
+    assert summary["rig_steps"][-1]["step"] == RIG_STEPS[target] and not summary["rig_steps"][-1]["safe_stop_ok"]
+    report = (out / "report.md").read_text()
+    assert "may still be driven" in report and f"| {RIG_STEPS[target]} |" in report and "FAILED" in report
+    assert "0 V written" not in report

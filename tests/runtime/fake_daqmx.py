@@ -102,7 +102,7 @@ class FakeCard:
                  wire_off_at_s: float | None = None, reversed_tacho: bool = False, late_policy: str = "silent",
                  stalls: dict | None = None, fail_writes_after: int | None = None, watchdog_supported: bool = True,
                  state_path: str | os.PathLike | None = None, load_v: float = 0.0, clock_dead: bool = False,
-                 read_latency_s: float = 0.0, latency_from_s: float = 0.0) -> None:
+                 read_latency_s: float = 0.0, latency_from_s: float = 0.0, write_fault=None) -> None:
         self.model, self.name = model, name
         self.clock = clock or VirtualClock()
         self.noise_lsb, self.noise_v = int(noise_lsb), noise_rpm / RPM_PER_VOLT
@@ -115,6 +115,9 @@ class FakeCard:
         self.watchdog_supported = watchdog_supported
         self.state_path = state_path
         self.load_v = load_v
+        # write_fault(card, value) -> bool: True makes this AO write fail as a lost device (-201003), as
+        # ``fail_writes_after`` does, at a point a test chooses (e.g. only a rig step's final 0 V write).
+        self.write_fault = write_fault
         self.clock_dead = clock_dead  # the AI sample clock never ticks (e.g. its timebase is gone)
         # From latency_from_s on, a blocking read returns read_latency_s after its edge (a PC that
         # wakes up late); a latency that never changes cannot be told from the clock's phase.
@@ -420,6 +423,8 @@ class FakeInterpreter:
         card = self.card
         self._tick()
         if card.fail_writes_after is not None and card.writes >= card.fail_writes_after:
+            raise _error(-201003, "Device cannot be accessed.")
+        if card.write_fault is not None and card.write_fault(card, float(value)):
             raise _error(-201003, "Device cannot be accessed.")
         channel = h.channels[0]
         lo, hi = h.ranges[channel]
