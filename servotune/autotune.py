@@ -666,7 +666,7 @@ def run_metrics(signals: tuple, model: FopdtModel, settings: AutotuneSettings,
 
 def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, out_dir,
              designer: Designer | None = None, progress: Progress = None,
-             sleep: Callable[[float], None] = time.sleep) -> AutotuneResult:
+             sleep: Callable[[float], None] = time.sleep, rig_steps: list | None = None) -> AutotuneResult:
     """Tune a PIDNN on the plant behind ``backend_factory`` (see the module docstring).
 
     Parameters
@@ -684,6 +684,9 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
         Receives one-line progress messages.
     sleep : callable
         How to wait ``settings.rest_s`` at 0 V before each rig step (not on the sim backend).
+    rig_steps : list, optional
+        Receives the ``rig_step_record`` of each rig step as it ends (the caller still has them
+        when an interrupt or an error ends the autotune between steps).
 
     Returns
     -------
@@ -708,7 +711,7 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
     out = Path(out_dir)
     files: list[str] = []
     times: dict[str, float] = {}
-    rig_steps: list[dict] = []
+    rig_steps = [] if rig_steps is None else rig_steps
     output_may_be_v = None
     ts = settings.sample_time_s
     sp_v = settings.setpoint_v

@@ -110,15 +110,17 @@ def rig_step_lines(steps, output_may_be_v: float | None) -> list:
     return lines
 
 
-def write_step_failure(exc, out_dir, signal_number: int | None = None) -> tuple:
-    """Write ``report.md`` and ``autotune.json`` for an autotune that stopped in an open-loop rig step.
+def write_stop_report(out_dir, stopped: str, steps, signal_number: int | None = None) -> tuple:
+    """Write ``report.md`` and ``autotune.json`` for an autotune that stopped before any design ran.
 
     Parameters
     ----------
-    exc : servotune.autotune.RigStepFailed
-        The failure (its ``steps`` and ``output_may_be_v``).
     out_dir : path-like
         The autotune's folder.
+    stopped : str
+        Why it stopped (a rig step that failed, an interrupt between rig steps).
+    steps : sequence of dict
+        The ``rig_step_record`` of every rig step run.
     signal_number : int, optional
         The signal that stopped it.
 
@@ -131,16 +133,17 @@ def write_step_failure(exc, out_dir, signal_number: int | None = None) -> tuple:
     from servotune.kernel.jsonfile import json_safe, write_atomic
 
     out = Path(out_dir)
-    stopped = str(exc)
-    summary = {"schema": AUTOTUNE_SCHEMA, "stopped": stopped, "signal_number": signal_number,
-               "rig_steps": [dict(r) for r in exc.steps], "output_may_be_v": exc.output_may_be_v,
-               "iterations": [], "final_iteration": None}
+    steps = [dict(r) for r in steps]
+    failed = next((r for r in steps if not r["safe_stop_ok"]), None)
+    driven = None if failed is None else failed["output_may_be_v"]
+    summary = {"schema": AUTOTUNE_SCHEMA, "stopped": stopped, "signal_number": signal_number, "rig_steps": steps,
+               "output_may_be_v": driven, "iterations": [], "final_iteration": None}
     lines = ["# servotune autotune", "", f"**Stopped:** {stopped}.", "",
              "**No controller was designed: no `controller.json` was written.**", ""]
-    if exc.output_may_be_v is not None:
-        lines += [f"**The output may still be driven at {exc.output_may_be_v:g} V: the {exc.what}'s final 0 V write "
+    if failed is not None:
+        lines += [f"**The output may still be driven at {driven:g} V: the {failed['step']}'s final 0 V write "
                   "failed. Switch the CE110 drive off and run `servotune zero --backend daq`.**", ""]
-    lines += rig_step_lines(exc.steps, exc.output_may_be_v)
+    lines += rig_step_lines(steps, driven)
     write_atomic(out / "autotune.json", json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
     write_atomic(out / "report.md", "\n".join(lines) + "\n")
     return ("report.md", "autotune.json")

@@ -73,16 +73,16 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("error: out of memory; shorten the run or lower the sample rate\n")
         return 2
     except KeyboardInterrupt as exc:
-        import signal
+        return _interrupted(exc)
+    except ImportError as exc:
+        # A signal that lands while a C extension initialises (scipy, CasADi, imported when a
+        # stage first needs them) comes out as "ImportError: initialization failed".
+        from servotune.interrupts import received_signal
 
-        from servotune.interrupts import interrupt_signal
-
-        signum = interrupt_signal(exc)
-        if signum != signal.SIGINT:
-            sys.stderr.write(f"error: terminated ({signal.Signals(signum).name})\n")
-            return 128 + signum
-        sys.stderr.write("error: interrupted\n")
-        return 130
+        cause = _interrupt_behind(exc)
+        if cause is None and received_signal() is None:
+            raise
+        return _interrupted(cause or KeyboardInterrupt())
     except BrokenPipeError:
         # Output piped into `head` and the like: not an error of ours, and no traceback.
         try:
@@ -95,3 +95,28 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         sys.stderr.write(f"error: {where}{exc.strerror or exc}\n")
         return 2
+
+
+def _interrupt_behind(exc: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt (or ``Terminated``) an exception was raised from, if any."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def _interrupted(exc: KeyboardInterrupt) -> int:
+    """The error line and exit status of a command stopped by a signal: 130 for Ctrl-C, else 128 + signal."""
+    import signal
+
+    from servotune.interrupts import interrupt_signal
+
+    signum = interrupt_signal(exc)
+    if signum != signal.SIGINT:
+        sys.stderr.write(f"error: terminated ({signal.Signals(signum).name})\n")
+        return 128 + signum
+    sys.stderr.write("error: interrupted\n")
+    return 130

@@ -38,13 +38,13 @@ _received: dict = {"signum": None}
 
 
 def received_signal() -> int | None:
-    """The number of the last terminating signal received while :func:`stop_signals_raise` was active."""
+    """The number of the last stop signal (SIGINT included) received while :func:`stop_signals_raise` was active."""
     return _received["signum"]
 
 
 def sigterm_received() -> bool:
     """True once a terminating signal (SIGTERM, SIGHUP, SIGQUIT) arrived under :func:`stop_signals_raise`."""
-    return _received["signum"] is not None
+    return _received["signum"] not in (None, int(signal.SIGINT))
 
 
 def interrupt_signal(exc: KeyboardInterrupt) -> int:
@@ -59,18 +59,28 @@ def _raise_terminated(signum, frame) -> None:  # noqa: ARG001 - signal handler s
     raise Terminated(signal.Signals(signum).name, signum)
 
 
+def _raise_interrupt(signum, frame) -> None:  # noqa: ARG001 - signal handler signature
+    _received["signum"] = int(signum)
+    raise KeyboardInterrupt
+
+
 @contextlib.contextmanager
 def stop_signals_raise():
     """While active (main thread only; elsewhere a no-op), SIGTERM, SIGHUP and SIGQUIT raise :class:`Terminated`."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    _received["signum"] = None  # a signal of an earlier command in this process is not this one's
     previous = {}
     for sig in TERMINATING:
         try:
             previous[sig] = signal.signal(sig, _raise_terminated)
         except (OSError, ValueError):
             pass
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        # Ctrl-C still raises KeyboardInterrupt; recorded too, so that an ImportError it caused
+        # inside a C extension's initialisation can be told from a broken installation.
+        previous[signal.SIGINT] = signal.signal(signal.SIGINT, _raise_interrupt)
     try:
         yield
     finally:

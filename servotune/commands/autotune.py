@@ -150,21 +150,27 @@ def _driven_line(what: str, value: float) -> str:
 
 def _tune(args, factory, settings, out: Path, priority) -> int:
     from servotune.autotune import RigStepFailed, autotune
-    from servotune.autotune_report import write_report, write_step_failure
+    from servotune.autotune_report import write_report, write_stop_report
     from servotune.runtime.timing import WindowsTimerResolution
 
     def progress(text: str) -> None:
         sys.stderr.write(f"progress: {text}\n")
         sys.stderr.flush()
 
+    steps: list = []
     try:
         with priority, WindowsTimerResolution():
-            result = autotune(factory, settings, out, progress=progress)
+            result = autotune(factory, settings, out, progress=progress, rig_steps=steps)
+    except KeyboardInterrupt as exc:  # between rig steps (a run or a design stops on its own)
+        from servotune.interrupts import interrupt_signal
+
+        write_stop_report(out, "interrupted between rig steps", steps, interrupt_signal(exc))
+        raise
     except RigStepFailed as exc:
         from servotune.autotune import _signal_number
 
         signum = _signal_number(exc.result)
-        write_step_failure(exc, out, signum)
+        write_stop_report(out, str(exc), exc.steps, signum)
         if exc.output_may_be_v is not None:
             sys.stderr.write(_driven_line(f"{exc} (the final 0 V write FAILED; logs in {out})", exc.output_may_be_v))
             return 1

@@ -269,23 +269,28 @@ def test_an_unsafe_run_rolls_back_to_the_last_verified_controller(tmp_path):
 
 
 class InterruptingBackend(SimBackend):
-    """Sends SIGINT to this process at its ``at``-th write, as Ctrl-C on the rig would."""
+    """Sends ``sig`` (SIGINT) to this process at its ``at``-th write, as Ctrl-C on the rig would."""
 
     at = 50
+    sig = signal.SIGINT
 
     def write_u(self, u_v):
         super().write_u(u_v)
         if self.k == self.at:
-            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), self.sig)
 
 
-def test_a_signal_during_a_closed_loop_run_ends_it_at_zero_and_stops(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT],
+                         ids=lambda s: s.name)
+def test_a_signal_during_a_closed_loop_run_ends_it_at_zero_and_stops(tmp_path, monkeypatch, sig):
+    monkeypatch.setattr(InterruptingBackend, "sig", sig)
+
     def factory(i):
         cls = InterruptingBackend if i == 2 else SimBackend
         return cls(PAPER_MODEL, 0.01, noise_rpm=0.5, seed=i)
 
     result = autotune(factory, FAST, tmp_path, designer=kuhn_designer)
-    assert result.signal_number == signal.SIGINT
+    assert result.signal_number == sig
     assert len(result.iterations) == 1 and result.iterations[0].ended == "signal"
     assert result.final_index is None and not (tmp_path / "controller.json").exists()
     rows = [r for r in (tmp_path / "iter1_run.csv").read_text().splitlines() if r and not r.startswith("#")]
@@ -563,3 +568,17 @@ def test_the_command_exits_1_and_says_the_output_may_still_be_driven(tmp_path, m
     report = (out / "report.md").read_text()
     assert "may still be driven" in report and f"| {RIG_STEPS[target]} |" in report and "FAILED" in report
     assert "0 V written" not in report
+
+
+def test_a_second_autotune_into_the_same_folder_is_refused(tmp_path, plant_file, capsys):
+    from servotune.outputs import output_folder_lock
+
+    out = tmp_path / "at"
+    lock = output_folder_lock(out)  # another autotune (or pipeline) is writing it
+    try:
+        rc = main(["autotune", "--backend", "sim", "--model", str(plant_file), "--setpoint", "200", "-o", str(out)])
+    finally:
+        lock.release()
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error:") and "another servotune run is writing" in err, err
+    assert not out.exists()

@@ -74,9 +74,10 @@ def test_design_stops_promptly_and_writes_nothing(model_file, tmp_path, sig, cod
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["model.json"]
 
 
-@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), pytest.param(signal.SIGINT, 130,
-                                                                          marks=pytest.mark.slow)],
-                         ids=["sigterm", "sigint"])
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129),
+                                       pytest.param(signal.SIGQUIT, 131, marks=pytest.mark.slow),
+                                       pytest.param(signal.SIGINT, 130, marks=pytest.mark.slow)],
+                         ids=["sigterm", "sighup", "sigquit", "sigint"])
 def test_pipeline_stops_promptly_and_removes_its_staging_folder(tmp_path, sig, code):
     out = tmp_path / "run"
     proc = _start(["pipeline", str(DATA / "ce110_step.csv"), "--out", str(out)], tmp_path)
@@ -85,3 +86,50 @@ def test_pipeline_stops_promptly_and_removes_its_staging_folder(tmp_path, sig, c
     assert took < STOP_S, took
     assert "Traceback" not in err
     assert list(tmp_path.iterdir()) == []  # neither OUT nor the hidden .run.*.partial/ staging folder
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGHUP, 129), pytest.param(signal.SIGQUIT, 131, marks=pytest.mark.slow),
+                                       pytest.param(signal.SIGTERM, 143, marks=pytest.mark.slow)],
+                         ids=["sighup", "sigquit", "sigterm"])
+def test_autotune_stops_on_every_stop_signal_with_an_error_line_and_a_report(model_file, tmp_path, sig, code):
+    out = tmp_path / "at"
+    proc = _start(["autotune", "--backend", "sim", "--model", str(model_file), "--setpoint", "200", "-o", str(out)],
+                  tmp_path)
+    rc, err, took = _signal_when(proc, "robust design over", sig)
+    assert rc == code, err
+    assert took < STOP_S, took
+    assert "Traceback" not in err and err.rstrip().splitlines()[-1].startswith("error: "), err
+    assert "interrupted during the first design" in (out / "report.md").read_text()
+    assert not (out / "controller.json").exists()
+    assert not (tmp_path / ".at.lock").exists()  # the folder's lock is released
+
+
+def test_an_interrupt_while_the_commands_are_imported_is_one_error_line(monkeypatch, capsys):
+    import servotune.cli as cli
+
+    def interrupted():  # Ctrl-C while build_parser imports the command modules
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", interrupted)
+    assert cli.main(["identify", "x.csv"]) == 130
+    assert capsys.readouterr().err == "error: interrupted\n"
+
+
+def test_a_signal_inside_a_c_extensions_initialisation_is_no_traceback(monkeypatch, capsys):
+    """A signal that lands while a C extension initialises comes out as an ImportError with no link to it
+    (scipy: 'PyCapsule_Import could not import module ...'): the command still ends as stopped by it."""
+    import servotune.cli as cli
+
+    def importing():
+        try:
+            os.kill(os.getpid(), signal.SIGHUP)
+        except KeyboardInterrupt:
+            pass  # what the extension's initialisation does with it
+        raise ImportError("PyCapsule_Import could not import module \"datetime\"")
+
+    monkeypatch.setattr(cli, "build_parser", importing)
+    assert cli.main(["identify", "x.csv"]) == 129
+    assert capsys.readouterr().err == "error: terminated (SIGHUP)\n"
+    monkeypatch.setattr(cli, "build_parser", lambda: (_ for _ in ()).throw(ImportError("a broken installation")))
+    with pytest.raises(ImportError):  # not every ImportError is an interrupt
+        cli.main(["identify", "x.csv"])
