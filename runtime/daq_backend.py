@@ -12,11 +12,15 @@ Pacing (``DaqConfig.pacing``):
   sample of dead time in the loop.
 - ``"software"``: both tasks on demand, and ``servotune.runtime.loop`` paces the cycles on the PC clock.
 
-Missed sample clocks. The Python API exposes no real-time "report missed samples" property,
-so missed edges are counted from when each read is called and returns, against the estimated
-clock edges (``servotune.runtime.timing.classify_read``); driver reports of lateness (errors or
-warnings −209800…−209802) are counted too. A sample older than the loop's tolerance (a read that
-returned at once, after a stall) is dropped, and the next edge is awaited: the loop only steps on fresh samples.
+Missed sample clocks. After each read the card's own count of samples acquired
+(``in_stream.total_samp_per_chan_acquired``) says which sample clock edge the sample belongs to,
+so the edges a stall skipped are counted exactly whatever its length (``servotune.runtime.timing.
+edge_of_read``), and the clock's origin is re-anchored on that count (the earliest return after an
+edge bounds it from above). A driver that refuses the count falls back to estimating the edges
+from when each read is called and returns (``classify_read``). Driver reports of lateness (errors
+or warnings −209800…−209802) are counted too. A sample older than the loop's tolerance (a read
+that returned at once, after a stall) is dropped, and the next edge is awaited: the loop only
+steps on fresh samples.
 
 Timeouts. Every read and write passes an explicit timeout (``DaqConfig.timeout_s``, 2·Ts by
 default) instead of the driver's 10 s, so no call can hold the loop — or a signal's stop —
@@ -43,7 +47,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from servotune.kernel.errors import InputError
-from servotune.runtime.timing import REAL_CLOCK, LateCycleError, classify_read
+from servotune.runtime.timing import REAL_CLOCK, LateCycleError, classify_read, edge_of_read
 
 TERMINAL_CONFIGS = ("RSE", "NRSE", "DIFF", "DEFAULT")
 PACINGS = ("hardware", "software")
@@ -224,6 +228,11 @@ class DaqBackend:
         self.driver_late_reports = 0
         self.dropped_reads = 0
         self._edge_s: float | None = None
+        # The card's sample count: None until known to work (then the edges come from it), False
+        # once the driver refused it (then they are estimated from the call and return times).
+        self._counted: bool | None = None
+        self._n_first = self._n_last = 0
+        self._origin_s = math.nan  # clock time of the count's edge 0 (an upper bound of it)
 
     # -- set-up ------------------------------------------------------------------------------
 
@@ -260,6 +269,7 @@ class DaqBackend:
                 raise
             raise err from None
         self.sample_index, self._edge_s = -1, None
+        self._counted = None
 
     def _terminal(self, nidaqmx: Any) -> Any:
         enum = nidaqmx.constants.TerminalConfiguration
@@ -315,9 +325,60 @@ class DaqBackend:
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         return float(value), reported
 
+    def _acquired(self) -> int | None:
+        """The card's count of samples acquired since the task started, or None if it refuses it."""
+        if self._counted is False:
+            return None
+        try:
+            count = int(self._ai.in_stream.total_samp_per_chan_acquired)
+        except self._daq_errors:
+            self._counted = False
+            return None
+        self._counted = True
+        return count
+
     def read_y(self) -> float:
         if not self.hardware_timed:
             return self._read_once()[0]
+        if self._counted is False:
+            return self._read_y_estimated()
+        cfg = self.config
+        ts, tol = cfg.sample_time_s, cfg.late_fraction * cfg.sample_time_s
+        now = self.clock.now
+        for _ in range(cfg.max_stale_reads):
+            value, reported = self._read_once()
+            t = now()
+            if reported:
+                self.driver_late_reports += 1
+            count = self._acquired()
+            if count is None:
+                return self._read_y_estimated()
+            if self._edge_s is None:  # the first sample: the clock's origin
+                if math.isnan(value):
+                    continue
+                self._edge_s, self.sample_index = t, 0
+                self._n_first = self._n_last = count
+                self._origin_s = t - count * ts
+                self.missed, self.staleness_s, self.t_read_s = 0, 0.0, t
+                return value
+            n, self._origin_s, staleness = edge_of_read(count, t, self._origin_s, self._n_last, ts)
+            # Two steps closer than half a period would be a burst, whatever the count says.
+            spaced = t - self.t_read_s >= 0.5 * ts
+            if staleness <= tol and spaced and not math.isnan(value):
+                # A small share of a fresh read's staleness lets the origin follow a card clock
+                # slower than the PC's (the earliest returns keep it from running ahead).
+                self._origin_s += EDGE_DRIFT_GAIN * staleness
+                self.missed = n - self._n_last - 1
+                self.sample_index = n - self._n_first
+                self._n_last, self._edge_s = n, t - staleness
+                self.staleness_s, self.t_read_s = staleness, t
+                return value
+            # Stale (or no value): its edge is missed; the next read waits for a fresh edge.
+            self.dropped_reads += 1
+        raise LateCycleError(f"lost the sample clock: {cfg.max_stale_reads} reads in a row came too late to be used")
+
+    def _read_y_estimated(self) -> float:
+        """``read_y`` on a driver without the sample count: the edges estimated from call and return times."""
         cfg = self.config
         ts, tol = cfg.sample_time_s, cfg.late_fraction * cfg.sample_time_s
         now = self.clock.now

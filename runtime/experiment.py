@@ -79,7 +79,7 @@ class OpenLoopSchedule:
 
 
 def run_step_experiment(experiment: StepExperiment, backend: Any, log_path=None, realtime: bool = False,
-                        limits: SafetyLimits = SafetyLimits(), clock: Any = None) -> RunResult:
+                        limits: SafetyLimits = SafetyLimits(), clock: Any = None, model: Any = None) -> RunResult:
     """Run ``experiment`` on ``backend`` (the loop, safety and log of ``servotune.runtime.loop.run``).
 
     The log's ``r`` column holds the scheduled input (an open-loop run has no set-point).
@@ -98,6 +98,8 @@ def run_step_experiment(experiment: StepExperiment, backend: Any, log_path=None,
         The safety limits, narrowed to the backend's output range.
     clock : object with ``now()`` and ``sleep(s)``, optional
         Default: the backend's clock, else the wall clock.
+    model : FopdtModel, optional
+        A model of the plant: the reading is checked against what it predicts (``servotune.runtime.follow``).
 
     Returns
     -------
@@ -120,4 +122,4 @@ def run_step_experiment(experiment: StepExperiment, backend: Any, log_path=None,
     # A settled simulated plant has been at from_v all along; the rig's card starts at 0 V.
     u0 = experiment.from_v if getattr(backend, "name", "") == "sim" else 0.0
     return run(schedule, backend, u, LoopSettings(experiment.sample_time_s, realtime), limits, log_path, u0_v=u0,
-               clock=clock, closed_loop=False)
+               clock=clock, closed_loop=False, model=model)

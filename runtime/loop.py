@@ -46,8 +46,8 @@ FLAG_FAULT = 8  # the reading (or the controller output) of this sample was a fa
 # FLAG_SHUTDOWN (16, the final 0 V write, last row) is defined with the log format in servotune.runtime.log.
 
 # How a run ended (``RunResult.ended``).
-ENDINGS = ("completed", "sensor fault", "sensor not responding", "wrong sign", "controller fault",
-           "late cycles", "signal", "exception")
+ENDINGS = ("completed", "sensor fault", "sensor not responding", "reading does not follow", "wrong sign",
+           "controller fault", "late cycles", "signal", "exception")
 PACINGS = ("none", "software", "hardware")
 # Bytes per sample of the in-memory record (9 float64 columns) and the most a run may take.
 BYTES_PER_SAMPLE = 9 * 8
@@ -180,7 +180,8 @@ def _percentiles(x: np.ndarray) -> dict | None:
 
 def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSettings,
              limits: SafetyLimits = SafetyLimits(), stop: StopRequest | None = None,
-             u0_v: float = 0.0, log: Any = None, clock: Any = None, closed_loop: bool = True) -> RunResult:
+             u0_v: float = 0.0, log: Any = None, clock: Any = None, closed_loop: bool = True,
+             model: Any = None) -> RunResult:
     """Run ``controller`` on ``backend`` over the sample instants of ``reference_v``; see the module doc.
 
     Parameters
@@ -204,6 +205,9 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
         Default: the backend's ``clock`` if it has one, else ``time.perf_counter``/``time.sleep``.
     closed_loop : bool
         False for an open-loop schedule (see ``SafetyGuard``).
+    model : FopdtModel, optional
+        The plant the controller was designed for: the reading is checked against what it
+        predicts from the commands written (``servotune.runtime.follow``).
 
     Returns
     -------
@@ -228,7 +232,7 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
     now, sleep = clock.now, clock.sleep
     hardware = bool(settings.realtime and getattr(backend, "hardware_timed", False))
     pacing = "hardware" if hardware else ("software" if settings.realtime else "none")
-    guard = SafetyGuard(limits, ts, closed_loop=closed_loop)
+    guard = SafetyGuard(limits, ts, closed_loop=closed_loop, model=model, u0_v=float(u0_v))
     guard.u_prev_v = float(u0_v)
     cols = np.full((9, n + 1), np.nan)
     t_col, r_col, y_col, u_col, ta_col, late_col, comp_col, miss_col, flag_col = cols
@@ -317,6 +321,7 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
                 k, lateness = k_next, 0.0
                 y = float(backend.read_y())
             missed = k - k_next
+            guard.skipped(missed)
             r = float(ref[k])
             flags = 0
             late = missed > 0 or lateness > late_tol
@@ -348,6 +353,7 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
                 break
             backend.write_u(u)
             u_written = u
+            guard.commanded(u)
             done = now()
             event = getattr(state, "event", "")
             if event:
@@ -439,7 +445,7 @@ def _write_zero(backend: Any) -> tuple[bool, str]:
 
 def run(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSettings,
         limits: SafetyLimits = SafetyLimits(), log_path=None, u0_v: float = 0.0, clock: Any = None,
-        closed_loop: bool = True) -> RunResult:
+        closed_loop: bool = True, model: Any = None) -> RunResult:
     """``run_loop`` with the stop signals turned into a clean stop, and the log written as it goes.
 
     The rows go to ``log_path + ".partial"`` during the run; at the end it is renamed over
@@ -464,6 +470,8 @@ def run(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSe
         Default: the backend's ``clock`` if it has one, else the wall clock.
     closed_loop : bool
         False for an open-loop schedule (see ``SafetyGuard``).
+    model : FopdtModel, optional
+        The plant the controller was designed for (``run_loop``'s follow check).
 
     Returns
     -------
@@ -477,7 +485,7 @@ def run(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSe
         log = LogStream(log_path) if log_path is not None else None
         try:
             return run_loop(controller, backend, reference_v, settings, limits, stop, u0_v, log, clock,
-                            closed_loop)
+                            closed_loop, model)
         except BaseException:
             # Only set-up errors get here (the loop itself always closes the log): no row was
             # written, so no partial file is worth keeping.

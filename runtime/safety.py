@@ -41,6 +41,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from servotune.kernel.model import FopdtModel
+from servotune.runtime.follow import FollowCheck, FollowSettings
+
 # A command this far beyond any actuator range is a broken controller, not a strong one.
 CONTROLLER_OUTPUT_LIMIT_V = 1e6
 # Half-width of the noise band in noise standard deviations, and the widest derived band [V]
@@ -84,6 +87,9 @@ class SafetyLimits:
         reversed wiring.
     max_consecutive_late : int or None
         Late cycles in a row that end the run; None or 0 to never stop for lateness.
+    follow : FollowSettings
+        The bound of the model-based follow check (``servotune.runtime.follow``), used when the run
+        knows the plant's model.
     """
 
     u_min_v: float = -10.0
@@ -98,6 +104,7 @@ class SafetyLimits:
     noise_band_floor_v: float = 0.005
     wrong_sign_samples: int = 30
     max_consecutive_late: int | None = 5
+    follow: FollowSettings = FollowSettings()
 
     def __post_init__(self) -> None:
         for name in ("u_min_v", "u_max_v", "y_min_v", "y_max_v", "response_du_v", "noise_band_floor_v"):
@@ -199,8 +206,12 @@ class SafetyGuard:
         asking for more than it gets); an open-loop experiment may hold the clamp on purpose.
     """
 
-    def __init__(self, limits: SafetyLimits, sample_time_s: float, closed_loop: bool = True) -> None:
+    def __init__(self, limits: SafetyLimits, sample_time_s: float, closed_loop: bool = True,
+                 model: FopdtModel | None = None, u0_v: float = 0.0) -> None:
         self.limits = limits
+        # The first line: does the reading move as the model says it must (servotune.runtime.follow)?
+        self.follow = None if model is None else FollowCheck(
+            model, sample_time_s, max(abs(limits.u_min_v), abs(limits.u_max_v)), limits.follow, u0_v)
         self.closed_loop = closed_loop
         self._max_du = None if limits.slew_v_per_s is None else limits.slew_v_per_s * sample_time_s
         self.u_prev_v = 0.0  # the output is 0 V when the run starts
@@ -236,6 +247,10 @@ class SafetyGuard:
         """
         lim = self.limits
         u = self.u_prev_v
+        if self.follow is not None:
+            self.follow.observe(y_v)
+            if self.follow.tripped:
+                return self.follow.reason()
         # The command's level, smoothed: a controller's sample-to-sample jitter (derivative
         # action on a noisy or oscillating reading) is not a move the plant must answer.
         self._u_f = u if self._u_f is None else self._u_f + COMMAND_SMOOTHING * (u - self._u_f)
@@ -255,7 +270,12 @@ class SafetyGuard:
                 push = 0 if abs(e) <= self.band_v else (1 if e > 0 else -1)
             at_clamp = closed and push != 0 and (u <= lim.u_min_v if push < 0 else u >= lim.u_max_v)
             moved = self._u_f - self._u_a
-            pushing = abs(moved) > lim.response_du_v and (not closed or moved * push > 0)
+            # With a model, a command that moves while the reading stays put is the follow check's
+            # to judge, on the plant's dynamics: a motor still approaching a set-point (friction,
+            # a slow tail) reads "still" to a noise band while its controller's command creeps on.
+            # What is left to this line is the command held at the clamp.
+            pushing = (self.follow is None and abs(moved) > lim.response_du_v
+                       and (not closed or moved * push > 0))
             if at_clamp or pushing:
                 self._driving += 1
                 if self._driving >= lim.response_samples:
@@ -283,11 +303,30 @@ class SafetyGuard:
         # Of the other sign and still running away from zero over the whole window: a plant of
         # positive gain cannot do that under a one-signed command lasting many dead times.
         if s * y_v < -band and s * (y_v - y_old) < -2.0 * band and s * (y_v - y_mid) < -band:
+            last = None if self.follow is None else self.follow.last
+            if last is not None and not last.reversed_inside():
+                # The reading runs the other way, but not as the reversed plant would (a drifting
+                # input, not swapped leads): no polarity advice.
+                return ("reading does not follow",
+                        f"the reading does not follow the command: command {'positive' if s > 0 else 'negative'} "
+                        f"for {self._sign_run} samples while the reading went {y_old:.4g} V -> {y_v:.4g} V, which "
+                        f"is not how the reversed plant would answer either (as {last.implied_v:+.3g} V, not "
+                        f"{-last.command_v:+.3g} V); tacho disconnected or its input floating, or the drive off")
             return ("wrong sign",
                     f"wrong sign: command {'positive' if s > 0 else 'negative'} for {self._sign_run} samples while "
                     f"the speed ran the other way ({y_old:.4g} V -> {y_v:.4g} V); check the motor and tacho "
                     "wiring polarity")
         return None
+
+    def commanded(self, u_v: float) -> None:
+        """The command just written (the follow check's history)."""
+        if self.follow is not None:
+            self.follow.commanded(u_v)
+
+    def skipped(self, samples: int) -> None:
+        """``samples`` instants went by unobserved under the command in force."""
+        if self.follow is not None and samples > 0:
+            self.follow.skip(samples, self.u_prev_v)
 
     def controller_fault(self, u_cmd: float) -> str | None:
         """Why a controller output cannot be used (NaN, inf, absurdly large), or None."""

@@ -10,10 +10,11 @@ passed), so two consecutive steps are always at least Ts − late_tol_s apart.
 
 - **Software pacing** (``software_instant``): the loop sleeps until the instant's deadline
   t0 + k·Ts, then spins.
-- **Hardware pacing** (``classify_read``): the card's sample clock paces the loop; a read
-  blocks until the next clock edge. When the read was called and when it returned, against the
-  estimated edges, say how many edges went by and how stale the sample is; a stale one is
-  dropped and the next edge awaited.
+- **Hardware pacing** (``edge_of_read``): the card's sample clock paces the loop; a read
+  blocks until the next clock edge. The card's own sample count says which edge the sample is
+  of, and when the read returned how stale it is; a stale one is dropped and the next edge
+  awaited. Without the count (``classify_read``), when the read was called and when it returned,
+  against the estimated edges, say both.
 
 Pure functions here; the clocks are small objects so that tests can run on virtual time.
 """
@@ -125,6 +126,48 @@ def classify_read(call_s: float, return_s: float, sample_time_s: float, late_tol
     edges = max(1, int(math.floor(call_s / sample_time_s)))
     staleness = max(0.0, return_s - edges * sample_time_s)
     return ReadTiming(edges, staleness, staleness <= late_tol_s)
+
+
+def edge_of_read(count: int, return_s: float, origin_s: float, last_edge: int,
+                 sample_time_s: float) -> tuple[int, float, float]:
+    """Which sample clock edge a hardware-timed read returned, from the card's own sample count.
+
+    Re-anchoring on the count means no stall, however long, can leave the edge estimate behind
+    the card: the count says how many edges went by, and the clock only serves to say how old the
+    sample is.
+
+    Parameters
+    ----------
+    count : int
+        The card's count of samples acquired, queried just after the read returned (edge n is
+        the count's n-th sample).
+    return_s : float
+        When the read returned (clock time) [s].
+    origin_s : float
+        Estimated clock time of the count's edge 0 [s]: never earlier than the truth, since a
+        read never returns before its edge.
+    last_edge : int
+        The edge of the last accepted sample.
+    sample_time_s : float
+        Ts [s].
+
+    Returns
+    -------
+    edge : int
+        The edge of the sample returned (> ``last_edge``). An edge that came between the return
+        and the count query (the count then runs one ahead of the sample: its edge would be more
+        than half a period after the return) is not counted.
+    origin_s : float
+        The origin, moved earlier if this return bounds it more tightly.
+    staleness_s : float
+        How old the sample was when the read returned [s] (>= 0).
+    """
+    n = int(count)
+    if return_s < origin_s + (n - 0.5) * sample_time_s:
+        n -= 1
+    n = max(n, last_edge + 1)
+    origin_s = min(origin_s, return_s - n * sample_time_s)
+    return n, origin_s, max(0.0, return_s - (origin_s + n * sample_time_s))
 
 
 class WindowsTimerResolution:

@@ -103,6 +103,9 @@ class AutotuneSettings:
         Pre-search size of the nominal redesigns (None: the design's default).
     closed_loop_noise_draws : int
         Noise sequences of the closed-loop covariance (``servotune.sysid.closed_loop``).
+    follow_check : bool
+        Check each rig step's reading against its model (the step experiment: the probe's; a
+        closed-loop run: its design model; ``servotune.runtime.follow``).
     """
 
     setpoint_rpm: float = 200.0
@@ -124,6 +127,7 @@ class AutotuneSettings:
     robust_tighten_steps: int | None = None
     nominal_candidates: int | None = None
     closed_loop_noise_draws: int = 32
+    follow_check: bool = True
 
     def __post_init__(self) -> None:
         def positive(name: str, hi: float | None = None) -> None:
@@ -517,14 +521,15 @@ def _rest(backend: Any, settings: AutotuneSettings, sleep: Callable[[float], Non
 
 
 def _open_loop(backend_factory, index: int, to_v: float, at_s: float, duration_s: float,
-               settings: AutotuneSettings, log_path: Path, sleep):
+               settings: AutotuneSettings, log_path: Path, sleep, model: FopdtModel | None = None):
     from servotune.runtime.experiment import StepExperiment, run_step_experiment
 
     backend = backend_factory(index)
     _rest(backend, settings, sleep)
     experiment = StepExperiment(0.0, float(to_v), at_s, duration_s, settings.sample_time_s)
     realtime = getattr(backend, "name", "") != "sim"
-    return run_step_experiment(experiment, backend, log_path, realtime, settings.limits())
+    return run_step_experiment(experiment, backend, log_path, realtime, settings.limits(),
+                               model=model if settings.follow_check else None)
 
 
 def _identify_record(result, dead_time_max_s: float | None = None):
@@ -536,7 +541,7 @@ def _identify_record(result, dead_time_max_s: float | None = None):
 
 
 def _closed_loop_run(backend_factory, index: int, controller: Any, settings: AutotuneSettings,
-                     log_path: Path, sleep):
+                     log_path: Path, sleep, model: FopdtModel | None = None):
     from servotune.runtime.loop import LoopSettings, run
 
     backend = backend_factory(index)
@@ -544,7 +549,7 @@ def _closed_loop_run(backend_factory, index: int, controller: Any, settings: Aut
     reference = settings.profile().reference_v(settings.sample_time_s)
     realtime = getattr(backend, "name", "") != "sim"
     return run(controller, backend, reference, LoopSettings(settings.sample_time_s, realtime), settings.limits(),
-               log_path)
+               log_path, model=model if settings.follow_check else None)
 
 
 @dataclass(frozen=True)
@@ -740,7 +745,8 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
     step_s = settings.step_at_s + max(2.0, 10.0 * settle_s)
     say(f"probe model K {probe_model.gain:.4g}, T {probe_model.time_constant_s:.4g} s, "
         f"L {probe_model.dead_time_s:.4g} s; step experiment 0 -> {u_hold:.3g} V for {step_s:.3g} s")
-    step = _open_loop(backend_factory, 1, u_hold, settings.step_at_s, step_s, settings, out / "step.csv", sleep)
+    step = _open_loop(backend_factory, 1, u_hold, settings.step_at_s, step_s, settings, out / "step.csv", sleep,
+                      probe_model)
     files.append("step.csv")
     if not check_rig_step("step experiment", "step.csv", step, rig_steps) or step.ended != "completed":
         raise RigStepFailed("step experiment", step, rig_steps)
@@ -779,7 +785,7 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
         say(f"closed-loop run {i} ({current.stage} design)")
         t_run = time.perf_counter()
         result = _closed_loop_run(backend_factory, 1 + i, current.controller, settings, out / f"{name}_run.csv",
-                                  sleep)
+                                  sleep, current.model)
         files.append(f"{name}_run.csv")
         stage_times = {"run_s": time.perf_counter() - t_run, "design_s": current.time_s}
         rows = result.control_rows()

@@ -61,7 +61,8 @@ def _settings(args):
 
     options = {"setpoint_rpm": args.setpoint, "band_percent": args.band, "u_limit_v": abs(args.u_limit),
                "slew_v_per_s": args.slew, "max_consecutive_late": max(0, args.max_late) or None,
-               "overshoot_ceiling_percent": args.overshoot_ceiling, "max_iterations": args.max_iterations}
+               "overshoot_ceiling_percent": args.overshoot_ceiling, "max_iterations": args.max_iterations,
+               "follow_check": not args.no_follow_check}
     if args.margin is not None:
         try:
             values = tuple(float(v) / 100.0 for v in args.margin.split(","))

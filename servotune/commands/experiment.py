@@ -94,7 +94,8 @@ def handle_step(args) -> int:
     guard_outputs([args.model], [args.output])
     try:
         with priority, WindowsTimerResolution() as timer:
-            result = run_step_experiment(experiment, backend, args.output, realtime, limits)
+            result = run_step_experiment(experiment, backend, args.output, realtime, limits,
+                                         model=None if args.no_follow_check else model)
     except ValueError as exc:
         if isinstance(exc, InputError):
             raise

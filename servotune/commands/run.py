@@ -35,6 +35,9 @@ def add_rig_arguments(parser: argparse.ArgumentParser) -> None:
     safety.add_argument("--noise-band", type=float, default=None, metavar="V",
                         help="half-width of the band in which the reading counts as not moving, for the "
                              "'sensor not responding' check (default: from the first 25 readings)")
+    safety.add_argument("--no-follow-check", action="store_true",
+                        help="do not check the reading against the model's prediction from the commands (the "
+                             "'reading does not follow the command' stop); the noise-band checks stay")
     safety.add_argument("--rt-priority", type=int, default=0, metavar="P",
                         help="run the loop under SCHED_FIFO priority P (Linux, needs CAP_SYS_NICE; default 0: off)")
     parser.add_argument("--allow-negative-gain", action="store_true",
@@ -298,7 +301,11 @@ def handle(args) -> int:
     from servotune.runtime.safety import check_setpoints_holdable, effective_clamp
     from servotune.runtime.timing import WindowsTimerResolution
 
+    from servotune.run_setup import designed_model
+
     controller, data, controller_run, model, model_source, scenario, reference, load = _plan(args)
+    # The follow check's model: the one the controller was designed for, else --model.
+    follow_model = None if args.no_follow_check else (designed_model(data, args.controller) or model)
     limits = safety_limits(args)
     priority = realtime_priority(args)
     ts = controller.sample_time_s
@@ -339,7 +346,8 @@ def handle(args) -> int:
     timer = WindowsTimerResolution()
     try:
         with priority, timer:
-            result = run(controller_run, backend, reference, LoopSettings(ts, realtime), clamp, log_path)
+            result = run(controller_run, backend, reference, LoopSettings(ts, realtime), clamp, log_path,
+                         model=follow_model)
     except ValueError as exc:  # e.g. the controller's range does not fit the clamp
         if isinstance(exc, InputError):
             raise
@@ -350,6 +358,7 @@ def handle(args) -> int:
                "model": None if model is None else {**model.to_dict(), "source": model_source},
                "scenario": None if scenario is None else scenario.name, "priority": priority.note,
                "clamp_v": [clamp.u_min_v, clamp.u_max_v], "timer": timer.note,
+               "follow_check": None if follow_model is None else follow_model.to_dict(),
                "watchdog": getattr(backend, "watchdog_note", None), **result.summary()}
     summary["segments"] = _metrics(result, scenario, model, controller)
     if controller_run is not controller and result.final_state is not None:  # a learning wrapper (either rule)

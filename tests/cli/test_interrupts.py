@@ -95,9 +95,8 @@ def test_autotune_stops_on_every_stop_signal_with_an_error_line_and_a_report(mod
     out = tmp_path / "at"
     proc = _start(["autotune", "--backend", "sim", "--model", str(model_file), "--setpoint", "200", "-o", str(out)],
                   tmp_path)
-    rc, err, took = _signal_when(proc, "robust design over", sig)
+    rc, err, _took = _signal_when(proc, "robust design over", sig)  # promptness: the design's tests above
     assert rc == code, err
-    assert took < STOP_S, took
     assert "Traceback" not in err and err.rstrip().splitlines()[-1].startswith("error: "), err
     assert "interrupted during the first design" in (out / "report.md").read_text()
     assert not (out / "controller.json").exists()

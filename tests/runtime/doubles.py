@@ -71,3 +71,60 @@ class FaultyBackend:
     def close(self):
         self.closed = True
         self.calls.append(("close", None))
+
+
+class FrictionMotor:
+    """A DC motor with Coulomb friction and stiction: not an FOPDT (the no-false-trip tests need one).
+
+    T·dω/dt = K·(u(t − L) + load − c·sign(ω)) − ω while it turns; at rest it stays at rest while
+    |u(t − L) + load| <= c. Integrated on ``substeps`` per sample; the reading is ω [tacho V] plus
+    Gaussian noise [RPM]. ``friction_v`` is c, input-referred [V].
+    """
+
+    name = "sim"
+
+    def __init__(self, model=PAPER_MODEL, ts=0.01, friction_v=0.4, noise_rpm=0.0, seed=0, load_v=0.0, substeps=20,
+                 u0_v=0.0, static_v=None, lag_s=0.0):
+        self.model, self.ts, self.c, self.load_v = model, ts, friction_v, load_v
+        self.static = friction_v if static_v is None else static_v
+        self.lag_s = lag_s  # a second lag (armature, tacho filter) in series
+        self.noise_v = noise_rpm / 200.0
+        self.rng = np.random.default_rng(seed)
+        self.substeps = substeps
+        self.delay = int(round(model.dead_time_s / ts))
+        self.u_hist = [u0_v] * (self.delay + 1)
+        drive = abs(u0_v) - friction_v
+        self.w = math.copysign(model.gain * drive, u0_v) if drive > 0 else 0.0
+        self.v = u0_v  # the lagged drive
+        self.writes = []
+        self.opened = self.closed = False
+
+    def open(self):
+        self.opened = True
+
+    def read_y(self):
+        return self.w + (self.noise_v * float(self.rng.standard_normal()) if self.noise_v else 0.0)
+
+    def write_u(self, u):
+        self.writes.append(float(u))
+        self.u_hist.append(float(u))
+        target = self.u_hist.pop(0) + self.load_v
+        k, t = self.model.gain, self.model.time_constant_s
+        h = self.ts / self.substeps
+        for _ in range(self.substeps):
+            self.v = target if self.lag_s <= 0 else self.v + (target - self.v) * (1.0 - math.exp(-h / self.lag_s))
+            drive = self.v
+            if self.w == 0.0 and abs(drive) <= self.static:
+                continue  # stiction holds it
+            s = math.copysign(1.0, self.w) if self.w != 0.0 else math.copysign(1.0, drive)
+            w_new = self.w + h * (k * (drive - self.c * s) - self.w) / t
+            self.w = 0.0 if w_new * s < 0.0 else w_new  # friction stops it, never reverses it
+        return None
+
+    def hold(self, samples):
+        for _ in range(int(samples)):
+            self.write_u(self.writes[-1] if self.writes else 0.0)
+            self.writes.pop()
+
+    def close(self):
+        self.closed = True

@@ -23,8 +23,11 @@ What the fake card imitates (an X Series card such as the PCIe-6321 with a CE110
   reversed tacho wiring;
 - a watchdog timer task that, once started, sets the AO expiration state when not reset in
   time (``watchdog_supported=False``: the device refuses it);
+- the AI task's count of samples acquired (the edges its sample clock has made since the start;
+  ``count_supported=False``: refused as −200197);
 - stalls (the process held up for some seconds inside a given write) and a device that stops
-  answering after some writes (−201003), to test what a real rig does to the loop.
+  answering after some writes (−201003), or at writes a test picks (``write_fault``), to test
+  what a real rig does to the loop.
 
 The plant is the exact FOPDT of ``servotune.kernel.plant`` on a fine grid (Ts/10), fed with the AO value
 in force on each fine step.
@@ -102,7 +105,8 @@ class FakeCard:
                  wire_off_at_s: float | None = None, reversed_tacho: bool = False, late_policy: str = "silent",
                  stalls: dict | None = None, fail_writes_after: int | None = None, watchdog_supported: bool = True,
                  state_path: str | os.PathLike | None = None, load_v: float = 0.0, clock_dead: bool = False,
-                 read_latency_s: float = 0.0, latency_from_s: float = 0.0, write_fault=None) -> None:
+                 read_latency_s: float = 0.0, latency_from_s: float = 0.0, write_fault=None,
+                 count_supported: bool = True) -> None:
         self.model, self.name = model, name
         self.clock = clock or VirtualClock()
         self.noise_lsb, self.noise_v = int(noise_lsb), noise_rpm / RPM_PER_VOLT
@@ -118,6 +122,9 @@ class FakeCard:
         # write_fault(card, value) -> bool: True makes this AO write fail as a lost device (-201003), as
         # ``fail_writes_after`` does, at a point a test chooses (e.g. only a rig step's final 0 V write).
         self.write_fault = write_fault
+        # The AI task's count of samples acquired (``in_stream.total_samp_per_chan_acquired``);
+        # False: the device refuses the property (-200197), as a driver without it would.
+        self.count_supported = count_supported
         self.clock_dead = clock_dead  # the AI sample clock never ticks (e.g. its timebase is gone)
         # From latency_from_s on, a blocking read returns read_latency_s after its edge (a PC that
         # wakes up late); a latency that never changes cannot be told from the clock's phase.
@@ -413,6 +420,17 @@ class FakeInterpreter:
             card.advance(card.clock.now())
         y = card.edge_values.get(edge, card.state.y)
         return card.adc(y, h.t_start + edge * period, lo, hi)
+
+    def get_read_attribute_uint64(self, task, attribute):
+        h = self._task(task, "ai")
+        if attribute != 0x192A:  # DAQmx_Read_TotalSampPerChanAcquired
+            raise NotImplementedError(f"read attribute {attribute:#x}")
+        if not self.card.count_supported:
+            raise _error(-200197, "Specified property is not supported by the device or is not applicable to the task.")
+        if not (h.started and h.rate_hz):
+            return 0
+        # The edges the sample clock has made since the task started (each one a conversion).
+        return max(0, int(math.floor((self._now() - h.t_start) * h.rate_hz + 1e-9)))
 
     def write_analog_scalar_f64(self, task, auto_start, timeout, value):
         h = self._task(task, "ao")

@@ -327,3 +327,31 @@ def test_controller_faults_on_the_card_end_at_zero_volts(fake_rig, kuhn_pidnn, t
     assert result.n_cycles == 41 if fault == "nan" else result.n_cycles == 40
     assert _ao_writes(card)[-1] == 0.0 and card.ao["Dev1/ao0"] == 0.0 and result.safe_stop_ok
     assert max(_ao_writes(card)) > 0.5  # it had been driving the motor
+
+
+@pytest.mark.parametrize("latency_ms, offset_ms", [(0.0, 0.0), (0.3, 0.7), (0.7, 0.3), (0.7, 0.7)])
+def test_no_stall_from_5_to_60_ms_loses_the_sample_clock_and_each_counts_its_missed_samples(fake_rig, kuhn_pidnn,
+                                                                                          latency_ms, offset_ms):
+    """Issue 21: a 29.3 ms stall with the next read 0.3–0.7 ms from an edge left the edge estimate one
+    period behind the card ("lost the sample clock"). Re-anchored on the card's sample count, every
+    stall from 5 to 60 ms in 1 ms steps ends "completed", with the missed samples the card counts:
+    the edges no read returned plus the stale ones dropped."""
+    for whole_ms in range(5, 61):  # the offset puts the next read near an edge (29.3 ms at 0.7 ms latency)
+        stall_ms = whole_ms - offset_ms
+        card, _ = fake_rig(stalls={100: stall_ms / 1000}, read_latency_s=latency_ms / 1000)
+        backend = DaqBackend(DaqConfig(), clock=card.clock)
+        result = run(kuhn_pidnn, backend, np.ones(300), LoopSettings(TS, realtime=True),
+                     SafetyLimits(max_consecutive_late=None))
+        assert result.ended == "completed", (stall_ms, result.reason)
+        assert result.missed_samples == card.missed_edges + backend.dropped_reads
+        (row,) = np.flatnonzero(result.missed) if result.missed_samples else (None,)
+        if row is not None:  # the instants skipped are the ones the log's t jumps over
+            assert result.t_s[row] - result.t_s[row - 1] == pytest.approx((1 + result.missed[row]) * TS)
+
+
+def test_a_driver_without_the_sample_count_falls_back_to_the_estimated_edges(fake_rig, kuhn_pidnn, tmp_path):
+    card, _ = fake_rig(stalls={500: 0.035}, count_supported=False)
+    backend = DaqBackend(DaqConfig(), clock=card.clock)
+    result = _run(backend, kuhn_pidnn, 1000, tmp_path)
+    assert result.ended == "completed" and backend._counted is False
+    assert result.missed_samples == 3 == _expected_missed(0.035)
