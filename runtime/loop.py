@@ -12,7 +12,9 @@ Either way a cycle belongs to a sample instant, and a step is only run on a fres
 (``servotune.runtime.timing``): after a stall the instants that went by are skipped, counted in the log's
 ``missed`` column and flagged late, and the loop re-anchors on the next instant it can meet —
 never a burst of overdue steps. ``SafetyLimits.max_consecutive_late`` late cycles in a row
-end the run with 0 V. The controller steps once per cycle run (its Ts is fixed); the skipped
+end the run with 0 V; each skipped instant counts as one (a 1 s freeze at 10 ms is 100 of them).
+A paced run collects garbage before its first cycle, freezes what survives (``gc.freeze``) and
+runs its cycles with the collector off; it is back on after the run. The controller steps once per cycle run (its Ts is fixed); the skipped
 instants are simply not seen by it.
 
 One cycle, in the order ``servotune.kernel.simulate`` uses: read y[k] → sensor checks → ``controller.step
@@ -26,6 +28,7 @@ the cycle ends (``servotune.runtime.log``), so a killed process leaves its data 
 
 from __future__ import annotations
 
+import gc
 import math
 import traceback
 from dataclasses import dataclass, field
@@ -269,7 +272,23 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
         ended, reason = ending, why
         events.append((k * ts, why))
 
-    backend.open()
+    paced = pacing != "none"
+    gc_enabled = gc.isenabled()
+    if paced:
+        # Collect now, move what survives out of the collector's sight, and collect nothing during
+        # the cycles: a full collection in a big process (an autotune after its designs) takes
+        # 25-40 ms, several samples. Collection resumes after the run.
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+    try:
+        backend.open()
+    except BaseException:
+        if paced:
+            gc.unfreeze()
+            if gc_enabled:
+                gc.enable()
+        raise
     try:
         if stop is not None:
             stop.armed = True  # inside the try: an escalation always reaches the 0 V write below
@@ -364,7 +383,9 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
             if late:
                 flags |= FLAG_LATE
                 late_total += 1
-                consecutive += 1
+                # Every instant a stall or a freeze (SIGSTOP, a swapped-out process) skipped is a
+                # cycle that did not run: a 1 s freeze is 100 late instants, not one late cycle.
+                consecutive += missed + (1 if lateness > late_tol else 0)
             else:
                 consecutive = 0
             record(rows, k * ts, r, y, u, start - t0, lateness * 1e3, (done - start) * 1e3, missed, flags)
@@ -372,8 +393,8 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
             k_next = k + 1
             if max_late and consecutive >= max_late:
                 ended = "late cycles"
-                reason = (f"{consecutive} consecutive late cycles (each started > {late_tol * 1e3:.3g} ms after its "
-                          "sample instant, or missed instants before it)")
+                reason = (f"{consecutive} consecutive late cycles (sample instants missed, or cycles that started "
+                          f"> {late_tol * 1e3:.3g} ms after their instant)")
                 events.append((k * ts, reason))
                 break
             if stop is not None and stop.reason:
@@ -409,6 +430,10 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
         except Exception as exc:  # noqa: BLE001
             reason += f"; closing the backend failed: {type(exc).__name__}: {exc}"
         record(rows, k_final * ts, r, y_final, u_final, t_end - t0, 0.0, 0.0, end_skipped, FLAG_SHUTDOWN)
+        if paced:
+            gc.unfreeze()
+            if gc_enabled:
+                gc.enable()
         log_error = None
         if log is not None:
             try:

@@ -32,10 +32,17 @@ The loop order is that of :mod:`servotune.kernel.simulate` and of the runtime: a
 reads y[k], outputs u[k] (clipped to its actuator range), and the plant holds u[k] for one
 sample. The log must start from rest (y = 0, u = 0) with the controller in its initial state,
 as ``servotune run`` logs do.
+
+Missed samples. A paced run that falls behind skips sample instants (``servotune.runtime.loop``): the
+log has no row for them, its ``t`` jumps by a multiple of Ts, the controller did not step and the
+output held the last command. The simulated loop does the same: it runs on the whole grid of
+instants, steps the controller only at the recorded ones and holds the command over the others,
+and is compared with the log at the recorded instants only. No uniform grid is needed.
 """
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -43,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from servotune.kernel.model import FopdtModel
-from servotune.kernel.plant import discretise
+from servotune.kernel.plant import delayed_inputs, discretise, fopdt_next
 from servotune.kernel.simulate import run_single_loop
 
 PARAMETERS = ("K", "T", "L")
@@ -127,14 +134,76 @@ def simulate_loop(controller: Any, model: FopdtModel, r_v: np.ndarray) -> tuple[
     return _loop(controller, model, r, None)
 
 
-def _loop(controller: Any, model: FopdtModel, r: np.ndarray, noise_v: np.ndarray | None):
-    """(measured output y + v, clipped command u) when the controller reads y + v."""
+def sample_grid(t_s, sample_time_s: float) -> np.ndarray | None:
+    """The instant index of every logged row (t / Ts from the first), or None if no instant is missing.
+
+    Parameters
+    ----------
+    t_s : array_like, shape (n,)
+        The logged sample instants [s].
+    sample_time_s : float
+        Ts [s].
+
+    Returns
+    -------
+    numpy.ndarray of int, or None
+        Strictly increasing indices from 0; None when they are 0, 1, …, n − 1.
+
+    Raises
+    ------
+    ValueError
+        If an instant is off the grid of Ts or the instants do not increase.
+    """
+    t = np.asarray(t_s, dtype=float)
+    steps = (t - t[0]) / sample_time_s
+    index = np.rint(steps)
+    if not np.all(np.abs(steps - index) <= 1e-3) or np.any(np.diff(index) < 1):
+        raise ValueError(f"the log's instants must lie on the controller's grid of Ts = {sample_time_s:g} s and "
+                         "increase (a missed sample is a jump of a whole number of samples)")
+    index = index.astype(np.int64)
+    return None if index[-1] == index.size - 1 else index
+
+
+def _loop(controller: Any, model: FopdtModel, r: np.ndarray, noise_v: np.ndarray | None,
+          grid: np.ndarray | None = None):
+    """(measured output y + v, clipped command u) when the controller reads y + v.
+
+    With ``grid`` (the instant of each row, ``sample_grid``), the loop runs on every instant and
+    the controller steps only at the rows' instants, holding its command over the others.
+    """
+    if grid is not None:
+        return _held_loop(controller, model, r, noise_v, grid)
     plant = discretise(model, controller.sample_time_s)
     y_out = np.empty(r.size)
     u_out = np.empty(r.size)
     # The simulator's own single-plant loop, from rest, no load.
     run_single_loop(controller, plant, r, np.zeros(r.size), noise_v, float(controller.u_min_v),
                     float(controller.u_max_v), 0.0, 0.0, y_out, u_out)
+    return (y_out if noise_v is None else y_out + noise_v), u_out
+
+
+def _held_loop(controller: Any, model: FopdtModel, r: np.ndarray, noise_v: np.ndarray | None, grid: np.ndarray):
+    plant = discretise(model, controller.sample_time_s)
+    d = plant.delay_samples
+    a, b_new, b_old = plant.a, plant.b_new, plant.b_old
+    hist = collections.deque([0.0] * plant.buffer_length, maxlen=plant.buffer_length)
+    noise = [0.0] * r.size if noise_v is None else np.asarray(noise_v, dtype=float).tolist()
+    lo, hi = float(controller.u_min_v), float(controller.u_max_v)
+    rows = grid.tolist()
+    y_out = np.empty(r.size)
+    u_out = np.empty(r.size)
+    y, u = 0.0, 0.0
+    state = controller.initial_state(0.0, 0.0, 0.0)
+    i = 0
+    for k in range(rows[-1] + 1):
+        if k == rows[i]:  # a recorded instant: the controller read y and stepped
+            y_out[i] = y
+            u, state = controller.step(state, float(r[i]), y + noise[i])
+            u = min(max(float(u), lo), hi)
+            u_out[i] = u
+            i += 1
+        hist.append(u)  # a missed instant holds the last command
+        y = fopdt_next(a, b_new, b_old, y, *delayed_inputs(hist, d))
     return (y_out if noise_v is None else y_out + noise_v), u_out
 
 
@@ -161,7 +230,8 @@ def _jacobian(signals, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, 
 
 
 def _covariances(controller: Any, model: FopdtModel, r: np.ndarray, jac: np.ndarray, residual: np.ndarray,
-                 weights: tuple, noise_draws: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+                 weights: tuple, noise_draws: int, seed: int,
+                 grid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(closed-loop, Gauss) covariances of the weighted least-squares estimate; NaN if singular.
 
     At the truth the residual is the measurement noise as the loop passes it to the measured
@@ -185,14 +255,14 @@ def _covariances(controller: Any, model: FopdtModel, r: np.ndarray, jac: np.ndar
     w_y, w_u = weights
     res_y = residual[:n] / w_y  # back to volts
     sigma2_y = float(res_y @ res_y) / (n - p)
-    clean_y, clean_u = _loop(controller, model, r, None)
+    clean_y, clean_u = _loop(controller, model, r, None, grid)
     rng = np.random.default_rng(seed)
     # Of the measured residual's size, so the loop stays as near its noise-free path as it did.
     sigma_trial = math.sqrt(sigma2_y) if sigma2_y > 0 else 1e-6
     scores = np.empty((noise_draws, p))
     power = 0.0
     for i in range(noise_draws):
-        meas, u = _loop(controller, model, r, sigma_trial * rng.standard_normal(n))
+        meas, u = _loop(controller, model, r, sigma_trial * rng.standard_normal(n), grid)
         e = w_y * (meas - clean_y)
         if w_u is not None:
             e = np.concatenate([e, w_u * (u - clean_u)])
@@ -213,7 +283,8 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
     Parameters
     ----------
     t_s : array_like, shape (n,)
-        Sample instants [s], uniform at the controller's sample time.
+        Sample instants [s] on the controller's grid of Ts: uniform, or with the jumps of missed
+        samples (the controller held its command over them; see the module doc).
     r_v, y_v : array_like, shape (n,)
         Set-point and measured output [tacho V]; the loop starts from rest.
     controller : object on the step contract
@@ -242,7 +313,7 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
     Raises
     ------
     ValueError
-        Arrays of different lengths, time not uniform at the controller's Ts, a set-point that
+        Arrays of different lengths, instants off the controller's grid of Ts, a set-point that
         stays at 0 (rest), or neither ``u_v`` nor ``start`` given.
     """
     t = np.asarray(t_s, dtype=float)
@@ -253,9 +324,7 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
     if not np.all(np.isfinite(t)) or not np.all(np.isfinite(r)) or not np.all(np.isfinite(y)):
         raise ValueError("t, r and y must be finite")
     ts = float(controller.sample_time_s)
-    dt = np.diff(t)
-    if not np.all(np.abs(dt - ts) <= 1e-3 * ts):
-        raise ValueError(f"the log must be sampled uniformly at the controller's Ts = {ts:g} s")
+    grid = sample_grid(t, ts)
     if not np.any(r != 0.0):
         # The loop starts from rest: a set-point that stays at 0 leaves it there, unexcited.
         raise ValueError("the set-point stays at 0: the log does not excite the loop")
@@ -267,7 +336,13 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
         # The direct fit is biased in closed loop but close: a start for the refinement, which
         # then needs no global search over L. The log starts from rest, so the initial state is
         # "free" (u[0] != 0 with y[0] at rest).
-        direct = fit_fopdt(t, np.asarray(u_v, dtype=float), y, initial_state="free")
+        t_d, u_d, y_d = t, np.asarray(u_v, dtype=float), y
+        if grid is not None:  # the direct fit needs a uniform record: the command held, y interpolated
+            full = np.arange(grid[-1] + 1)
+            t_d = t[0] + full * ts
+            u_d = u_d[np.searchsorted(grid, full, side="right") - 1]
+            y_d = np.interp(full, grid, y)
+        direct = fit_fopdt(t_d, u_d, y_d, initial_state="free")
         start = FopdtModel(abs(direct.gain) if direct.gain != 0 else 1.0, direct.time_constant_s,
                            direct.dead_time_s)
     span = float(t[-1] - t[0])
@@ -282,7 +357,7 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
 
     # Each signal weighted by the inverse of its residual's RMS at the start, so that y [V] and
     # u [V, with the controller's noise gain in it] count by their information, not their units.
-    y0, u0 = _loop(controller, _model(theta), r, None)
+    y0, u0 = _loop(controller, _model(theta), r, None, grid)
     w_y = 1.0 / max(float(np.sqrt(np.mean((y - y0) ** 2))), 1e-12)
     w_u: float | None = None
     data = w_y * y
@@ -291,7 +366,7 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
         data = np.concatenate([w_y * y, w_u * u_meas])
 
     def signals(th: np.ndarray) -> np.ndarray:
-        ys, us = _loop(controller, _model(th), r, None)
+        ys, us = _loop(controller, _model(th), r, None, grid)
         return w_y * ys if w_u is None else np.concatenate([w_y * ys, w_u * us])
 
     res = data - signals(theta)
@@ -329,6 +404,6 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
     n = y.size
     residual_y = res[:n] / w_y
     jac = _jacobian(signals, theta, lower, upper, ts)
-    cov, gauss = _covariances(controller, model, r, jac, res, (w_y, w_u), noise_draws, seed)
+    cov, gauss = _covariances(controller, model, r, jac, res, (w_y, w_u), noise_draws, seed, grid)
     return ClosedLoopFit(model, cov, gauss, y - residual_y, residual_y, start, iterations, noise_draws,
                          use_u)

@@ -443,3 +443,30 @@ def test_run_command_1000_cycles_with_a_35_ms_stall_on_the_card(files, tmp_path,
     assert data["missed"][500] >= 3  # the row after the stalled write (a busy PC may add its own misses)
     assert np.diff(data["t_actual"]).min() >= 0.5 * 0.01
     assert data["final_u_v"] == 0.0 and data["final_ok"] and rig.ao["Dev1/ao0"] == 0.0
+
+
+def test_a_sigstop_freeze_counts_every_sample_it_missed(files, tmp_path):
+    """Issue 21: frozen by SIGSTOP for 1 s, a paced run missed about 100 instants; they used to count as
+    one late cycle (exit 0 with --max-late 3). Each skipped instant counts: the run ends 'late cycles'
+    (--max-late 40 here, so that this busy machine's own jitter cannot end it first)."""
+    log = tmp_path / "r.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "servotune", "run", files["pidnn"], "--backend", "sim",
+                             "--realtime", "--duration", "6", "--max-late", "40", "-o", str(log), "--json"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "designed for" in proc.stderr.readline()  # printed just before the loop starts
+        time.sleep(0.8)
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGCONT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, err
+    summary = json.loads(out)
+    assert summary["ended"] == "late cycles" and summary["missed_samples"] >= 80, summary["reason"]
+    assert summary["final_write_v"] == 0.0
+    data = read_log(log)
+    assert data["missed"].max() >= 80 and data["final_ok"]  # the freeze is one row's skipped instants
+    assert summary["cycles"] < 300  # it ended at the freeze (0.8 s in), not at the end of the 6 s

@@ -373,3 +373,55 @@ def test_open_loop_step_experiment_checks_the_sensor_too(tmp_path, mode, ending)
     if mode is not None:  # caught within about half a second of the step
         assert 0.5 < result.t_s[result.n_cycles - 1] <= 1.1
     _check_stopped_safely(result, backend, tmp_path / "step.csv")
+
+
+def test_no_garbage_collection_inside_a_paced_run(kuhn_pidnn):
+    """Issue 21: after its designs, an autotune's full collections took 25-41 ms; one inside a run
+    misses samples. A paced run collects before its first cycle, freezes the survivors and keeps the
+    collector off until it has written 0 V."""
+    import gc
+
+    from tests.runtime.fake_daqmx import VirtualClock
+
+    seen = []
+
+    class Watching:
+        sample_time_s, u_min_v, u_max_v = TS, -10.0, 10.0
+
+        def initial_state(self, r=0.0, y=0.0, u=0.0):
+            return kuhn_pidnn.initial_state(r, y, u)
+
+        def step(self, state, r, y):
+            seen.append((gc.isenabled(), gc.get_freeze_count() > 0))
+            return kuhn_pidnn.step(state, r, y)
+
+    assert gc.isenabled()
+    clock = VirtualClock()
+    backend = SimBackendOnClock(clock)
+    result = run(Watching(), backend, np.ones(50), LoopSettings(TS, realtime=True), clock=clock)
+    assert result.ended == "completed" and result.pacing == "software"
+    assert seen and all(s == (False, True) for s in seen)
+    assert gc.isenabled() and gc.get_freeze_count() == 0  # back on, nothing left frozen
+
+
+class SimBackendOnClock:
+    """The paper's plant, paced in software on a virtual clock."""
+
+    name = "sim"
+
+    def __init__(self, clock):
+        from servotune.runtime.backends import SimBackend
+
+        self.inner, self.clock = SimBackend(PAPER_MODEL, TS), clock
+
+    def open(self):
+        pass
+
+    def read_y(self):
+        return self.inner.read_y()
+
+    def write_u(self, u):
+        self.inner.write_u(u)
+
+    def close(self):
+        pass

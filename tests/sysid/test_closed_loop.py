@@ -147,7 +147,7 @@ def test_intervals_cover_the_truth_in_90_percent_of_50_runs():
 
 @pytest.mark.parametrize("case, message", [
     ("length", "one length"),
-    ("jitter", "uniformly"),
+    ("jitter", "grid of Ts"),
     ("rest", "stays at 0"),
     ("nan", "finite"),
     ("nostart", "start model"),
@@ -170,3 +170,58 @@ def test_bad_input_is_a_value_error(case, message):
         kwargs = {}
     with pytest.raises(ValueError, match=message):
         fit_closed_loop(t, r, y, ctrl, **kwargs)
+
+
+def test_the_held_loop_without_a_missed_instant_is_the_uniform_loop():
+    from servotune.sysid.closed_loop import _held_loop, _loop
+
+    ctrl = _controllers(PAPER_MODEL)["pidnn"]
+    r = SHORT.reference_v(0.01)
+    noise = 0.01 * np.random.default_rng(3).standard_normal(r.size)
+    for v in (None, noise):
+        y_u, u_u = _loop(ctrl, PAPER_MODEL, r, v)
+        y_h, u_h = _held_loop(ctrl, PAPER_MODEL, r, v, np.arange(r.size))
+        np.testing.assert_allclose(y_h, y_u, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(u_h, u_u, rtol=0, atol=1e-12)
+
+
+def _run_with_stalls(truth, stalls, noise_rpm, seed):
+    """A software-paced runtime run on virtual time whose process stalls inside some writes: its log
+    skips the instants the stalls covered, as a loaded PC's does."""
+    from servotune.runtime.backends import SimBackend
+    from servotune.runtime.loop import LoopSettings, run
+    from servotune.runtime.safety import SafetyLimits
+    from tests.runtime.fake_daqmx import VirtualClock
+
+    clock = VirtualClock()
+
+    class Stalling(SimBackend):
+        def write_u(self, u_v):
+            super().write_u(u_v)
+            clock.sleep(stalls.get(len(self.writes), 0.0))
+
+    ctrl = _controllers(PAPER_MODEL)["pidnn"]
+    backend = Stalling(truth, 0.01, noise_rpm=noise_rpm, seed=seed)
+    result = run(ctrl, backend, make_scenario("profile").reference_v(0.01), LoopSettings(0.01, realtime=True),
+                 SafetyLimits(max_consecutive_late=None), clock=clock)
+    rows = result.control_rows()
+    return ctrl, result, (result.t_s[rows], result.r_v[rows], result.y_v[rows], result.u_v[rows])
+
+
+def test_a_log_with_missed_samples_is_fitted_on_its_instants_and_holds():
+    """Issue 21: plain machine load gives 0-4 missed samples per 15 s run; the fit refused such a log
+    ("must be sampled uniformly") and the autotune fell back to the raw log. The held loop fits it."""
+    truth = FopdtModel(PAPER_MODEL.gain * 1.1, PAPER_MODEL.time_constant_s * 0.9, PAPER_MODEL.dead_time_s * 1.2)
+    stalls = {120: 0.035, 505: 0.052, 512: 0.021, 1010: 0.08}  # in the step responses, where it matters
+    ctrl, result, (t, r, y, u) = _run_with_stalls(truth, stalls, noise_rpm=1.0, seed=4)
+    assert result.ended == "completed" and result.missed_samples >= 10  # the log really skips instants
+    fit = fit_closed_loop(t, r, y, ctrl, u_v=u, start=PAPER_MODEL, noise_draws=16)
+    for est, true, tol in zip(_theta(fit.model), _theta(truth), (0.01, 0.03, 0.1)):
+        assert est == pytest.approx(true, rel=tol)
+    ci = fit.ci95
+    assert all(lo <= v <= hi for (lo, hi), v in zip(ci.values(), _theta(truth)))
+    # The residual is the noise: the holds are modelled (a uniform-grid fit of the same rows would
+    # see a plant that jumps where the log skips).
+    assert np.std(fit.residual_v) * RPM_PER_VOLT < 1.5
+    # From the direct fit (no start model) too: the record is made uniform by holding u.
+    assert fit_closed_loop(t, r, y, ctrl, u_v=u, noise_draws=4).model.gain == pytest.approx(truth.gain, rel=0.01)
