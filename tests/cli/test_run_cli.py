@@ -386,8 +386,8 @@ def test_experiment_on_the_card_respects_the_ao_range(files, tmp_path, capsys, c
 def test_software_pacing_on_the_card(files, tmp_path, capsys, card):
     rig = card()
     code, summary, err = _json_run(capsys, ["run", files["pidnn"], "--backend", "daq", "--pacing", "software",
-                                           "--watchdog", "0", "--duration", "0.3", "-o", str(tmp_path / "r.csv"),
-                                           "--json"])
+                                           "--watchdog", "0", "--duration", "0.3", "--max-late", "0",  # real clock
+                                           "-o", str(tmp_path / "r.csv"), "--json"])
     assert code == 0, err
     assert summary["pacing"] == "software" and summary["watchdog"] == "watchdog off" and rig.ao["Dev1/ao0"] == 0.0
     names = [c[0] for c in rig.interp.calls]

@@ -170,11 +170,16 @@ def test_repeated_late_cycles_stop_the_run(kuhn_pidnn, tmp_path):
     result = run(kuhn_pidnn, backend, np.ones(100), LoopSettings(TS, realtime=True), limits,
                  log_path=tmp_path / "log.csv")
     assert result.ended == "late cycles"
-    assert result.late_cycles >= 4
+    assert result.late_cycles >= 1
     log = _check_stopped_safely(result, backend, tmp_path / "log.csv")
     late = (log["flags"].astype(int) & FLAG_LATE) > 0
-    assert late[-4:].all()  # the last four cycles were late, in a row
-    assert np.all(log["missed"][-4:] >= 1)  # each after skipping the instants its slow read covered
+    trailing = int(np.argmin(late[::-1])) if not late.all() else late.size  # the late rows at the end
+    assert trailing >= 1 and np.all(log["missed"][-trailing:] >= 1)  # each after skipping the instants its read covered
+    # Every skipped instant counts as a late cycle: the four are reached by the missed instants.
+    import re
+
+    counted = int(re.match(r"(\d+) consecutive", result.reason).group(1))
+    assert counted >= 4 and counted <= int(log["missed"][-trailing:].sum()) + trailing
 
 
 def test_controller_nan_is_a_fault_never_a_silent_zero(tmp_path):
