@@ -19,7 +19,8 @@ What the fake card imitates (an X Series card such as the PCIe-6321 with a CE110
   sample if edges went by, and reports missed edges per ``late_policy`` ("silent", "error":
   −209800, "warning": +209802); a read that would wait past its timeout is error −200474;
 - a 16-bit ADC over the AI range with ±``noise_lsb`` LSB of uniform noise, plus optional
-  Gaussian noise [RPM]; a tacho wire that comes off at ``wire_off_at_s`` (reads 0 V ± noise);
+  Gaussian noise [RPM]; a tacho wire that comes off at ``wire_off_at_s`` (reads 0 V ± noise, or
+  a ``floating`` input: an offset, its own noise, a drift and mains hum);
   reversed tacho wiring;
 - a watchdog timer task that, once started, sets the AO expiration state when not reset in
   time (``watchdog_supported=False``: the device refuses it);
@@ -106,7 +107,7 @@ class FakeCard:
                  stalls: dict | None = None, fail_writes_after: int | None = None, watchdog_supported: bool = True,
                  state_path: str | os.PathLike | None = None, load_v: float = 0.0, clock_dead: bool = False,
                  read_latency_s: float = 0.0, latency_from_s: float = 0.0, write_fault=None,
-                 count_supported: bool = True) -> None:
+                 count_supported: bool = True, floating: dict | None = None) -> None:
         self.model, self.name = model, name
         self.clock = clock or VirtualClock()
         self.noise_lsb, self.noise_v = int(noise_lsb), noise_rpm / RPM_PER_VOLT
@@ -125,6 +126,10 @@ class FakeCard:
         # The AI task's count of samples acquired (``in_stream.total_samp_per_chan_acquired``);
         # False: the device refuses the property (-200197), as a driver without it would.
         self.count_supported = count_supported
+        # What a tacho input that came off at wire_off_at_s reads (instead of 0 V): a floating
+        # input, {"offset_v", "noise_v" (std), "drift_v_per_s", "hum_v" (amplitude), "hum_hz"}.
+        self.floating = dict(floating or {})
+        self.hum_phase = float(self.rng.uniform(0.0, 2.0 * math.pi))
         self.clock_dead = clock_dead  # the AI sample clock never ticks (e.g. its timebase is gone)
         # From latency_from_s on, a blocking read returns read_latency_s after its edge (a PC that
         # wakes up late); a latency that never changes cannot be told from the clock's phase.
@@ -166,7 +171,11 @@ class FakeCard:
     def adc(self, y: float, t: float, lo: float, hi: float) -> float:
         """The tacho through the wiring and a 16-bit ADC over [lo, hi]."""
         if self.wire_off_at_s is not None and t - self.t_origin >= self.wire_off_at_s:
-            y = 0.0
+            f, since = self.floating, t - self.t_origin - self.wire_off_at_s
+            y = (f.get("offset_v", 0.0) + f.get("drift_v_per_s", 0.0) * since
+                 + f.get("hum_v", 0.0) * math.sin(2.0 * math.pi * f.get("hum_hz", 50.0) * t + self.hum_phase))
+            if f.get("noise_v"):
+                y += f["noise_v"] * float(self.rng.standard_normal())
         if self.reversed_tacho:
             y = -y
         if self.noise_v:
