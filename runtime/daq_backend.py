@@ -26,10 +26,16 @@ Timeouts. Every read and write passes an explicit timeout (``DaqConfig.timeout_s
 default) instead of the driver's 10 s, so no call can hold the loop — or a signal's stop —
 for longer.
 
-Watchdog. Where the device supports it, a DAQmx watchdog task (``nidaqmx.system.WatchdogTask``)
-is armed for the run with the AO channel's expiration state 0 V and reset every cycle; if the
-process hangs or dies without closing its tasks, the card itself sets 0 V after
-``DaqConfig.watchdog_s``. A device that refuses it is noted (``watchdog_note``), not an error.
+Watchdog. The X Series watchdog (``nidaqmx.system.WatchdogTask``) sets *digital* lines (DIO/PFI)
+to their expiration states when it is not reset in time; it has no expiration state for an
+analog output (the card refuses one), so it cannot set the motor's AO channel to 0 V. What it can
+do is cut the drive: with ``DaqConfig.watchdog_line`` (``--watchdog-line Dev1/port0/line0``) wired to
+the drive's enable input (high = enabled), a DO task holds that line high during the run, the
+watchdog's expiration state for it is low, and the loop resets the watchdog on every write; if
+the process hangs or dies without closing its tasks, the card drops the enable after
+``DaqConfig.watchdog_s`` and the motor coasts to a stop, whatever the AO still holds. The line is
+set low again after the final 0 V write. Without a line no watchdog is armed, and
+``watchdog_note`` says so; a device that refuses the watchdog is noted, not an error.
 
 Safety at the boundary: the AO task is created first and 0 V is written as soon as it exists;
 ``close()`` writes 0 V again before stopping and closing the tasks. An X Series card keeps its
@@ -89,6 +95,10 @@ class DaqConfig:
         A sample older than late_fraction·Ts is dropped (the loop's ``LoopSettings.late_fraction``).
     watchdog_s : float or None
         Expiration time of the DAQmx watchdog [s]; None or 0 not to arm it.
+    watchdog_line : str or None
+        The digital line wired to the drive's enable (``Dev1/port0/line0``): high while the run
+        goes, low when the watchdog expires and after the run. None: no watchdog (the X Series
+        watchdog cannot act on the AO channel).
     max_stale_reads : int
         Reads in a row that may come too late to be used before the run ends ("lost the sample
         clock"); meanwhile the output holds the last command.
@@ -107,6 +117,7 @@ class DaqConfig:
     late_fraction: float = 0.25
     watchdog_s: float | None = 0.25
     max_stale_reads: int = MAX_STALE_READS
+    watchdog_line: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("ai_channel", "ao_channel"):
@@ -131,6 +142,11 @@ class DaqConfig:
             raise ValueError("watchdog_s must be >= 0 or None")
         if not (isinstance(self.max_stale_reads, int) and self.max_stale_reads >= 1):
             raise ValueError("max_stale_reads must be an integer >= 1")
+        if self.watchdog_line is not None:
+            parts = str(self.watchdog_line).split("/")
+            if len(parts) != 3 or not parts[1].startswith("port") or not parts[2].startswith("line"):
+                raise ValueError(f"watchdog_line must name one digital line such as Dev1/port0/line0, got "
+                                 f"{self.watchdog_line!r}")
 
     @property
     def device(self) -> str:
@@ -217,6 +233,8 @@ class DaqBackend:
         self._ai: Any = None
         self._ao: Any = None
         self._wd: Any = None
+        self._do: Any = None  # the drive-enable line's task (with watchdog_line)
+        self._do_writer: Any = None
         self._reader: Any = None
         self._writer: Any = None
         self._daq_errors: tuple = ()
@@ -259,6 +277,8 @@ class DaqBackend:
             self._reader = AnalogSingleChannelReader(self._ai.in_stream)
             self._arm_watchdog(nidaqmx)
             self._ai.start()
+            if self._do_writer is not None:
+                self._do_writer.write_one_sample_one_line(True, timeout=cfg.io_timeout_s)  # enable the drive
         except BaseException as exc:
             try:
                 self._close_tasks()
@@ -283,18 +303,28 @@ class DaqBackend:
         if not cfg.watchdog_s:
             self.watchdog_note = "watchdog off"
             return
-        try:
-            from nidaqmx.constants import WatchdogAOExpirState
-            from nidaqmx.system import WatchdogTask
-            from nidaqmx.types import AOExpirationState
+        if cfg.watchdog_line is None:
+            self.watchdog_note = (f"watchdog not armed: the X Series watchdog acts on digital lines only, not on "
+                                  f"{cfg.ao_channel}; wire the drive's enable to a DO line and give --watchdog-line")
+            return
+        from nidaqmx.constants import Level
+        from nidaqmx.stream_writers import DigitalSingleChannelWriter
+        from nidaqmx.system import WatchdogTask
+        from nidaqmx.types import DOExpirationState
 
+        # The enable line first, low (drive off) until the run starts.
+        self._do = nidaqmx.Task()
+        self._do.do_channels.add_do_chan(cfg.watchdog_line)
+        self._do_writer = DigitalSingleChannelWriter(self._do.out_stream, auto_start=True)
+        self._do_writer.write_one_sample_one_line(False, timeout=cfg.io_timeout_s)
+        try:
             wd = WatchdogTask(cfg.device, timeout=cfg.watchdog_s)
         except self._daq_errors as exc:
             self.watchdog_note = f"watchdog not available on {cfg.device}: {_first_line(exc)}"
             return
         try:
-            wd.cfg_watchdog_ao_expir_states([AOExpirationState(physical_channel=cfg.ao_channel, expiration_state=0.0,
-                                                               output_type=WatchdogAOExpirState.VOLTAGE)])
+            wd.cfg_watchdog_do_expir_states([DOExpirationState(physical_channel=cfg.watchdog_line,
+                                                               expiration_state=Level.LOW)])
             wd.start()
         except self._daq_errors as exc:
             self.watchdog_note = f"watchdog not available on {cfg.device}: {_first_line(exc)}"
@@ -304,7 +334,8 @@ class DaqBackend:
                 pass
             return
         self._wd = wd
-        self.watchdog_note = f"watchdog armed: {cfg.ao_channel} -> 0 V after {cfg.watchdog_s:g} s without a cycle"
+        self.watchdog_note = (f"watchdog armed: {cfg.watchdog_line} (the drive's enable) goes low after "
+                              f"{cfg.watchdog_s:g} s without a cycle")
 
     # -- the cycle ---------------------------------------------------------------------------
 
@@ -338,6 +369,21 @@ class DaqBackend:
         return count
 
     def read_y(self) -> float:
+        value = self._read_y()
+        if self.missed and self._wd is not None and self._watchdog_expired():
+            # A stall long enough for the watchdog: the drive's enable is low (and stays low until
+            # cleared), so the plant no longer follows the commands; end the run with 0 V.
+            raise RuntimeError(f"the watchdog expired during a stall of {self.missed} samples: "
+                               f"{self.config.watchdog_line} (the drive's enable) is low; run 'servotune zero'")
+        return value
+
+    def _watchdog_expired(self) -> bool:
+        try:
+            return bool(self._wd.expired)
+        except self._daq_errors:
+            return False
+
+    def _read_y(self) -> float:
         if not self.hardware_timed:
             return self._read_once()[0]
         if self._counted is False:
@@ -431,12 +477,16 @@ class DaqBackend:
         # The watchdog goes after the AO task: until then it still guards the output.
         problems = []
         ao, ai, wd, writer = self._ao, self._ai, self._wd, self._writer
-        self._ao = self._ai = self._wd = self._writer = self._reader = None
+        do, do_writer = self._do, self._do_writer
+        self._ao = self._ai = self._wd = self._writer = self._reader = self._do = self._do_writer = None
         timeout = self.config.io_timeout_s
         actions: list[Callable[[], object]] = []
         if ao is not None:
             zero = (lambda: writer.write_one_sample(0.0, timeout=timeout)) if writer is not None else (lambda: None)
             actions += [zero, ao.stop, ao.close]
+        if do is not None:  # the drive disabled after the 0 V write
+            low = (lambda: do_writer.write_one_sample_one_line(False, timeout=timeout)) if do_writer else (lambda: None)
+            actions += [low, do.stop, do.close]
         if wd is not None:
             actions += [wd.stop, wd.close]
         if ai is not None:
@@ -454,8 +504,11 @@ def zero_output(config: DaqConfig = DaqConfig(), nidaqmx_module: Any = None) -> 
     """Write 0 V to ``config.ao_channel`` from a new task, then close it; what was done, as text.
 
     The first thing to run after a crash: an X Series card holds its last AO value after the
-    process that wrote it has died. An expired watchdog (which locks the output) is cleared
-    first where the device has one. Raises ``InputError`` if the card cannot be reached.
+    process that wrote it has died (its watchdog cannot change it). An expired watchdog, which
+    holds its digital lines at their expiration states, is cleared first, and the text says
+    whether one had expired; with ``config.watchdog_line`` that line (the drive's enable) is then
+    set low, so the drive stays off until the next run enables it. Raises ``InputError`` if the
+    card cannot be reached.
     """
     nidaqmx = nidaqmx_module if nidaqmx_module is not None else import_nidaqmx()
     daq_errors = _daq_error_types(nidaqmx)
@@ -463,14 +516,24 @@ def zero_output(config: DaqConfig = DaqConfig(), nidaqmx_module: Any = None) -> 
     try:
         from nidaqmx.system import WatchdogTask
 
-        wd = WatchdogTask(config.device, timeout=-1)
+        wd = WatchdogTask(config.device, timeout=-1)  # a watchdog that never expires: to look and clear
         try:
-            wd.clear_expiration()
-            done.append("watchdog expiration cleared")
+            try:
+                wd.start()
+                expired = bool(wd.expired)
+            except daq_errors:
+                expired = None
+            if expired is False:
+                done.append("no watchdog had expired")
+            else:
+                wd.clear_expiration()
+                done.append("an expired watchdog was cleared" if expired else
+                            "asked the card to clear a watchdog expiration (whether one had expired, the driver "
+                            "did not say)")
         finally:
             wd.close()
     except daq_errors:
-        pass  # no watchdog on this device, or none expired: nothing to clear
+        done.append(f"no watchdog on {config.device}")
     except BaseException as exc:
         err = _setup_error(exc, config.ao_channel, daq_errors)
         if err is exc:
@@ -484,6 +547,17 @@ def zero_output(config: DaqConfig = DaqConfig(), nidaqmx_module: Any = None) -> 
         task.ao_channels.add_ao_voltage_chan(config.ao_channel, min_val=config.ao_min_v, max_val=config.ao_max_v)
         AnalogSingleChannelWriter(task.out_stream, auto_start=True).write_one_sample(0.0, timeout=config.io_timeout_s)
         done.append(f"0 V written to {config.ao_channel}")
+        if config.watchdog_line is not None:
+            from nidaqmx.stream_writers import DigitalSingleChannelWriter
+
+            line = nidaqmx.Task()
+            try:
+                line.do_channels.add_do_chan(config.watchdog_line)
+                DigitalSingleChannelWriter(line.out_stream, auto_start=True).write_one_sample_one_line(
+                    False, timeout=config.io_timeout_s)
+            finally:
+                line.close()
+            done.append(f"{config.watchdog_line} (the drive's enable) set low")
     except BaseException as exc:
         err = _setup_error(exc, config.ao_channel, daq_errors)
         if isinstance(err, InputError):

@@ -25,7 +25,8 @@ trailer is written, the file synced and renamed to ``LOG.csv``. After a SIGKILL,
 hung machine the ``.partial`` file holds every row up to the last flush, and
 ``servotune identify LOG.csv.partial --time t --input u --output y`` reads it (comment lines are
 skipped). A power cut may also lose what the OS had not yet written to the disk. An existing
-``LOG.csv`` is replaced only by a complete log.
+``LOG.csv`` is replaced only by a complete log, and an existing ``LOG.csv.partial`` (a crash log,
+or the file of a run still going) is never replaced: the run is refused.
 """
 
 from __future__ import annotations
@@ -83,7 +84,11 @@ class LogStream:
         self.path = Path(path)
         self.partial = partial_path(self.path)
         self.flush_interval_s = float(flush_interval_s)
-        self._fh = open(self.partial, "w", encoding="utf-8", newline="\n")
+        try:
+            # Exclusive: a partial file already there is a crash log (or another run's), never replaced.
+            self._fh = open(self.partial, "x", encoding="utf-8", newline="\n")
+        except FileExistsError:
+            raise InputError(_partial_exists(self.partial)) from None
         self._fh.write(",".join(LOG_COLUMNS) + "\n")
         self._fh.flush()
         self.rows = 0
@@ -140,11 +145,19 @@ def log_text(result) -> str:
     return "".join(lines)
 
 
+def _partial_exists(partial: Path) -> str:
+    return (f"{partial}: the rows of a run that did not finish (a crash, SIGKILL or power cut) or of one still "
+            f"running are there; it is never overwritten: read it with 'servotune identify {partial} --time t "
+            "--input u --output y', then move it away, or choose another -o")
+
+
 def check_log_path(path: str | os.PathLike) -> Path:
-    """Refuse, before a run starts, a log path that could not be written."""
+    """Refuse, before a run starts, a log path that could not be written, or whose partial file exists."""
     path = Path(path)
     if path.is_dir():
         raise InputError(f"{path}: is a folder; give a file name for the log")
+    if os.path.lexists(partial_path(path)):
+        raise InputError(_partial_exists(partial_path(path)))
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise InputError(f"cannot write {path}: folder {folder} does not exist")

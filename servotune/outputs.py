@@ -4,7 +4,8 @@ No command may write over one of its own inputs (``identify rec.csv -o rec.csv``
 the record with a model file), whether the output names the input, reaches it through a symbolic
 link, or is a hard link to it. A name the file system would refuse, a missing or unwritable folder,
 and an output that is a folder are refused before any work is done. ``output_folder_lock`` keeps
-a second ``pipeline`` out of a folder another one is writing.
+a second ``pipeline`` or ``autotune`` out of a folder another one is writing, and a second ``run``
+or ``experiment`` off a log another one is writing.
 """
 
 from __future__ import annotations
@@ -115,8 +116,10 @@ class FolderLock:
         self.fd = -1
 
 
-def output_folder_lock(folder: PathLike) -> FolderLock:
+def output_folder_lock(folder: PathLike, what: str = "folder") -> FolderLock:
     """Lock ``folder`` (which need not exist yet) for one writer; a second gets ``InputError``.
+
+    ``what`` names it in the message (``"log"`` when a run locks its log file the same way).
 
     The lock is a hidden file next to the folder, held with ``flock``: the kernel drops it when
     the holder dies, so a killed run never leaves the folder locked (its stale lock file is taken
@@ -136,8 +139,8 @@ def output_folder_lock(folder: PathLike) -> FolderLock:
         except OSError as exc:
             os.close(fd)
             if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
-                raise InputError(f"{folder}: another servotune run is writing this folder (lock {lock_path}); "
-                                 "wait for it to finish or choose another --out") from None
+                raise InputError(f"{folder}: another servotune run is writing this {what} (lock {lock_path}); "
+                                 "wait for it to finish or choose another output") from None
             raise InputError(f"cannot lock {folder}: {exc.strerror}") from None
         # The holder before us may have removed the file between our open and our flock: then we
         # hold a lock nobody else can see. Only a lock on the file now at lock_path counts.

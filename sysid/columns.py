@@ -121,6 +121,10 @@ def resolve_columns(source: str, names: Sequence[str] | None, n_cols: int, given
             if role in chosen:
                 continue
             hits = [i for i, name in enumerate(normal) if name in NAMES[role] and i not in chosen.values()]
+            if role == "time" and values is not None and len(hits) > 1:
+                # Two time names (``Zeit,t,u,y``): one that only counts samples is an index, not the time.
+                real = [i for i in hits if not is_index_like(None, values(i))]
+                hits = real or hits
             if not hits:
                 continue
             same = [i for i in hits if normal[i] == normal[hits[0]]]

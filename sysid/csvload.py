@@ -38,7 +38,7 @@ MAX_CSV_BYTES = 64 * 1024 * 1024
 RAD_PER_S_TO_RPM = 60.0 / (2.0 * math.pi)
 # Units a units row (or a header's bracket) may give, per role, and the factor to s / V / RPM.
 _TIME_UNITS = {"s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "seconds": 1.0, "ms": 1e-3, "msec": 1e-3,
-               "us": 1e-6, "usec": 1e-6, "min": 60.0}
+               "us": 1e-6, "usec": 1e-6, "min": 60.0, "h": 3600.0, "hr": 3600.0, "hour": 3600.0, "hours": 3600.0}
 _VOLT_UNITS = {"v": 1.0, "volt": 1.0, "volts": 1.0, "mv": 1e-3}
 _SPEED_UNITS = {"rpm": 1.0, "1/min": 1.0, "u/min": 1.0, "rad/s": RAD_PER_S_TO_RPM, "rad s": RAD_PER_S_TO_RPM,
                 "rad/sec": RAD_PER_S_TO_RPM}
@@ -231,7 +231,7 @@ def _unit_factors(source: str, header: list | None, units: list, chosen: dict, l
         if unit not in table:
             if where == "header":
                 continue
-            accepted = {"time": "s, ms, us, min", "input": "V, mV", "output": "V, mV, RPM, rad/s"}[role]
+            accepted = {"time": "s, ms, us, min, h", "input": "V, mV", "output": "V, mV, RPM, rad/s"}[role]
             raise InputError(f"{source}: the units row gives {unit!r} for the {role} column {label[role]!r}; "
                              f"accepted units are {accepted}")
         factors[role] = table[unit]
@@ -243,6 +243,43 @@ def _unit_factors(source: str, header: list | None, units: list, chosen: dict, l
             notes.append(f"{role} column {label[role]!r} is in {unit} ({where}): converted to "
                          f"{'s' if role == 'time' else 'V'}")
     return factors, speed, notes
+
+
+def time_unit_factor(source: str, label: str, stated: str, name: str) -> tuple[float, list]:
+    """The factor to seconds of a time column whose unit is ``stated`` (a TDMS ``unit_string``, a .mat
+    field) or, failing that, in the bracket of its ``name`` (``Time (h)``); and the note to print.
+
+    Parameters
+    ----------
+    source, label : str
+        The file and the column, for messages.
+    stated : str
+        The unit its file gives (empty: none).
+    name : str
+        Its name (a bracket in it may give the unit).
+
+    Returns
+    -------
+    (float, list of str)
+        1.0 and no note when no unit is given (seconds).
+
+    Raises
+    ------
+    InputError
+        A stated unit that is not a time unit (a bracket that is not one, ``Time (since start)``, is ignored).
+    """
+    unit, where = _unit_text(stated, name)
+    if where == "units row":
+        where = "its unit property"
+    if not unit:
+        return 1.0, []
+    if unit not in _TIME_UNITS:
+        if where == "header":
+            return 1.0, []
+        raise InputError(f"{source}: the time column {label!r} gives its unit as {unit!r}; accepted units are "
+                         "s, ms, us, min, h")
+    factor = _TIME_UNITS[unit]
+    return factor, ([] if factor == 1.0 else [f"time column {label!r} is in {unit} ({where}): converted to s"])
 
 
 def parse_step_csv(text: str, source: str = "<csv>", time: str | None = None, input: str | None = None,

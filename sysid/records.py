@@ -19,7 +19,7 @@ import numpy as np
 
 from servotune.kernel.errors import InputError
 from servotune.sysid.columns import resolve_columns
-from servotune.sysid.csvload import StepRecord, _says_rpm, checked_step_record, read_step_csv
+from servotune.sysid.csvload import StepRecord, _says_rpm, checked_step_record, read_step_csv, time_unit_factor
 
 FORMATS = ("csv", "mat", "tdms")
 
@@ -148,8 +148,11 @@ def read_step_record(path: str | os.PathLike, time: str | None = None, input: st
         if bad.size:
             raise InputError(f"{source}: {label[role]!r}, sample {int(bad[0])}: {v[bad[0]]} is not a finite number")
     in_rpm = _says_rpm(label["output"].replace("_", " "), table.units[table.names.index(label["output"])])
-    return checked_step_record(source, values["time"], values["input"], values["output"], label, rpm_per_volt,
-                               in_rpm, notes)
+    # The time unit wherever the file states it (a TDMS channel's unit_string, a name's bracket).
+    factor, time_notes = time_unit_factor(source, label["time"], table.units[table.names.index(label["time"])],
+                                          label["time"])
+    return checked_step_record(source, values["time"] * factor, values["input"], values["output"], label,
+                               rpm_per_volt, in_rpm, notes + time_notes)
 
 
 def merge_equal_time_columns(names: list, detect: list, columns: list, units: list) -> None:

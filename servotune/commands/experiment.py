@@ -67,6 +67,8 @@ def handle_step(args) -> int:
     check_range("--seed", args.seed, 0, 2**63 - 1, integer=True)
     check_rig_arguments(args, args.sample_time)
     check_duration(args.duration, args.sample_time)
+    if args.from_v == args.to_v:
+        raise InputError(f"--from and --to are both {args.from_v:g} V: a step of size zero excites nothing to identify")
     try:
         experiment = StepExperiment(args.from_v, args.to_v, args.at_s, args.duration, args.sample_time)
     except ValueError as exc:
@@ -92,7 +94,11 @@ def handle_step(args) -> int:
     from servotune.outputs import guard_outputs
 
     guard_outputs([args.model], [args.output])
+    from servotune.outputs import output_folder_lock
+
+    lock = output_folder_lock(args.output, "log")  # a second experiment onto this log gets an error line
     try:
+        check_log_path(args.output)  # again under the lock
         with priority, WindowsTimerResolution() as timer:
             result = run_step_experiment(experiment, backend, args.output, realtime, limits,
                                          model=None if args.no_follow_check else model)
@@ -100,6 +106,8 @@ def handle_step(args) -> int:
         if isinstance(exc, InputError):
             raise
         raise InputError(str(exc)) from None
+    finally:
+        lock.release()
     summary = {"experiment": "step", "backend": args.backend, "from_v": args.from_v, "to_v": args.to_v,
                "at_s": args.at_s, "duration_s": args.duration, "log": args.output,
                "model": None if model is None else model.to_dict(), "priority": priority.note,

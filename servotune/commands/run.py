@@ -46,9 +46,13 @@ def add_rig_arguments(parser: argparse.ArgumentParser) -> None:
     daq.add_argument("--pacing", choices=("hardware", "software"), default=None,
                      help="daq: pace the loop by the card's AI sample clock (hardware, the default) or by the PC "
                           "(software)")
-    daq.add_argument("--watchdog", type=float, default=0.25, metavar="S",
-                     help="daq: arm the card's watchdog to set 0 V after S s without a cycle, where the device "
-                          "supports it (0: off; default 0.25)")
+    daq.add_argument("--watchdog", type=float, default=None, metavar="S",
+                     help="daq, with --watchdog-line: the card drops the drive's enable line after S s without a "
+                          "cycle (0: off; default 0.25, or two samples at a longer Ts)")
+    daq.add_argument("--watchdog-line", default=None, metavar="DevN/portP/lineL",
+                     help="daq: the digital line wired to the drive's enable input (high = enabled), held high "
+                          "during the run; the X Series watchdog acts on digital lines only, so without one no "
+                          "watchdog is armed")
     daq.add_argument("--ai-channel", default="Dev1/ai0", help="tacho input channel (default Dev1/ai0)")
     daq.add_argument("--ao-channel", default="Dev1/ao0", help="motor drive output channel (default Dev1/ao0)")
     daq.add_argument("--ai-range", type=float, nargs=2, default=(-10.0, 10.0), metavar=("MIN", "MAX"),
@@ -70,7 +74,8 @@ def check_rig_arguments(args, sample_time_s: float) -> None:
     check_range("--noise-band", args.noise_band, 0.0, 10.0, lo_open=True)
     check_range("--rt-priority", args.rt_priority, 0, 99, integer=True)
     check_range("--watchdog", args.watchdog, 0.0, 60.0)
-    if args.watchdog and args.watchdog < 2 * sample_time_s:
+    # The watchdog is the card's: its default must not refuse a simulated run at a long Ts.
+    if args.backend == "daq" and args.watchdog and args.watchdog < 2 * sample_time_s:
         raise InputError(f"--watchdog must be 0 (off) or at least two samples ({2 * sample_time_s:g} s), "
                          f"got {args.watchdog:g}")
     for option in ("--ai-range", "--ao-range"):
@@ -121,10 +126,12 @@ def daq_backend(args, sample_time_s: float) -> Backend:
         config = DaqConfig(args.ai_channel, args.ao_channel, args.ai_range[0], args.ai_range[1],
                            args.ao_range[0], args.ao_range[1], args.terminal_config,
                            pacing=args.pacing or "hardware", sample_time_s=sample_time_s,
-                           watchdog_s=args.watchdog or None,
+                           # Default: 0.25 s, or two samples at a longer Ts.
+                           watchdog_s=max(0.25, 2 * sample_time_s) if args.watchdog is None else (args.watchdog or None),
                            # --max-late also bounds the stale reads in a row; 0 ("never") still
                            # stops after a quarter second without a usable sample.
-                           max_stale_reads=max(4, args.max_late) if args.max_late else STALE_READS_WITHOUT_LIMIT)
+                           max_stale_reads=max(4, args.max_late) if args.max_late else STALE_READS_WITHOUT_LIMIT,
+                           watchdog_line=args.watchdog_line)
     except ValueError as exc:
         raise InputError(f"daq options: {exc}") from None
     return DaqBackend(config)
@@ -344,7 +351,11 @@ def handle(args) -> int:
         backend = daq_backend(args, ts)
         realtime = True  # the card has no virtual time: its sample clock (or the PC) paces it
     timer = WindowsTimerResolution()
+    from servotune.outputs import output_folder_lock
+
+    lock = output_folder_lock(log_path, "log")  # a second run onto this log gets an error line
     try:
+        check_log_path(log_path)  # again under the lock: a crash log may have appeared meanwhile
         with priority, timer:
             result = run(controller_run, backend, reference, LoopSettings(ts, realtime), clamp, log_path,
                          model=follow_model)
@@ -352,6 +363,8 @@ def handle(args) -> int:
         if isinstance(exc, InputError):
             raise
         raise InputError(str(exc)) from None
+    finally:
+        lock.release()
 
     summary = {"controller": args.controller, "kind": data.get("kind"), "method": data.get("method"),
                "backend": args.backend, "log": str(log_path),

@@ -165,7 +165,7 @@ def test_learning_rule_without_learn_is_refused(files, tmp_path, capsys):
     (["--seed", "-1"], "--seed must be in [0,"),
     (["--max-late", "-2"], "--max-late must be in [0,"),
     (["--slew", "-5"], "--slew must be in (0, inf]"),
-    (["--watchdog", "0.001"], "--watchdog must be 0 (off) or at least two samples"),
+    (["--watchdog", "0.001", "--backend", "daq"], "--watchdog must be 0 (off) or at least two samples"),
     (["--ao-range", "1", "5"], "--ao-range must contain 0 V"),
     (["--ai-range", "-20", "10"], "--ai-range MIN must be in [-10, 10]"),
     (["--pacing", "hardware"], "--pacing hardware needs the card"),
@@ -320,11 +320,12 @@ def test_run_on_the_card_is_hardware_timed_and_ends_at_zero(files, tmp_path, cap
     rig = card(noise_lsb=1)
     log = tmp_path / "r.csv"
     code, summary, err = _json_run(capsys, ["run", files["pidnn"], "--backend", "daq", "--duration", "0.6",
-                                           *STEADY, "-o", str(log), "--json"])
+                                           "--watchdog-line", "Dev1/port0/line0", *STEADY, "-o", str(log), "--json"])
     assert code == 0, err
     assert summary["pacing"] == "hardware" and summary["final_write_v"] == 0.0 and summary["safe_stop_ok"]
-    assert "watchdog armed" in summary["watchdog"] and summary["clamp_v"] == [-10.0, 10.0]
-    assert rig.ao == {"Dev1/ao0": 0.0}
+    assert "watchdog armed: Dev1/port0/line0" in summary["watchdog"] and summary["clamp_v"] == [-10.0, 10.0]
+    assert rig.ao == {"Dev1/ao0": 0.0} and rig.do == {"Dev1/port0/line0": False}  # the drive disabled after
+    assert ("write", "Dev1/port0/line0", True) in rig.journal  # enabled during the run
     data = read_log(log)
     # Every instant of the 0.6 s is either a cycle or a missed sample (a busy machine misses some).
     assert data["final_ok"] and summary["cycles"] + summary["missed_samples"] == 60 == data["t"].size + \

@@ -22,8 +22,11 @@ What the fake card imitates (an X Series card such as the PCIe-6321 with a CE110
   Gaussian noise [RPM]; a tacho wire that comes off at ``wire_off_at_s`` (reads 0 V ± noise, or
   a ``floating`` input: an offset, its own noise, a drift and mains hum);
   reversed tacho wiring;
-- a watchdog timer task that, once started, sets the AO expiration state when not reset in
-  time (``watchdog_supported=False``: the device refuses it);
+- a watchdog timer task that, once started, sets its *digital* lines to their expiration states
+  when not reset in time and holds them there until cleared; as on the X Series, it refuses an
+  analog-output expiration state (−200452: its watchdog acts on DIO/PFI lines only), and
+  ``watchdog_supported=False`` is a device without one;
+- digital output lines (``port0/line0`` … ``port2/line7``), written one sample at a time;
 - the AI task's count of samples acquired (the edges its sample clock has made since the start;
   ``count_supported=False``: refused as −200197);
 - stalls (the process held up for some seconds inside a given write) and a device that stops
@@ -140,13 +143,17 @@ class FakeCard:
         self.t_plant = self.clock.now()
         self.t_origin = self.t_plant
         self.ao: dict[str, float] = {}
+        self.do: dict[str, bool] = {}  # digital output lines
         if state_path is not None and os.path.exists(state_path):
             self.ao = dac_after_process_death(state_path)  # the DAC outlives the process that drove it
+            self.do = lines_after_process_death(state_path)
         self.edge_values: dict[int, float] = {}
         self.ai_task: Handle | None = None
         self.writes = 0  # non-zero AO writes
         self.missed_edges = 0  # edges no read returned (what the driver would count)
-        self.locked = False  # watchdog expired: AO locked at its expiration state
+        # Watchdog expired: its lines held at their expiration states until cleared (also when the
+        # process that armed it died with it running: it has expired since).
+        self.locked = bool(state_path is not None and os.path.exists(state_path) and _armed_at_death(state_path))
         self.journal: list[tuple] = []
         self._save()
 
@@ -190,16 +197,16 @@ class FakeCard:
             return
         if now - handle.last_reset > handle.watchdog_timeout_s:
             self.advance(handle.last_reset + handle.watchdog_timeout_s)
-            for channel, value in handle.expiration_states.items():
-                self.ao[channel] = value
-            self.locked = True
+            for line, value in handle.expiration_states.items():
+                self.do[line] = bool(value)
+            self.locked = True  # the lines stay at their expiration states until cleared
             self.journal.append(("watchdog expired", now))
             self._save()
 
     def _save(self, watchdog: Handle | None = None) -> None:
         if self.state_path is None:
             return
-        data = {"ao": self.ao, "t": time.time(), "watchdog": None}
+        data = {"ao": self.ao, "do": self.do, "t": time.time(), "watchdog": None}
         if watchdog is not None and watchdog.started and watchdog.valid:
             data["watchdog"] = {"timeout_s": watchdog.watchdog_timeout_s, "states": watchdog.expiration_states}
         tmp = f"{self.state_path}.tmp"
@@ -209,17 +216,29 @@ class FakeCard:
 
 
 def dac_after_process_death(state_path) -> dict:
-    """What the card's AO channels hold after the process that drove them died.
+    """What the card's AO channels hold after the process that drove them died: their last value.
 
-    The DAC keeps its last value, unless an armed watchdog expires (its timeout passes with
-    nobody resetting it) and sets the expiration states.
+    An X Series watchdog has no analog expiration state: it cannot change them.
     """
     with open(state_path) as fh:
         data = json.load(fh)
-    ao = dict(data["ao"])
+    return dict(data["ao"])
+
+
+def _armed_at_death(state_path) -> bool:
+    with open(state_path) as fh:
+        return bool(json.load(fh).get("watchdog"))
+
+
+def lines_after_process_death(state_path) -> dict:
+    """What the card's digital lines hold after the process died: their last value, unless an armed
+    watchdog expires (its timeout passes with nobody resetting it) and sets their expiration states."""
+    with open(state_path) as fh:
+        data = json.load(fh)
+    do = {k: bool(v) for k, v in data.get("do", {}).items()}
     if data.get("watchdog"):
-        ao.update(data["watchdog"]["states"])
-    return ao
+        do.update({k: bool(v) for k, v in data["watchdog"]["states"].items()})
+    return do
 
 
 def _error(code: int, message: str) -> DaqError:
@@ -338,6 +357,12 @@ class FakeInterpreter:
         dev, _, line = channel.partition("/")
         if dev != self.card.name:
             raise _error(-200220, f"Device identifier is invalid.\nDevice Specified: {dev}")
+        if kind == "do":  # portP/lineL: the PCIe-6321's P0.0-7, P1.0-7, P2.0-7
+            port, _, bit = line.partition("/")
+            if not (port in ("port0", "port1", "port2") and bit.startswith("line") and bit[4:].isdigit()
+                    and int(bit[4:]) <= 7):
+                raise _error(-200170, f"Physical channel specified does not exist on this device.\nChannel: {channel}")
+            return
         if (
             not line.startswith(kind)
             or not line[len(kind) :].isdigit()
@@ -458,8 +483,6 @@ class FakeInterpreter:
         if not lo <= value <= hi:
             raise _error(-200561, f"Attempted writing analog data that is too large or too small.\nValue: {value}\n"
                                   f"Range: [{lo}, {hi}]")
-        if card.locked:
-            raise _error(-200453, "The watchdog timer expired: the output is locked at its expiration state.")
         if not h.started and not auto_start:
             raise _error(-200462, "Task must be started (or auto start set) before writing.")
         h.started = True
@@ -487,13 +510,56 @@ class FakeInterpreter:
         return h, new
 
     def cfg_watchdog_ao_expir_states(self, task, channel_names, expir_state_array, output_type_array):
+        self._task(task, "watchdog")
+        # The X Series watchdog acts on DIO and PFI lines; an analog expiration state is refused.
+        raise _error(-200452, "Specified property is not supported by the device or is not applicable to the task.\n"
+                              "Property: DAQmx_Watchdog_AO_ExpirState")
+
+    def cfg_watchdog_do_expir_states(self, task, channel_names, expir_state_array):
         h = self._task(task, "watchdog")
         channels = [c.strip() for c in channel_names.split(",")]
-        if len(channels) != len(expir_state_array) or len(channels) != len(output_type_array):
+        if len(channels) != len(expir_state_array):
             raise TypeError("expiration arrays must match the channels")
         for c in channels:
-            self._physical(c, "ao")
-        h.expiration_states.update({c: float(v) for c, v in zip(channels, expir_state_array)})
+            self._physical(c, "do")
+        # Level: HIGH 10192, LOW 10214, TRISTATE 10310, NO_CHANGE 10160 (nidaqmx.constants.Level)
+        levels = {10192: True, 10214: False}
+        for c, v in zip(channels, expir_state_array):
+            if int(v) not in levels:
+                raise NotImplementedError(f"the fake imitates HIGH and LOW expiration states only, got {v}")
+            h.expiration_states[c] = levels[int(v)]
+
+    def get_watchdog_attribute_bool(self, task, lines, attribute):
+        h = self._task(task, "watchdog")
+        if attribute != 0x21A8:  # DAQmx_Watchdog_HasExpired
+            raise NotImplementedError(f"watchdog attribute {attribute:#x}")
+        if not h.started:
+            raise _error(-200983, "You can only get the specified property while the task is running.")
+        return self.card.locked
+
+    # Digital output ------------------------------------------------------------------------
+
+    def create_do_chan(self, task, lines, name_to_assign_to_lines, line_grouping):
+        h = self._task(task, "do")
+        self._physical(lines, "do")
+        h.kind = "do"
+        h.channels.append(lines)
+
+    def write_digital_lines(self, task, num_samps_per_chan, auto_start, timeout, data_layout, write_array):
+        h = self._task(task, "do")
+        self._number("timeout", timeout)
+        self._tick()
+        if num_samps_per_chan != 1 or len(write_array) != len(h.channels):
+            raise NotImplementedError("the fake writes one sample of one line per channel")
+        card = self.card
+        for line, value in zip(h.channels, write_array):
+            if card.locked and any(line in wd.expiration_states for wd in self._handles if wd.kind == "watchdog"):
+                raise _error(-200453, "The watchdog timer expired: the line is locked at its expiration state.")
+            card.do[line] = bool(value)
+            card.journal.append(("write", line, bool(value)))
+        h.started = h.started or bool(auto_start)
+        card._save(next(iter(self._watchdogs()), None))
+        return 1
 
     def control_watchdog_task(self, task, action):
         h = self._task(task, "watchdog")

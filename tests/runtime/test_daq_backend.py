@@ -14,7 +14,7 @@ import sys
 import nidaqmx
 import numpy as np
 import pytest
-from nidaqmx.constants import AcquisitionType, TerminalConfiguration
+from nidaqmx.constants import AcquisitionType, Level, TerminalConfiguration
 from nidaqmx.errors import DaqError
 from nidaqmx.stream_writers import AnalogSingleChannelWriter
 
@@ -53,7 +53,7 @@ def test_fake_is_held_to_the_real_interpreter_signatures(fake_rig):
 
 def test_hardware_timed_setup_channels_ranges_watchdog(fake_rig, kuhn_pidnn, tmp_path):
     card, interp = fake_rig(name="Dev2")
-    cfg = DaqConfig("Dev2/ai3", "Dev2/ao1", -5.0, 5.0, -8.0, 8.0, "DIFF")
+    cfg = DaqConfig("Dev2/ai3", "Dev2/ao1", -5.0, 5.0, -8.0, 8.0, "DIFF", watchdog_line="Dev2/port0/line3")
     backend = DaqBackend(cfg, clock=card.clock)
     result = _run(backend, kuhn_pidnn, 50, tmp_path)
     assert result.ended == "completed" and result.pacing == "hardware"
@@ -71,22 +71,52 @@ def test_hardware_timed_setup_channels_ranges_watchdog(fake_rig, kuhn_pidnn, tmp
     names = [c[0] for c in interp.calls]
     first_write = names.index("write_analog_scalar_f64")
     assert interp.calls[first_write][1][3] == 0.0 and first_write < names.index("create_ai_voltage_chan")
-    # The watchdog: armed with 0 V on the AO channel, reset every cycle, closed after the AO task.
+    # The watchdog: on the drive's enable line (low on expiry), never on the AO channel (the X Series
+    # refuses that); reset every cycle, closed after the AO and DO tasks.
     (_, wd_args, _), = _calls(interp, "create_watchdog_timer_task_ex")
     assert wd_args[0] == "Dev2" and wd_args[2] == pytest.approx(0.25)
-    (_, exp, _), = _calls(interp, "cfg_watchdog_ao_expir_states")
-    assert exp[1] == "Dev2/ao1" and list(exp[2]) == [0.0]
+    assert not _calls(interp, "cfg_watchdog_ao_expir_states")
+    (_, exp, _), = _calls(interp, "cfg_watchdog_do_expir_states")
+    assert exp[1] == "Dev2/port0/line3" and list(exp[2]) == [Level.LOW.value]
     assert len([c for c in _calls(interp, "control_watchdog_task") if c[1][1] == 0]) >= 50
-    assert "watchdog armed" in backend.watchdog_note
+    assert "watchdog armed: Dev2/port0/line3" in backend.watchdog_note
+    line = [e for e in card.journal if e[0] == "write" and e[1] == "Dev2/port0/line3"]
+    assert [e[2] for e in line] == [False, True, False]  # low at set-up, high for the run, low after
     kinds = [e for e in card.journal if e[0] in ("clear", "write")]
-    assert kinds[-5:] == [
+    assert kinds[-7:] == [
         ("write", "Dev2/ao1", 0.0),
         ("write", "Dev2/ao1", 0.0),
         ("clear", "ao"),
+        ("write", "Dev2/port0/line3", False),
+        ("clear", "do"),
         ("clear", "watchdog"),
         ("clear", "ai"),
     ]
     assert card.ao == {"Dev2/ao1": 0.0}
+
+
+def test_the_fake_card_refuses_an_analog_expiration_state_as_the_x_series_does(fake_rig):
+    """Issue 21: two tests passed only because the fake accepted an AO expiration state."""
+    import nidaqmx
+    from nidaqmx.constants import WatchdogAOExpirState
+    from nidaqmx.system import WatchdogTask
+    from nidaqmx.types import AOExpirationState
+
+    fake_rig()
+    wd = WatchdogTask("Dev1", timeout=0.25)
+    with pytest.raises(nidaqmx.errors.DaqError) as info:
+        wd.cfg_watchdog_ao_expir_states([AOExpirationState(physical_channel="Dev1/ao0", expiration_state=0.0,
+                                                           output_type=WatchdogAOExpirState.VOLTAGE)])
+    assert info.value.error_code == -200452
+    wd.close()
+
+
+def test_without_a_watchdog_line_no_watchdog_is_armed_and_the_note_says_why(fake_rig, kuhn_pidnn, tmp_path):
+    card, interp = fake_rig()
+    backend = DaqBackend(DaqConfig(), clock=card.clock)
+    assert _run(backend, kuhn_pidnn, 50, tmp_path).ended == "completed"
+    assert not _calls(interp, "create_watchdog_timer_task_ex")
+    assert "not armed" in backend.watchdog_note and "digital lines only" in backend.watchdog_note
 
 
 def test_software_pacing_on_the_card_has_no_sample_clock(fake_rig, kuhn_pidnn, tmp_path):
@@ -178,20 +208,21 @@ def test_final_zero_write_failing_is_reported_not_claimed(fake_rig, kuhn_pidnn, 
     assert not log["final_ok"] and log["final_u_v"] == pytest.approx(card.ao["Dev1/ao0"])
 
 
-def test_watchdog_expires_to_zero_volts_when_the_loop_hangs(fake_rig, kuhn_pidnn, tmp_path):
+def test_the_watchdog_drops_the_drive_enable_when_the_loop_hangs(fake_rig, kuhn_pidnn, tmp_path):
     card, _ = fake_rig(stalls={60: 0.4})  # hung for 0.4 s inside a write: longer than the 0.25 s watchdog
-    result = _run(DaqBackend(DaqConfig(), clock=card.clock), kuhn_pidnn, 200, tmp_path)
+    result = _run(DaqBackend(DaqConfig(watchdog_line="Dev1/port0/line0"), clock=card.clock), kuhn_pidnn, 200,
+                  tmp_path)
     assert any(e[0] == "watchdog expired" for e in card.journal)
-    assert card.ao["Dev1/ao0"] == 0.0 and card.locked  # the card set 0 V by itself, and locked the output
-    # The loop sees the locked output on its next write and stops; its own 0 V write is refused
-    # too, so it does not claim it (the card's expiration state is what made the output safe).
-    assert result.ended == "exception" and "watchdog timer expired" in result.reason
-    assert not result.safe_stop_ok
+    assert card.do["Dev1/port0/line0"] is False and card.locked  # the card cut the drive by itself
+    # The loop sees the expiry after the stall and stops with 0 V (the AO still held the command:
+    # the watchdog cannot touch it); the line stays locked low until 'servotune zero' clears it.
+    assert result.ended == "exception" and "watchdog expired" in result.reason and result.safe_stop_ok
+    assert card.ao["Dev1/ao0"] == 0.0
 
 
 def test_device_without_watchdog_runs_with_a_note(fake_rig, kuhn_pidnn, tmp_path):
     card, _ = fake_rig(watchdog_supported=False)
-    backend = DaqBackend(DaqConfig(), clock=card.clock)
+    backend = DaqBackend(DaqConfig(watchdog_line="Dev1/port0/line0"), clock=card.clock)
     result = _run(backend, kuhn_pidnn, 50, tmp_path)
     assert result.ended == "completed" and "not available" in backend.watchdog_note
 

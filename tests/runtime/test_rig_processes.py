@@ -5,7 +5,8 @@ signals are also tested in-process in ``test_loop_safety.py``.)
 
 SIGHUP (the terminal closed) and SIGQUIT end a run with 0 V last and a complete log; SIGKILL
 leaves the ``.partial`` log, which ``servotune identify`` reads, and the DAC at its last value
-unless the watchdog was armed; ``servotune zero`` then sets it to 0 V.
+either way (the X Series watchdog acts on digital lines only); an armed watchdog drops the drive's
+enable line instead. ``servotune zero`` then sets 0 V and the enable low, and says what it found.
 """
 
 import json
@@ -22,7 +23,7 @@ from servotune.kernel.model import PAPER_MODEL
 from servotune.kernel.pidnn import PidnnController
 from servotune.runtime.log import partial_path, read_log
 from tests.runtime.doubles import KUHN_GAINS
-from tests.runtime.fake_daqmx import dac_after_process_death
+from tests.runtime.fake_daqmx import dac_after_process_death, lines_after_process_death
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -79,7 +80,7 @@ def test_sighup_and_sigquit_end_with_zero_volts_and_a_complete_log(ctrl, tmp_pat
 def test_sigkill_leaves_a_partial_log_identify_reads(ctrl, tmp_path, capsys, watchdog):
     state, log = tmp_path / "card.json", tmp_path / "run.csv"
     proc = _start(state, ["run", ctrl, "--backend", "daq", "--duration", "30", "--max-late", "0", "--rt-priority",
-                          "20", "--watchdog", watchdog, "-o", str(log)])
+                          "20", "--watchdog", watchdog, "--watchdog-line", "Dev1/port0/line0", "-o", str(log)])
     try:
         _wait_for_rows(log, 80, proc)
         proc.kill()  # SIGKILL: no handler, no finally, no 0 V write
@@ -96,12 +97,17 @@ def test_sigkill_leaves_a_partial_log_identify_reads(ctrl, tmp_path, capsys, wat
     assert main(["identify", str(partial_path(log)), "--time", "t", "--input", "u", "--output", "y", "--json"]) == 0
     found = json.loads(capsys.readouterr().out)
     assert found["K"] > 0 and found["T"] > 0  # read and identified as data (a closed-loop record)
-    left = dac_after_process_death(state)["Dev1/ao0"]
-    if watchdog == "0":
-        assert abs(left) > 0.5  # the card still drives the motor ...
-        zero = subprocess.run([sys.executable, "-m", "tests.runtime.fake_rig_main", str(state), "zero", "--backend",
-                               "daq"], cwd=ROOT, capture_output=True, text=True, timeout=30)
-        assert zero.returncode == 0, zero.stderr
-        assert dac_after_process_death(state) == {"Dev1/ao0": 0.0}  # ... until `servotune zero`
-    else:
-        assert left == 0.0  # the armed watchdog sets the expiration state once nobody resets it
+    # The DAC holds its last value either way: the X Series watchdog has no analog expiration state.
+    assert abs(dac_after_process_death(state)["Dev1/ao0"]) > 0.5  # the card still drives the AO ...
+    enable = lines_after_process_death(state)["Dev1/port0/line0"]
+    # ... but an armed watchdog drops the drive's enable once nobody resets it.
+    assert enable is (watchdog == "0")
+    zero = subprocess.run([sys.executable, "-m", "tests.runtime.fake_rig_main", str(state), "zero", "--backend",
+                           "daq", "--watchdog-line", "Dev1/port0/line0"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=30)
+    assert zero.returncode == 0, zero.stderr
+    assert dac_after_process_death(state) == {"Dev1/ao0": 0.0}  # ... until `servotune zero`
+    assert lines_after_process_death(state) == {"Dev1/port0/line0": False}
+    said = zero.stdout
+    assert ("an expired watchdog was cleared" in said) is (watchdog != "0"), said
+    assert ("no watchdog had expired" in said) is (watchdog == "0"), said
