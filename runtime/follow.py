@@ -87,6 +87,7 @@ class FollowVerdict:
     low_v: float
     high_v: float
     level_v: float = 0.0  # the mean reading over the window [V]
+    reversed: bool = False  # the negated commands explain the readings (see ``reversed_inside``)
 
     @property
     def inside(self) -> bool:
@@ -95,12 +96,14 @@ class FollowVerdict:
     def reversed_inside(self) -> bool:
         """Whether the negated commands explain the readings (reversed leads).
 
-        The reading must also sit on the other side of zero from the command: a reading that
-        drops at once to near 0 V (a wire coming off at speed) implies a large input of the
-        other sign over the window that holds the drop, but it is no reversal.
+        The command must be larger than the load and friction allowance (a small command cannot
+        tell a plant that answers from one that does not); the readings must imply an input of
+        the other sign, at least (1 − tolerance) of the command's size, within the negated band;
+        and the reading must sit on the other side of zero: a reading that drops at once to near
+        0 V (a wire coming off at speed) implies a large input of the other sign over the window
+        that holds the drop, but it is no reversal.
         """
-        opposite = self.level_v * self.command_v < 0.0
-        return opposite and -self.high_v <= self.implied_v <= -self.low_v
+        return self.reversed
 
 
 class FollowCheck:
@@ -170,8 +173,12 @@ class FollowCheck:
         lo = min(lo_u * (1.0 - s.tolerance), lo_u * (1.0 + s.tolerance))
         hi = max(hi_u * (1.0 - s.tolerance), hi_u * (1.0 + s.tolerance))
         widen = self.allowance_v + s.time_constant_tolerance * abs(rise / (m.gain * self.n))
-        verdict = FollowVerdict(implied, self._mean_command(min(max(self.d_mid, self.d_lo), self.d_hi)),
-                                lo - widen, hi + widen, level / self.n)
+        command = self._mean_command(min(max(self.d_mid, self.d_lo), self.d_hi))
+        mean_y = level / self.n
+        reversed_ = (abs(command) > self.allowance_v and mean_y * command < 0.0 and implied * command < 0.0
+                     and abs(implied) >= (1.0 - s.tolerance) * abs(command)
+                     and -(hi + widen) <= implied <= -(lo - widen))
+        verdict = FollowVerdict(implied, command, lo - widen, hi + widen, mean_y, reversed_)
         self.last = verdict
         self.outside = 0 if verdict.inside else self.outside + 1
         return verdict

@@ -303,15 +303,11 @@ class SafetyGuard:
         # Of the other sign and still running away from zero over the whole window: a plant of
         # positive gain cannot do that under a one-signed command lasting many dead times.
         if s * y_v < -band and s * (y_v - y_old) < -2.0 * band and s * (y_v - y_mid) < -band:
-            last = None if self.follow is None else self.follow.last
-            if last is not None and not last.reversed_inside():
-                # The reading runs the other way, but not as the reversed plant would (a drifting
-                # input, not swapped leads): no polarity advice.
-                return ("reading does not follow",
-                        f"the reading does not follow the command: command {'positive' if s > 0 else 'negative'} "
-                        f"for {self._sign_run} samples while the reading went {y_old:.4g} V -> {y_v:.4g} V, which "
-                        f"is not how the reversed plant would answer either (as {last.implied_v:+.3g} V, not "
-                        f"{-last.command_v:+.3g} V); tacho disconnected or its input floating, or the drive off")
+            if self.follow is not None and not (self.follow.last is not None and self.follow.last.reversed_inside()):
+                # The reading runs the other way, but not as the reversed plant would: a load that
+                # drives the motor against a braking command, or a drifting input. The follow check
+                # judges those on the dynamics; this line names only what the model calls reversed.
+                return None
             return ("wrong sign",
                     f"wrong sign: command {'positive' if s > 0 else 'negative'} for {self._sign_run} samples while "
                     f"the speed ran the other way ({y_old:.4g} V -> {y_v:.4g} V); check the motor and tacho "

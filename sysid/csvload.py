@@ -167,6 +167,8 @@ def read_csv_text(path: str | os.PathLike, too_large: str) -> str:
         raise InputError(f"{path}: no such file")
     if path.is_dir():
         raise InputError(f"{path}: is a folder, not a CSV file")
+    if path.is_fifo() or path.is_socket():  # a FIFO would block the open until a writer came
+        raise InputError(f"{path}: is a pipe or a socket, not a file; give a file saved on disk")
     try:
         with open(path, "rb") as fh:
             raw = fh.read(MAX_CSV_BYTES + 1)

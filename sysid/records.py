@@ -59,6 +59,8 @@ def file_format(path: str | os.PathLike) -> str:
         raise InputError(f"{path}: no such file")
     if path.is_dir():
         raise InputError(f"{path}: is a folder, not a record file")
+    if path.is_fifo() or path.is_socket():  # a FIFO would block the open until a writer came
+        raise InputError(f"{path}: is a pipe or a socket, not a file; give a file saved on disk")
     try:
         with path.open("rb") as fh:
             head = fh.read(520)

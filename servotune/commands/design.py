@@ -105,8 +105,13 @@ def _check_rule_flags(args) -> None:
 def _options(args, model_data: dict):
     """The method's options dataclass from the command line."""
     from servotune.design.methods import METHODS as REGISTRY
+    from servotune.kernel.errors import InputError
 
     spec = REGISTRY[args.method]
+    ci95 = model_data.get("ci95")
+    if args.robust and args.robust_set == "ci95" and not (isinstance(ci95, dict) and ci95):
+        raise InputError(f"--robust-set ci95: {args.model} has no 95 % intervals ('ci95'); identify the model with "
+                         "'servotune identify' (which writes them), or use --robust-set grid")
     given = {"controller": args.controller, "lambda_s": args.lambda_s, "tau_c_s": args.tau_c_s,
              "paper_table1": args.paper_table1, "robust": args.robust,
              "ci95": model_data.get("ci95") if args.robust_set == "ci95" else None}

@@ -313,7 +313,76 @@ CASES = {
         ["validate", "bad.json", "ctrl.json", "rec.csv"],
         "JSON number",
     ),
+    # --- issue 21: data loss, silent wrong models, hangs, silent nonsense ---
+    "run-over-a-crash-log": (
+        _write("old.csv.partial", "t,r,y,u,t_actual,lateness_ms,compute_ms,missed,flags\n0,1.0,0.0,2.5,0,0,0.1,0,0\n"),
+        ["run", "ctrl.json", "--backend", "sim", "-o", "old.csv"],
+        "never overwritten",
+    ),
+    "experiment-over-a-crash-log": (
+        _write("e.csv.partial", "t,r,y,u,t_actual,lateness_ms,compute_ms,missed,flags\n"),
+        SIM_STEP + ["-o", "e.csv"],
+        "never overwritten",
+    ),
+    "run-over-a-crash-log-link": (  # a dangling link at the partial's name is somebody's too
+        lambda ws: os.symlink(ws / "gone.csv", ws / "new.csv.partial"),
+        ["run", "ctrl.json", "--backend", "sim", "-o", "new.csv"],
+        "never overwritten",
+    ),
+    "design-ci95-without-intervals": (
+        _nothing,
+        ["design", "model.json", "--method", "pidnn-opt", "--robust", "--robust-set", "ci95"],
+        "no 95 % intervals",
+    ),
+    "design-ci95-empty-intervals": (
+        _write("m2.json", _model_with(ci95={})),
+        ["design", "m2.json", "--method", "pidnn-opt", "--robust", "--robust-set", "ci95"],
+        "no 95 % intervals",
+    ),
+    "identify-fifo": (lambda ws: os.mkfifo(ws / "rec.fifo"), ["identify", "rec.fifo"], "pipe"),
+    "identify-fifo-named-csv": (lambda ws: os.mkfifo(ws / "pipe.csv"), ["identify", "pipe.csv"], "pipe"),
+    "identify-socket": (lambda ws: _unix_socket(ws / "rec.sock"), ["identify", "rec.sock"], "socket"),
+    "experiment-step-of-size-zero": (
+        _nothing,
+        SIM_STEP[:7] + ["1", "--to", "1"] + SIM_STEP[10:] + ["-o", "e.csv"],
+        "size zero",
+    ),
+    "experiment-step-of-size-zero-negative": (
+        _nothing,
+        SIM_STEP[:7] + ["-0.5", "--to", "-0.5"] + SIM_STEP[10:] + ["-o", "e.csv"],
+        "size zero",
+    ),
+    "tdms-time-unit-unknown": (
+        lambda ws: _tdms(ws / "odd.tdms", time_unit="furlong"),
+        ["identify", "odd.tdms", "--time", "rec/Time", "--input", "rec/u", "--output", "rec/y"],
+        "accepted units",
+    ),
+    "run-watchdog-line-not-a-line": (
+        _nothing,
+        ["run", "ctrl.json", "--backend", "daq", "--watchdog-line", "Dev1/ao1", "-o", "old.csv"],
+        "one digital line",
+    ),
 }
+
+
+def _unix_socket(path):
+    import socket
+
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.bind(str(path))
+    sock.close()  # the socket file stays on disk
+
+
+def _tdms(path, time_unit="s", scale=1.0, seed=11, plant=(0.946, 0.4425, 0.0325)):
+    """A TDMS step record of a seeded plant whose time channel is in ``time_unit`` (``scale`` per s)."""
+    from nptdms import ChannelObject, TdmsWriter
+
+    t, u, y = step_record(*plant, noise_v=0.01, seed=seed)
+    with TdmsWriter(str(path)) as writer:
+        writer.write_segment([
+            ChannelObject("rec", "Time", np.asarray(t) * scale, properties={"unit_string": time_unit}),
+            ChannelObject("rec", "u", np.asarray(u), properties={"unit_string": "V"}),
+            ChannelObject("rec", "y", np.asarray(y), properties={"unit_string": "V"})])
 
 
 @pytest.mark.parametrize("case", list(CASES), ids=list(CASES))
@@ -554,3 +623,102 @@ def test_drawn_structured_csv_keeps_the_contract(header, units, bad_rows, time_s
     before = _snapshot(workspace)
     code, out, err = _call(["identify", "drawn.csv"], capsys)
     _contract(code, err, before, _snapshot(workspace))
+
+
+# --- issue 21: time units wherever they are stated; locks; a sim experiment at a long Ts -------
+
+
+def _plant(seed):
+    """A plant the tests do not name: drawn around the paper's."""
+    rng = np.random.default_rng(seed)
+    return (float(rng.uniform(0.6, 1.4)), float(rng.uniform(0.2, 0.8)), float(rng.uniform(0.01, 0.06)))
+
+
+def _identified(argv, capsys):
+    code, out, err = _call(argv + ["--json"], capsys)
+    assert code == 0 and "Traceback" not in err, err
+    return json.loads(out), err
+
+
+@pytest.mark.parametrize("seed", [101, 202, 303])
+@pytest.mark.parametrize("unit, scale", [("ms", 1e3), ("s", 1.0), ("min", 1 / 60), ("h", 1 / 3600)],
+                         ids=["ms", "s", "min", "h"])
+def test_a_tdms_time_channel_unit_string_is_honoured(tmp_path, capsys, unit, scale, seed):
+    plant = _plant(seed)
+    _tdms(tmp_path / "r.tdms", time_unit=unit, scale=scale, seed=seed, plant=plant)
+    found, err = _identified(["identify", str(tmp_path / "r.tdms"), "--time", "rec/Time", "--input", "rec/u",
+                              "--output", "rec/y"], capsys)
+    assert found["T"] == pytest.approx(plant[1], rel=0.05) and found["K"] == pytest.approx(plant[0], rel=0.05)
+    assert (f"in {unit}" in err) is (unit != "s"), err  # the conversion is said
+
+
+@pytest.mark.parametrize("seed", [7, 8])
+@pytest.mark.parametrize("header, scale", [("Time (h),u,y", 1 / 3600), ("Zeit [min],u,y", 1 / 60),
+                                            ("time (ms),u,y", 1e3)], ids=["h", "min", "ms"])
+def test_a_time_unit_in_a_csv_header_is_honoured(tmp_path, capsys, header, scale, seed):
+    plant = _plant(seed)
+    t, u, y = step_record(*plant, noise_v=0.01, seed=seed)
+    (tmp_path / "r.csv").write_text(_csv_text(np.asarray(t) * scale, u, y, header=header))
+    found, _ = _identified(["identify", str(tmp_path / "r.csv")], capsys)
+    assert found["T"] == pytest.approx(plant[1], rel=0.05)
+
+
+@pytest.mark.parametrize("seed", [21, 22])
+def test_an_index_column_named_like_time_is_not_the_time(tmp_path, capsys, seed):
+    """Issue 21: ``Zeit,t,u,y`` whose Zeit counts samples gave T = 44.4 s (Zeit taken as seconds)."""
+    plant = _plant(seed)
+    t, u, y = step_record(*plant, noise_v=0.01, seed=seed)
+    t, u, y = (np.asarray(v).tolist() for v in (t, u, y))
+    rows = "".join(f"{k},{a!r},{b!r},{c!r}\n" for k, (a, b, c) in enumerate(zip(t, u, y)))
+    (tmp_path / "r.csv").write_text("Zeit,t,u,y\n" + rows)
+    found, _ = _identified(["identify", str(tmp_path / "r.csv")], capsys)
+    assert found["T"] == pytest.approx(plant[1], rel=0.05)
+    (tmp_path / "r2.csv").write_text("t,Zeit,u,y\n" + "".join(  # the other order too
+        f"{a!r},{k},{b!r},{c!r}\n" for k, (a, b, c) in enumerate(zip(t, u, y))))
+    assert _identified(["identify", str(tmp_path / "r2.csv")], capsys)[0]["T"] == pytest.approx(plant[1], rel=0.05)
+
+
+@pytest.mark.parametrize("argv", [["run", "ctrl.json", "--backend", "sim", "-o", "old.csv"],
+                                  SIM_STEP + ["-o", "old.csv"]], ids=["run", "experiment"])
+def test_a_second_writer_of_one_log_is_refused_by_a_lock(argv, originals, tmp_path, monkeypatch, capsys):
+    """Issue 21: two 'run -o log.csv' at once left a mix of both logs."""
+    ws = tmp_path / "ws"
+    shutil.copytree(originals, ws)
+    monkeypatch.chdir(ws)
+    lock = output_folder_lock(ws / "old.csv", "log")  # the first run, still writing
+    try:
+        before = _snapshot(ws)
+        code, out, err = _call(argv, capsys)
+        _assert_refused(code, err, before, _snapshot(ws), "another servotune run is writing this log")
+    finally:
+        lock.release()
+    assert _call(argv, capsys)[0] == 0  # and once it is done, the next one runs
+
+
+def test_a_crash_log_survives_and_the_next_run_is_refused_until_it_is_moved(originals, tmp_path, monkeypatch, capsys):
+    ws = tmp_path / "ws"
+    shutil.copytree(originals, ws)
+    monkeypatch.chdir(ws)
+    crash = "t,r,y,u,t_actual,lateness_ms,compute_ms,missed,flags\n" + "".join(
+        f"{k * 0.01:.2f},1.0,0.5,2.0,{k * 0.01:.2f},0,0.1,0,0\n" for k in range(272))
+    (ws / "run.csv.partial").write_text(crash)
+    code, _, err = _call(["run", "ctrl.json", "--backend", "sim", "-o", "run.csv"], capsys)
+    assert code == 2 and "never overwritten" in err and (ws / "run.csv.partial").read_text() == crash
+    assert not (ws / "run.csv").exists()
+    os.rename(ws / "run.csv.partial", ws / "crash.csv")
+    assert _call(["run", "ctrl.json", "--backend", "sim", "-o", "run.csv"], capsys)[0] == 0
+
+
+@pytest.mark.parametrize("ts", ["0.13", "0.2", "0.5"])
+def test_a_sim_experiment_at_a_long_sample_time_is_not_refused_for_the_cards_watchdog(originals, tmp_path,
+                                                                                   monkeypatch, capsys, ts):
+    ws = tmp_path / "ws"
+    shutil.copytree(originals, ws)
+    monkeypatch.chdir(ws)
+    code, out, err = _call(["experiment", "step", "--backend", "sim", "--model", "model.json", "--from", "0",
+                            "--to", "1", "--duration", "20", "--sample-time", ts, "-o", "e.csv"], capsys)
+    assert code == 0 and "error:" not in err, err
+    # On the card, the default watchdog follows a long Ts; an explicit one too short is still refused.
+    code, _, err = _call(["experiment", "step", "--backend", "daq", "--from", "0", "--to", "1", "--duration", "20",
+                          "--sample-time", ts, "--watchdog", "0.1", "-o", "d.csv"], capsys)
+    assert code == 2 and "at least two samples" in err

@@ -52,7 +52,7 @@ def test_millivolt_input_is_converted(record):
     np.testing.assert_allclose(rec.u_v, u, rtol=1e-12)
 
 
-@pytest.mark.parametrize("units, role", [("s,V,degC", "output"), ("h,V,V", "time"), ("s,%,V", "input")])
+@pytest.mark.parametrize("units, role", [("s,V,degC", "output"), ("fortnight,V,V", "time"), ("s,%,V", "input")])
 def test_unknown_unit_in_the_units_row_is_refused(record, units, role):
     t, u, y = record
     with pytest.raises(InputError, match=rf"units row .* {role} column .*accepted units"):
