@@ -469,6 +469,10 @@ class DaqBackend:
 
     # -- shutdown ----------------------------------------------------------------------------
 
+    def emergency_zero(self) -> None:
+        """0 V from a fresh task (``zero_output``), for a third stop signal while the loop hangs in a call."""
+        zero_output(self.config, self._module)
+
     def close(self) -> None:
         self._close_tasks()
 

@@ -291,6 +291,7 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
         raise
     try:
         if stop is not None:
+            stop.emergency_zero = getattr(backend, "emergency_zero", None)  # for a third signal
             stop.armed = True  # inside the try: an escalation always reaches the 0 V write below
         while k_next < n:
             if hardware:

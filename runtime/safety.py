@@ -26,6 +26,9 @@ The rules, whatever the controller does:
 - SIGINT, SIGTERM, SIGHUP, SIGQUIT (and on Windows SIGBREAK, and closing the console window
   through a console control handler) request a stop, honoured at the end of the current
   cycle; a second signal during the run escalates (``EmergencyStop``: the cycle is abandoned);
+  a third ends the process, even while the loop is blocked inside a driver call (where no Python
+  signal handler can run): a watcher thread tries 0 V from a fresh task for up to
+  ``EMERGENCY_ZERO_S``, says on stderr that the output may still be driven, and exits;
 - whatever ended the run, the loop writes 0 V last (no slew limit on that write: stopping the
   motor must not wait) and the log is closed with the truth about that write.
 """
@@ -33,11 +36,13 @@ The rules, whatever the controller does:
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import threading
 from collections import deque
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -55,6 +60,8 @@ CHATTER_SAMPLES = 50
 CHATTER_SWITCHES = 4
 # Weight of the newest command in the smoothed command level (about a 5-sample average).
 COMMAND_SMOOTHING = 0.2
+# The longest the third signal waits for a fresh-task 0 V write before it ends the process [s].
+EMERGENCY_ZERO_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -381,6 +388,17 @@ def stop_signals() -> tuple:
     return tuple(getattr(signal, n) for n in names if hasattr(signal, n))
 
 
+STOP_SIGNAL_NUMBERS = frozenset(int(s) for s in stop_signals())
+
+
+def _attempt(write_zero) -> str:
+    try:
+        write_zero()
+    except Exception as exc:  # noqa: BLE001 - the process ends anyway; say what happened
+        return f"the fresh-task 0 V write failed ({type(exc).__name__}: {exc})"
+    return "0 V was written from a fresh task"
+
+
 class StopRequest:
     """Signal handling of a run; the loop polls ``reason`` once per cycle.
 
@@ -420,7 +438,58 @@ class StopRequest:
                     pass  # a signal this process may not handle
             if sys.platform == "win32":
                 self._install_console_handler()
+            else:
+                self._start_watcher()
         return self
+
+    # A hung driver call. Python runs a signal's handler in the main thread between bytecodes: while
+    # that thread is blocked inside a driver call, no handler runs, however many signals come. The
+    # C-level handler still writes each signal's number to the wakeup fd; a watcher thread counts
+    # them, and at the third it tries 0 V from a fresh task (``emergency_zero``, where the driver
+    # allows a second caller; at most ``EMERGENCY_ZERO_S``), says so on stderr and ends the process.
+    emergency_zero: Any = None  # set by the loop: the backend's fresh-task 0 V write, or None
+
+    def _start_watcher(self) -> None:
+        try:
+            read_fd, write_fd = os.pipe()
+            os.set_blocking(write_fd, False)
+            self._old_wakeup = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+        except (OSError, ValueError):
+            return
+        self._pipe = (read_fd, write_fd)
+        self._watcher = threading.Thread(target=self._watch, args=(read_fd,), name="servotune-stop-watch", daemon=True)
+        self._watcher.start()
+
+    def _watch(self, read_fd: int) -> None:
+        seen = 0
+        while True:
+            try:
+                data = os.read(read_fd, 64)
+            except OSError:
+                return
+            if not data:
+                return  # closed by __exit__
+            for signum in data:
+                if signum not in STOP_SIGNAL_NUMBERS:
+                    continue
+                seen += 1
+                if seen >= 3:
+                    self._end_process(signum)
+
+    def _end_process(self, signum: int) -> None:
+        zero = self.emergency_zero
+        said = "no fresh-task 0 V write was possible"
+        if zero is not None:
+            done: list = []
+            worker = threading.Thread(target=lambda: done.append(_attempt(zero)), daemon=True)
+            worker.start()
+            worker.join(EMERGENCY_ZERO_S)
+            said = done[0] if done else f"the fresh-task 0 V write did not return within {EMERGENCY_ZERO_S:g} s"
+        name = signal.Signals(signum).name
+        os.write(2, (f"error: third stop signal ({name}) while the loop was held up (a hung driver call?): ending "
+                     f"the process now; {said}; the output may still be driven: switch off the CE110 drive and run "
+                     "'servotune zero --backend daq'\n").encode())
+        os._exit(128 + signum)
 
     def _install_console_handler(self) -> None:
         """Windows: closing the console window, logging off or shutting down is no signal.
@@ -450,6 +519,12 @@ class StopRequest:
 
     def __exit__(self, *exc) -> None:
         self._done.set()
+        pipe = getattr(self, "_pipe", None)
+        if pipe is not None:
+            signal.set_wakeup_fd(self._old_wakeup)
+            for fd in reversed(pipe):  # the write end first: the watcher's read then ends
+                os.close(fd)
+            self._pipe = None
         for sig, old in self._saved.items():
             signal.signal(sig, old)
         self._saved.clear()

@@ -110,7 +110,7 @@ class FakeCard:
                  stalls: dict | None = None, fail_writes_after: int | None = None, watchdog_supported: bool = True,
                  state_path: str | os.PathLike | None = None, load_v: float = 0.0, clock_dead: bool = False,
                  read_latency_s: float = 0.0, latency_from_s: float = 0.0, write_fault=None,
-                 count_supported: bool = True, floating: dict | None = None) -> None:
+                 count_supported: bool = True, floating: dict | None = None, hang_in_driver: bool = False) -> None:
         self.model, self.name = model, name
         self.clock = clock or VirtualClock()
         self.noise_lsb, self.noise_v = int(noise_lsb), noise_rpm / RPM_PER_VOLT
@@ -129,6 +129,7 @@ class FakeCard:
         # The AI task's count of samples acquired (``in_stream.total_samp_per_chan_acquired``);
         # False: the device refuses the property (-200197), as a driver without it would.
         self.count_supported = count_supported
+        self.hang_in_driver = hang_in_driver  # a stall is a hang inside the driver's C code (see write)
         # What a tacho input that came off at wire_off_at_s reads (instead of 0 V): a floating
         # input, {"offset_v", "noise_v" (std), "drift_v_per_s", "hum_v" (amplitude), "hum_hz"}.
         self.floating = dict(floating or {})
@@ -490,7 +491,19 @@ class FakeInterpreter:
         if value != 0.0:
             card.writes += 1
             stall = card.stalls.pop(card.writes, 0.0)
-            if stall:
+            if stall and card.hang_in_driver:
+                # Held up inside the driver's C code: no Python signal handler runs in this thread
+                # meanwhile (the signals stay pending for it; a thread that does not block them
+                # gets their C-level handling, as with a real hung call).
+                import signal
+
+                blocked = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT}
+                signal.pthread_sigmask(signal.SIG_BLOCK, blocked)
+                try:
+                    card.clock.sleep(stall)
+                finally:
+                    signal.pthread_sigmask(signal.SIG_UNBLOCK, blocked)
+            elif stall:
                 card.clock.sleep(stall)  # the process held up inside the write
         card.ao[channel] = float(value)
         card.journal.append(("write", channel, float(value)))

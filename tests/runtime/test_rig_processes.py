@@ -35,9 +35,12 @@ def ctrl(tmp_path):
     return str(path)
 
 
-def _start(state, argv):
+def _start(state, argv, card=None):
+    import os
+
+    env = dict(os.environ, SERVOTUNE_FAKE_CARD=json.dumps(card or {}))
     return subprocess.Popen([sys.executable, "-m", "tests.runtime.fake_rig_main", str(state), *argv], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
 def _wait_for_rows(log, rows, proc, timeout_s=20.0):
@@ -111,3 +114,31 @@ def test_sigkill_leaves_a_partial_log_identify_reads(ctrl, tmp_path, capsys, wat
     said = zero.stdout
     assert ("an expired watchdog was cleared" in said) is (watchdog != "0"), said
     assert ("no watchdog had expired" in said) is (watchdog == "0"), said
+
+
+def test_a_third_signal_ends_a_run_hung_inside_a_driver_call(ctrl, tmp_path):
+    """Issue 21: a hang inside a blocking driver call delayed 0 V past two Ctrl-C and a Ctrl-\\. No Python
+    signal handler can run while the main thread is inside the call; the third signal ends the process
+    from a watcher thread, after 0 V from a fresh task, with a line that says the output may be driven."""
+    state, log = tmp_path / "card.json", tmp_path / "run.csv"
+    proc = _start(state, ["run", ctrl, "--backend", "daq", "--duration", "30", "--max-late", "0", "-o", str(log)],
+                  card={"stalls": {"60": 60.0}, "hang_in_driver": True})
+    try:
+        _wait_for_rows(log, 40, proc)
+        time.sleep(1.0)  # now inside the hung write (its 60th non-zero one)
+        assert dac_after_process_death(state)["Dev1/ao0"] != 0.0
+        sent = time.monotonic()
+        for sig in (signal.SIGINT, signal.SIGINT, signal.SIGQUIT):
+            proc.send_signal(sig)
+            time.sleep(0.2)
+        out, err = proc.communicate(timeout=20)
+        took = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGQUIT, err
+    assert took < 5.0, took  # not the 60 s of the hang
+    assert "third stop signal (SIGQUIT)" in err and "0 V was written from a fresh task" in err, err
+    assert "may still be driven" in err and "servotune zero" in err
+    assert dac_after_process_death(state) == {"Dev1/ao0": 0.0}  # the fresh task's write
+    assert partial_path(log).exists() and not log.exists()  # the rows so far are kept
