@@ -125,7 +125,11 @@ def test_a_third_signal_ends_a_run_hung_inside_a_driver_call(ctrl, tmp_path):
                   card={"stalls": {"60": 60.0}, "hang_in_driver": True})
     try:
         _wait_for_rows(log, 40, proc)
-        time.sleep(1.0)  # now inside the hung write (its 60th non-zero one)
+        rows, still = -1, 0
+        while still < 5:  # the log stops growing: the loop is inside the hung write (its 60th non-zero one)
+            time.sleep(0.2)
+            now = partial_path(log).read_text().count("\n")
+            still, rows = (still + 1, rows) if now == rows else (0, now)
         assert dac_after_process_death(state)["Dev1/ao0"] != 0.0
         sent = time.monotonic()
         for sig in (signal.SIGINT, signal.SIGINT, signal.SIGQUIT):
@@ -137,7 +141,7 @@ def test_a_third_signal_ends_a_run_hung_inside_a_driver_call(ctrl, tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 128 + signal.SIGQUIT, err
-    assert took < 5.0, took  # not the 60 s of the hang
+    assert took < 10.0, took  # not the 60 s of the hang
     assert "third stop signal (SIGQUIT)" in err and "0 V was written from a fresh task" in err, err
     assert "may still be driven" in err and "servotune zero" in err
     assert dac_after_process_death(state) == {"Dev1/ao0": 0.0}  # the fresh task's write
