@@ -189,7 +189,8 @@ class FollowCheck:
         return self.outside >= self.settings.samples
 
     def reason(self) -> tuple[str, str]:
-        """``(ending, reason)`` of a trip: "wrong sign" if the negated commands explain it, else "reading does not follow"."""
+        """``(ending, reason)`` of a trip: "wrong sign" if the negated commands explain it, else "reading does not
+        follow"."""
         v = self.last if self.last is not None else FollowVerdict(math.nan, math.nan, math.nan, math.nan)
         m = self.model
         where = (f"for {self.outside} samples the commands (mean {v.command_v:+.3g} V over {self.n * self.ts:.3g} s) "

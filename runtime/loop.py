@@ -14,8 +14,8 @@ Either way a cycle belongs to a sample instant, and a step is only run on a fres
 never a burst of overdue steps. ``SafetyLimits.max_consecutive_late`` late cycles in a row
 end the run with 0 V; each skipped instant counts as one (a 1 s freeze at 10 ms is 100 of them).
 A paced run collects garbage before its first cycle, freezes what survives (``gc.freeze``) and
-runs its cycles with the collector off; it is back on after the run. The controller steps once per cycle run (its Ts is fixed); the skipped
-instants are simply not seen by it.
+runs its cycles with the collector off; it is back on after the run. The controller steps once
+per cycle run (its Ts is fixed); the skipped instants are simply not seen by it.
 
 One cycle, in the order ``servotune.kernel.simulate`` uses: read y[k] → sensor checks → ``controller.step
 (state, r[k], y)`` → controller checks → clamp / slew limit → write u[k]. The controller's first

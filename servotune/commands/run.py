@@ -127,7 +127,8 @@ def daq_backend(args, sample_time_s: float) -> Backend:
                            args.ao_range[0], args.ao_range[1], args.terminal_config,
                            pacing=args.pacing or "hardware", sample_time_s=sample_time_s,
                            # Default: 0.25 s, or two samples at a longer Ts.
-                           watchdog_s=max(0.25, 2 * sample_time_s) if args.watchdog is None else (args.watchdog or None),
+                           watchdog_s=(max(0.25, 2 * sample_time_s) if args.watchdog is None
+                                       else (args.watchdog or None)),
                            # --max-late also bounds the stale reads in a row; 0 ("never") still
                            # stops after a quarter second without a usable sample.
                            max_stale_reads=max(4, args.max_late) if args.max_late else STALE_READS_WITHOUT_LIMIT,
@@ -302,13 +303,12 @@ def _plan(args):
 
 def handle(args) -> int:
     from servotune.kernel.errors import InputError
+    from servotune.run_setup import designed_model
     from servotune.runtime.backends import SimBackend
     from servotune.runtime.log import check_log_path
     from servotune.runtime.loop import LoopSettings, run
     from servotune.runtime.safety import check_setpoints_holdable, effective_clamp
     from servotune.runtime.timing import WindowsTimerResolution
-
-    from servotune.run_setup import designed_model
 
     controller, data, controller_run, model, model_source, scenario, reference, load = _plan(args)
     # The follow check's model: the one the controller was designed for, else --model.

@@ -28,8 +28,9 @@ def _box_plant(rng):
 def _floating(rng):
     """A tacho input left floating: offset 0-100 mV, noise 0-10 mV, drift ±0.05-0.2 V/s (or none), mains hum."""
     drift = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.05, 0.2)) if rng.random() < 0.75 else 0.0
-    return {"offset_v": float(rng.choice([-1.0, 1.0]) * rng.uniform(0.0, 0.1)), "noise_v": float(rng.uniform(0.0, 0.01)),
-            "drift_v_per_s": drift, "hum_v": float(rng.uniform(0.0, 0.05)), "hum_hz": float(rng.choice([50.0, 60.0]))}
+    return {"offset_v": float(rng.choice([-1.0, 1.0]) * rng.uniform(0.0, 0.1)),
+            "noise_v": float(rng.uniform(0.0, 0.01)), "drift_v_per_s": drift,
+            "hum_v": float(rng.uniform(0.0, 0.05)), "hum_hz": float(rng.choice([50.0, 60.0]))}
 
 
 def _floating_case(seed, fake_rig):

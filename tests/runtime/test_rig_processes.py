@@ -121,7 +121,8 @@ def test_a_third_signal_ends_a_run_hung_inside_a_driver_call(ctrl, tmp_path):
     signal handler can run while the main thread is inside the call; the third signal ends the process
     from a watcher thread, after 0 V from a fresh task, with a line that says the output may be driven."""
     state, log = tmp_path / "card.json", tmp_path / "run.csv"
-    proc = _start(state, ["run", ctrl, "--backend", "daq", "--duration", "30", "--max-late", "0", "-o", str(log)],
+    proc = _start(state, ["run", ctrl, "--backend", "daq", "--duration", "30", "--max-late", "0", "--rt-priority", "20",
+                          "-o", str(log)],
                   card={"stalls": {"60": 60.0}, "hang_in_driver": True})
     try:
         _wait_for_rows(log, 40, proc)
