@@ -454,12 +454,18 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
 
 
 def _write_zero(backend: Any) -> tuple[bool, str]:
-    """The final 0 V write, tried twice; (succeeded, text to add to the reason)."""
+    """The final 0 V write, tried twice, then from a fresh task where the backend has one; (succeeded, text to add
+    to the reason)."""
     problems = []
-    for _ in range(2):
+    attempts = [backend.write_u, backend.write_u]
+    fresh = getattr(backend, "emergency_zero", None)
+    if fresh is not None:
+        attempts.append(lambda _v: fresh())  # a new task: the run's own may be what is broken
+    for i, write in enumerate(attempts):
         try:
-            backend.write_u(0.0)
-            return True, ""
+            write(0.0)
+            return True, ("" if i < 2 else "; the run's output task refused the final 0 V write (" +
+                          "; ".join(problems) + "); 0 V was written from a fresh task")
         except EmergencyStop:
             problems.append("interrupted by a signal")
         except Exception as exc:  # noqa: BLE001 - reported, and the backend is still closed

@@ -386,3 +386,25 @@ def test_a_driver_without_the_sample_count_falls_back_to_the_estimated_edges(fak
     result = _run(backend, kuhn_pidnn, 1000, tmp_path)
     assert result.ended == "completed" and backend._counted is False
     assert result.missed_samples == 3 == _expected_missed(0.035)
+
+
+def test_a_final_write_the_runs_task_refuses_comes_from_a_fresh_task(fake_rig, kuhn_pidnn, tmp_path):
+    """The run's AO task becomes invalid mid-run (-200088): its own 0 V writes fail, a new task's succeeds,
+    and the log says which wrote it."""
+    card, interp = fake_rig()
+
+    class LosesItsTask(DaqBackend):
+        writes = 0
+
+        def write_u(self, u_v):
+            self.writes += 1
+            if self.writes == 30:
+                interp.clear_task(self._ao._handle)  # the task is gone behind the run's back
+            super().write_u(u_v)
+
+    backend = LosesItsTask(DaqConfig(), clock=card.clock)
+    result = _run(backend, kuhn_pidnn, 100, tmp_path)
+    assert result.ended == "exception" and result.safe_stop_ok
+    assert "0 V was written from a fresh task" in result.reason and "invalid" in result.reason
+    assert card.ao["Dev1/ao0"] == 0.0
+    assert read_log(tmp_path / "log.csv")["final_ok"]
