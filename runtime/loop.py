@@ -456,7 +456,7 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
 def _write_zero(backend: Any) -> tuple[bool, str]:
     """The final 0 V write, tried twice, then from a fresh task where the backend has one; (succeeded, text to add
     to the reason)."""
-    problems = []
+    problems: list[str] = []
     attempts = [backend.write_u, backend.write_u]
     fresh = getattr(backend, "emergency_zero", None)
     if fresh is not None:

@@ -456,7 +456,7 @@ class StopRequest:
             self._old_wakeup = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
         except (OSError, ValueError):
             return
-        self._pipe = (read_fd, write_fd)
+        self._pipe: tuple[int, int] | None = (read_fd, write_fd)
         self._watcher = threading.Thread(target=self._watch, args=(read_fd,), name="servotune-stop-watch", daemon=True)
         self._watcher.start()
 

@@ -50,7 +50,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -352,7 +352,7 @@ class RigStepFailed(Exception):
     when the output was set to 0 V).
     """
 
-    def __init__(self, what: str, result: Any, steps: tuple = ()) -> None:
+    def __init__(self, what: str, result: Any, steps: Sequence = ()) -> None:
         self.what, self.result, self.steps = what, result, tuple(steps)
         self.output_may_be_v = None if result.safe_stop_ok else float(result.u_v[-1])
         if result.ended == "completed" and not result.safe_stop_ok:
