@@ -233,6 +233,7 @@ class DaqBackend:
         self._ai: Any = None
         self._ao: Any = None
         self._wd: Any = None
+        self._ao_created = False  # whether open() got as far as the AO channel
         self._do: Any = None  # the drive-enable line's task (with watchdog_line)
         self._do_writer: Any = None
         self._reader: Any = None
@@ -258,16 +259,20 @@ class DaqBackend:
         nidaqmx = self._module if self._module is not None else import_nidaqmx()
         cfg = self.config
         self._daq_errors = _daq_error_types(nidaqmx)
+        zeroed = False  # whether the set-up's own 0 V write went out
         try:
             from nidaqmx.constants import AcquisitionType
             from nidaqmx.stream_readers import AnalogSingleChannelReader
             from nidaqmx.stream_writers import AnalogSingleChannelWriter
 
+            self._ao_created = False
             self._ao = nidaqmx.Task()
             self._ao.ao_channels.add_ao_voltage_chan(cfg.ao_channel, min_val=cfg.ao_min_v, max_val=cfg.ao_max_v)
+            self._ao_created = True  # the channel exists: from here on the output is the card's to hold
             self._ao.start()
             self._writer = AnalogSingleChannelWriter(self._ao.out_stream, auto_start=False)
             self._writer.write_one_sample(0.0, timeout=cfg.io_timeout_s)
+            zeroed = True
             self._ai = nidaqmx.Task()
             self._ai.ai_channels.add_ai_voltage_chan(cfg.ai_channel, terminal_config=self._terminal(nidaqmx),
                                                      min_val=cfg.ai_min_v, max_val=cfg.ai_max_v)
@@ -285,6 +290,10 @@ class DaqBackend:
             except RuntimeError:
                 pass  # the set-up error below is the one worth reporting
             err = _setup_error(exc, f"{cfg.ao_channel} / {cfg.ai_channel}", self._daq_errors)
+            if isinstance(err, InputError) and self._ao_created and not zeroed:
+                # The output exists but 0 V could not be written: it may still hold an earlier value.
+                err = InputError(f"{err}; the 0 V write at set-up failed, so the output may still be driven by an "
+                                 "earlier run: switch the CE110 drive off and run 'servotune zero --backend daq'")
             if err is exc:
                 raise
             raise err from None

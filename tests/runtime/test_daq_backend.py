@@ -408,3 +408,16 @@ def test_a_final_write_the_runs_task_refuses_comes_from_a_fresh_task(fake_rig, k
     assert "0 V was written from a fresh task" in result.reason and "invalid" in result.reason
     assert card.ao["Dev1/ao0"] == 0.0
     assert read_log(tmp_path / "log.csv")["final_ok"]
+
+
+def test_a_failed_zero_volt_write_at_set_up_says_the_output_may_still_be_driven(fake_rig):
+    """Issue 21: when the card kept refusing writes, the next rig step said only "cannot set up Dev1/ao0"."""
+    card, _ = fake_rig(fail_writes_after=0)
+    with pytest.raises(InputError) as info:
+        DaqBackend(DaqConfig(), clock=card.clock).open()
+    text = str(info.value)
+    assert text.startswith("cannot set up Dev1/ao0") and "may still be driven" in text and "servotune zero" in text
+    card, _ = fake_rig(name="Dev2")  # a device that is not there: no output exists, nothing to warn about
+    with pytest.raises(InputError) as info:
+        DaqBackend(DaqConfig(), clock=card.clock).open()
+    assert "may still be driven" not in str(info.value)
