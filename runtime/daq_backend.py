@@ -309,6 +309,15 @@ class DaqBackend:
 
     def _arm_watchdog(self, nidaqmx: Any) -> None:
         cfg = self.config
+        if cfg.watchdog_line is not None:
+            from nidaqmx.stream_writers import DigitalSingleChannelWriter
+
+            # The enable line first, low (drive off) until the run starts; driven with or without
+            # the watchdog, so that a drive wired to it runs either way.
+            self._do = nidaqmx.Task()
+            self._do.do_channels.add_do_chan(cfg.watchdog_line)
+            self._do_writer = DigitalSingleChannelWriter(self._do.out_stream, auto_start=True)
+            self._do_writer.write_one_sample_one_line(False, timeout=cfg.io_timeout_s)
         if not cfg.watchdog_s:
             self.watchdog_note = "watchdog off"
             return
@@ -317,15 +326,9 @@ class DaqBackend:
                                   f"{cfg.ao_channel}; wire the drive's enable to a DO line and give --watchdog-line")
             return
         from nidaqmx.constants import Level
-        from nidaqmx.stream_writers import DigitalSingleChannelWriter
         from nidaqmx.system import WatchdogTask
         from nidaqmx.types import DOExpirationState
 
-        # The enable line first, low (drive off) until the run starts.
-        self._do = nidaqmx.Task()
-        self._do.do_channels.add_do_chan(cfg.watchdog_line)
-        self._do_writer = DigitalSingleChannelWriter(self._do.out_stream, auto_start=True)
-        self._do_writer.write_one_sample_one_line(False, timeout=cfg.io_timeout_s)
         try:
             wd = WatchdogTask(cfg.device, timeout=cfg.watchdog_s)
         except self._daq_errors as exc:
