@@ -216,6 +216,12 @@ def print_summary(summary: dict, as_json: bool) -> None:
     for key in ("priority", "watchdog", "timer"):
         if summary.get(key):
             lines.append(f"{key}: {summary[key]}")
+    if "follow_check" in summary:
+        m = summary["follow_check"]
+        if isinstance(m, dict):
+            lines.append(f"follow check: on the model K {m['K']:g}, T {m['T']:g} s, L {m['L']:g} s")
+        else:
+            lines.append(f"follow check: {m or 'off (no model: the noise-band checks only)'}")
     if summary.get("log"):
         lines.append(f"log: {summary['log']}")
     sys.stdout.write("\n".join(lines) + "\n")
@@ -371,7 +377,8 @@ def handle(args) -> int:
                "model": None if model is None else {**model.to_dict(), "source": model_source},
                "scenario": None if scenario is None else scenario.name, "priority": priority.note,
                "clamp_v": [clamp.u_min_v, clamp.u_max_v], "timer": timer.note,
-               "follow_check": None if follow_model is None else follow_model.to_dict(),
+               "follow_check": ("off (--no-follow-check)" if args.no_follow_check else
+                                None if follow_model is None else follow_model.to_dict()),
                "watchdog": getattr(backend, "watchdog_note", None), **result.summary()}
     summary["segments"] = _metrics(result, scenario, model, controller)
     if controller_run is not controller and result.final_state is not None:  # a learning wrapper (either rule)
