@@ -8,12 +8,28 @@ and exit status 2.
 
 from __future__ import annotations
 
-import argparse
-import importlib
-import os
 import sys
 
-from servotune.kernel.errors import InputError
+
+def _interrupted_while_importing(kind, value, tb, _previous=sys.excepthook):  # noqa: ANN001 - excepthook signature
+    # A Ctrl-C while the script imports this module (before main() and its handlers run) would end
+    # in a traceback; say it as main() would. Anything else goes to the hook that was there.
+    if issubclass(kind, KeyboardInterrupt):
+        sys.stderr.write("error: interrupted\n")
+        sys.stderr.flush()
+        import os
+
+        os._exit(130)
+    _previous(kind, value, tb)
+
+
+sys.excepthook = _interrupted_while_importing
+
+import argparse  # noqa: E402 - after the hook: a Ctrl-C from here on is one line
+import importlib  # noqa: E402
+import os  # noqa: E402
+
+from servotune.kernel.errors import InputError  # noqa: E402
 
 # Order is the order of the pipeline, and of ``servotune --help``.
 COMMAND_MODULES = ("identify", "design", "simulate", "reproduce", "pipeline", "run", "experiment", "autotune",

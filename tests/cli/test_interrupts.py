@@ -132,3 +132,14 @@ def test_a_signal_inside_a_c_extensions_initialisation_is_no_traceback(monkeypat
     monkeypatch.setattr(cli, "build_parser", lambda: (_ for _ in ()).throw(ImportError("a broken installation")))
     with pytest.raises(ImportError):  # not every ImportError is an interrupt
         cli.main(["identify", "x.csv"])
+
+
+def test_an_interrupt_while_the_script_imports_the_cli_is_one_line(tmp_path):
+    """The console script imports servotune.cli before main() runs: a Ctrl-C from the cli module's first
+    lines on is one error line and 130 (Python's own start-up, before it, is out of reach)."""
+    proc = subprocess.run([sys.executable, "-c", "import servotune.cli\nraise KeyboardInterrupt"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 130 and proc.stderr == "error: interrupted\n", proc.stderr
+    other = subprocess.run([sys.executable, "-c", "import servotune.cli\nraise ValueError('x')"], cwd=tmp_path,
+                           capture_output=True, text=True, timeout=60)
+    assert other.returncode == 1 and "ValueError: x" in other.stderr  # other errors keep their traceback
