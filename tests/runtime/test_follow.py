@@ -221,3 +221,27 @@ def test_without_a_model_the_limits_behave_as_before():
     assert limits.follow == FollowSettings()
     r = run(PidnnController.from_pid(*KUHN_GAINS), FaultyBackend("wire-off", at=100), np.ones(300), LoopSettings(TS))
     assert r.ended == "sensor not responding"
+
+
+@pytest.mark.slow
+def test_the_optimised_pidnn_on_the_box_corners_is_no_fault(tmp_path, capsys):
+    """The design the pipeline recommends, run on each corner of the robust box (profile and load
+    scenarios, 3 RPM of noise) with the follow check on the model it was designed for."""
+    import itertools
+
+    from servotune.cli import main
+    from servotune.kernel.model_file import write_model_file
+    from servotune.kernel.scenarios import make_scenario
+    from servotune.runtime.controllers import load_controller
+
+    write_model_file(tmp_path / "m.json", PAPER_MODEL.to_dict())
+    assert main(["design", str(tmp_path / "m.json"), "--method", "pidnn-opt", "-o", str(tmp_path / "c.json")]) == 0
+    capsys.readouterr()
+    controller, _ = load_controller(tmp_path / "c.json")
+    for (a, b, c), name in itertools.product(itertools.product((0.8, 1.2), (0.8, 1.2), (0.7, 1.3)),
+                                             ("profile", "load")):
+        corner = FopdtModel(PAPER_MODEL.gain * a, PAPER_MODEL.time_constant_s * b, PAPER_MODEL.dead_time_s * c)
+        scenario = make_scenario(name)
+        backend = SimBackend(corner, TS, load_v=scenario.load_v(TS), noise_rpm=3.0, seed=int(10 * a + b + c))
+        result = run(controller, backend, scenario.reference_v(TS), LoopSettings(TS), model=PAPER_MODEL)
+        assert result.ended == "completed", (corner, name, result.reason)
