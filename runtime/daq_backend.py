@@ -12,20 +12,30 @@ Pacing (``DaqConfig.pacing``):
   sample of dead time in the loop.
 - ``"software"``: both tasks on demand, and ``servotune.runtime.loop`` paces the cycles on the PC clock.
 
-Missed sample clocks. The Python API exposes no real-time "report missed samples" property,
-so missed edges are counted from when each read is called and returns, against the estimated
-clock edges (``servotune.runtime.timing.classify_read``); driver reports of lateness (errors or
-warnings −209800…−209802) are counted too. A sample older than the loop's tolerance (a read that
-returned at once, after a stall) is dropped, and the next edge is awaited: the loop only steps on fresh samples.
+Missed sample clocks. After each read the card's own count of samples acquired
+(``in_stream.total_samp_per_chan_acquired``) says which sample clock edge the sample belongs to,
+so the edges a stall skipped are counted exactly whatever its length (``servotune.runtime.timing.
+edge_of_read``), and the clock's origin is re-anchored on that count (the earliest return after an
+edge bounds it from above). A driver that refuses the count falls back to estimating the edges
+from when each read is called and returns (``classify_read``). Driver reports of lateness (errors
+or warnings −209800…−209802) are counted too. A sample older than the loop's tolerance (a read
+that returned at once, after a stall) is dropped, and the next edge is awaited: the loop only
+steps on fresh samples.
 
 Timeouts. Every read and write passes an explicit timeout (``DaqConfig.timeout_s``, 2·Ts by
 default) instead of the driver's 10 s, so no call can hold the loop — or a signal's stop —
 for longer.
 
-Watchdog. Where the device supports it, a DAQmx watchdog task (``nidaqmx.system.WatchdogTask``)
-is armed for the run with the AO channel's expiration state 0 V and reset every cycle; if the
-process hangs or dies without closing its tasks, the card itself sets 0 V after
-``DaqConfig.watchdog_s``. A device that refuses it is noted (``watchdog_note``), not an error.
+Watchdog. The X Series watchdog (``nidaqmx.system.WatchdogTask``) sets *digital* lines (DIO/PFI)
+to their expiration states when it is not reset in time; it has no expiration state for an
+analog output (the card refuses one), so it cannot set the motor's AO channel to 0 V. What it can
+do is cut the drive: with ``DaqConfig.watchdog_line`` (``--watchdog-line Dev1/port0/line0``) wired to
+the drive's enable input (high = enabled), a DO task holds that line high during the run, the
+watchdog's expiration state for it is low, and the loop resets the watchdog on every write; if
+the process hangs or dies without closing its tasks, the card drops the enable after
+``DaqConfig.watchdog_s`` and the motor coasts to a stop, whatever the AO still holds. The line is
+set low again after the final 0 V write. Without a line no watchdog is armed, and
+``watchdog_note`` says so; a device that refuses the watchdog is noted, not an error.
 
 Safety at the boundary: the AO task is created first and 0 V is written as soon as it exists;
 ``close()`` writes 0 V again before stopping and closing the tasks. An X Series card keeps its
@@ -43,7 +53,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from servotune.kernel.errors import InputError
-from servotune.runtime.timing import REAL_CLOCK, LateCycleError, classify_read
+from servotune.runtime.timing import REAL_CLOCK, LateCycleError, classify_read, edge_of_read
 
 TERMINAL_CONFIGS = ("RSE", "NRSE", "DIFF", "DEFAULT")
 PACINGS = ("hardware", "software")
@@ -85,6 +95,10 @@ class DaqConfig:
         A sample older than late_fraction·Ts is dropped (the loop's ``LoopSettings.late_fraction``).
     watchdog_s : float or None
         Expiration time of the DAQmx watchdog [s]; None or 0 not to arm it.
+    watchdog_line : str or None
+        The digital line wired to the drive's enable (``Dev1/port0/line0``): high while the run
+        goes, low when the watchdog expires and after the run. None: no watchdog (the X Series
+        watchdog cannot act on the AO channel).
     max_stale_reads : int
         Reads in a row that may come too late to be used before the run ends ("lost the sample
         clock"); meanwhile the output holds the last command.
@@ -103,6 +117,7 @@ class DaqConfig:
     late_fraction: float = 0.25
     watchdog_s: float | None = 0.25
     max_stale_reads: int = MAX_STALE_READS
+    watchdog_line: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("ai_channel", "ao_channel"):
@@ -127,6 +142,11 @@ class DaqConfig:
             raise ValueError("watchdog_s must be >= 0 or None")
         if not (isinstance(self.max_stale_reads, int) and self.max_stale_reads >= 1):
             raise ValueError("max_stale_reads must be an integer >= 1")
+        if self.watchdog_line is not None:
+            parts = str(self.watchdog_line).split("/")
+            if len(parts) != 3 or not parts[1].startswith("port") or not parts[2].startswith("line"):
+                raise ValueError(f"watchdog_line must name one digital line such as Dev1/port0/line0, got "
+                                 f"{self.watchdog_line!r}")
 
     @property
     def device(self) -> str:
@@ -213,6 +233,9 @@ class DaqBackend:
         self._ai: Any = None
         self._ao: Any = None
         self._wd: Any = None
+        self._ao_created = False  # whether open() got as far as the AO channel
+        self._do: Any = None  # the drive-enable line's task (with watchdog_line)
+        self._do_writer: Any = None
         self._reader: Any = None
         self._writer: Any = None
         self._daq_errors: tuple = ()
@@ -224,6 +247,11 @@ class DaqBackend:
         self.driver_late_reports = 0
         self.dropped_reads = 0
         self._edge_s: float | None = None
+        # The card's sample count: None until known to work (then the edges come from it), False
+        # once the driver refused it (then they are estimated from the call and return times).
+        self._counted: bool | None = None
+        self._n_first = self._n_last = 0
+        self._origin_s = math.nan  # clock time of the count's edge 0 (an upper bound of it)
 
     # -- set-up ------------------------------------------------------------------------------
 
@@ -231,16 +259,20 @@ class DaqBackend:
         nidaqmx = self._module if self._module is not None else import_nidaqmx()
         cfg = self.config
         self._daq_errors = _daq_error_types(nidaqmx)
+        zeroed = False  # whether the set-up's own 0 V write went out
         try:
             from nidaqmx.constants import AcquisitionType
             from nidaqmx.stream_readers import AnalogSingleChannelReader
             from nidaqmx.stream_writers import AnalogSingleChannelWriter
 
+            self._ao_created = False
             self._ao = nidaqmx.Task()
             self._ao.ao_channels.add_ao_voltage_chan(cfg.ao_channel, min_val=cfg.ao_min_v, max_val=cfg.ao_max_v)
+            self._ao_created = True  # the channel exists: from here on the output is the card's to hold
             self._ao.start()
             self._writer = AnalogSingleChannelWriter(self._ao.out_stream, auto_start=False)
             self._writer.write_one_sample(0.0, timeout=cfg.io_timeout_s)
+            zeroed = True
             self._ai = nidaqmx.Task()
             self._ai.ai_channels.add_ai_voltage_chan(cfg.ai_channel, terminal_config=self._terminal(nidaqmx),
                                                      min_val=cfg.ai_min_v, max_val=cfg.ai_max_v)
@@ -250,16 +282,23 @@ class DaqBackend:
             self._reader = AnalogSingleChannelReader(self._ai.in_stream)
             self._arm_watchdog(nidaqmx)
             self._ai.start()
+            if self._do_writer is not None:
+                self._do_writer.write_one_sample_one_line(True, timeout=cfg.io_timeout_s)  # enable the drive
         except BaseException as exc:
             try:
                 self._close_tasks()
             except RuntimeError:
                 pass  # the set-up error below is the one worth reporting
             err = _setup_error(exc, f"{cfg.ao_channel} / {cfg.ai_channel}", self._daq_errors)
+            if isinstance(err, InputError) and self._ao_created and not zeroed:
+                # The output exists but 0 V could not be written: it may still hold an earlier value.
+                err = InputError(f"{err}; the 0 V write at set-up failed, so the output may still be driven by an "
+                                 "earlier run: switch the CE110 drive off and run 'servotune zero --backend daq'")
             if err is exc:
                 raise
             raise err from None
         self.sample_index, self._edge_s = -1, None
+        self._counted = None
 
     def _terminal(self, nidaqmx: Any) -> Any:
         enum = nidaqmx.constants.TerminalConfiguration
@@ -270,21 +309,34 @@ class DaqBackend:
 
     def _arm_watchdog(self, nidaqmx: Any) -> None:
         cfg = self.config
+        if cfg.watchdog_line is not None:
+            from nidaqmx.stream_writers import DigitalSingleChannelWriter
+
+            # The enable line first, low (drive off) until the run starts; driven with or without
+            # the watchdog, so that a drive wired to it runs either way.
+            self._do = nidaqmx.Task()
+            self._do.do_channels.add_do_chan(cfg.watchdog_line)
+            self._do_writer = DigitalSingleChannelWriter(self._do.out_stream, auto_start=True)
+            self._do_writer.write_one_sample_one_line(False, timeout=cfg.io_timeout_s)
         if not cfg.watchdog_s:
             self.watchdog_note = "watchdog off"
             return
-        try:
-            from nidaqmx.constants import WatchdogAOExpirState
-            from nidaqmx.system import WatchdogTask
-            from nidaqmx.types import AOExpirationState
+        if cfg.watchdog_line is None:
+            self.watchdog_note = (f"watchdog not armed: the X Series watchdog acts on digital lines only, not on "
+                                  f"{cfg.ao_channel}; wire the drive's enable to a DO line and give --watchdog-line")
+            return
+        from nidaqmx.constants import Level
+        from nidaqmx.system import WatchdogTask
+        from nidaqmx.types import DOExpirationState
 
+        try:
             wd = WatchdogTask(cfg.device, timeout=cfg.watchdog_s)
         except self._daq_errors as exc:
             self.watchdog_note = f"watchdog not available on {cfg.device}: {_first_line(exc)}"
             return
         try:
-            wd.cfg_watchdog_ao_expir_states([AOExpirationState(physical_channel=cfg.ao_channel, expiration_state=0.0,
-                                                               output_type=WatchdogAOExpirState.VOLTAGE)])
+            wd.cfg_watchdog_do_expir_states([DOExpirationState(physical_channel=cfg.watchdog_line,
+                                                               expiration_state=Level.LOW)])
             wd.start()
         except self._daq_errors as exc:
             self.watchdog_note = f"watchdog not available on {cfg.device}: {_first_line(exc)}"
@@ -294,7 +346,8 @@ class DaqBackend:
                 pass
             return
         self._wd = wd
-        self.watchdog_note = f"watchdog armed: {cfg.ao_channel} -> 0 V after {cfg.watchdog_s:g} s without a cycle"
+        self.watchdog_note = (f"watchdog armed: {cfg.watchdog_line} (the drive's enable) goes low after "
+                              f"{cfg.watchdog_s:g} s without a cycle")
 
     # -- the cycle ---------------------------------------------------------------------------
 
@@ -315,9 +368,75 @@ class DaqBackend:
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         return float(value), reported
 
+    def _acquired(self) -> int | None:
+        """The card's count of samples acquired since the task started, or None if it refuses it."""
+        if self._counted is False:
+            return None
+        try:
+            count = int(self._ai.in_stream.total_samp_per_chan_acquired)
+        except self._daq_errors:
+            self._counted = False
+            return None
+        self._counted = True
+        return count
+
     def read_y(self) -> float:
+        value = self._read_y()
+        if self.missed and self._wd is not None and self._watchdog_expired():
+            # A stall long enough for the watchdog: the drive's enable is low (and stays low until
+            # cleared), so the plant no longer follows the commands; end the run with 0 V.
+            raise RuntimeError(f"the watchdog expired during a stall of {self.missed} samples: "
+                               f"{self.config.watchdog_line} (the drive's enable) is low; run 'servotune zero'")
+        return value
+
+    def _watchdog_expired(self) -> bool:
+        try:
+            return bool(self._wd.expired)
+        except self._daq_errors:
+            return False
+
+    def _read_y(self) -> float:
         if not self.hardware_timed:
             return self._read_once()[0]
+        if self._counted is False:
+            return self._read_y_estimated()
+        cfg = self.config
+        ts, tol = cfg.sample_time_s, cfg.late_fraction * cfg.sample_time_s
+        now = self.clock.now
+        for _ in range(cfg.max_stale_reads):
+            value, reported = self._read_once()
+            t = now()
+            if reported:
+                self.driver_late_reports += 1
+            count = self._acquired()
+            if count is None:
+                return self._read_y_estimated()
+            if self._edge_s is None:  # the first sample: the clock's origin
+                if math.isnan(value):
+                    continue
+                self._edge_s, self.sample_index = t, 0
+                self._n_first = self._n_last = count
+                self._origin_s = t - count * ts
+                self.missed, self.staleness_s, self.t_read_s = 0, 0.0, t
+                return value
+            n, self._origin_s, staleness = edge_of_read(count, t, self._origin_s, self._n_last, ts)
+            # Two steps closer than half a period would be a burst, whatever the count says.
+            spaced = t - self.t_read_s >= 0.5 * ts
+            if staleness <= tol and spaced and not math.isnan(value):
+                # A small share of a fresh read's staleness lets the origin follow a card clock
+                # slower than the PC's (the earliest returns keep it from running ahead).
+                self._origin_s += EDGE_DRIFT_GAIN * staleness
+                self.missed = n - self._n_last - 1
+                self.sample_index = n - self._n_first
+                self._n_last, self._edge_s = n, t - staleness
+                self.staleness_s, self.t_read_s = staleness, t
+                return value
+            # Stale (or no value): its edge is missed; the next read waits for a fresh edge.
+            self.dropped_reads += 1
+        raise LateCycleError(f"lost the sample clock: {cfg.max_stale_reads} reads in a row came too late to be used")
+
+    def _read_y_estimated(self) -> float:
+        """``read_y`` on a driver without the sample count: the edges estimated from call and return times."""
         cfg = self.config
         ts, tol = cfg.sample_time_s, cfg.late_fraction * cfg.sample_time_s
         now = self.clock.now
@@ -362,6 +481,10 @@ class DaqBackend:
 
     # -- shutdown ----------------------------------------------------------------------------
 
+    def emergency_zero(self) -> None:
+        """0 V from a fresh task (``zero_output``), for a third stop signal while the loop hangs in a call."""
+        zero_output(self.config, self._module)
+
     def close(self) -> None:
         self._close_tasks()
 
@@ -370,12 +493,16 @@ class DaqBackend:
         # The watchdog goes after the AO task: until then it still guards the output.
         problems = []
         ao, ai, wd, writer = self._ao, self._ai, self._wd, self._writer
-        self._ao = self._ai = self._wd = self._writer = self._reader = None
+        do, do_writer = self._do, self._do_writer
+        self._ao = self._ai = self._wd = self._writer = self._reader = self._do = self._do_writer = None
         timeout = self.config.io_timeout_s
         actions: list[Callable[[], object]] = []
         if ao is not None:
             zero = (lambda: writer.write_one_sample(0.0, timeout=timeout)) if writer is not None else (lambda: None)
             actions += [zero, ao.stop, ao.close]
+        if do is not None:  # the drive disabled after the 0 V write
+            low = (lambda: do_writer.write_one_sample_one_line(False, timeout=timeout)) if do_writer else (lambda: None)
+            actions += [low, do.stop, do.close]
         if wd is not None:
             actions += [wd.stop, wd.close]
         if ai is not None:
@@ -393,8 +520,11 @@ def zero_output(config: DaqConfig = DaqConfig(), nidaqmx_module: Any = None) -> 
     """Write 0 V to ``config.ao_channel`` from a new task, then close it; what was done, as text.
 
     The first thing to run after a crash: an X Series card holds its last AO value after the
-    process that wrote it has died. An expired watchdog (which locks the output) is cleared
-    first where the device has one. Raises ``InputError`` if the card cannot be reached.
+    process that wrote it has died (its watchdog cannot change it). An expired watchdog, which
+    holds its digital lines at their expiration states, is cleared first, and the text says
+    whether one had expired; with ``config.watchdog_line`` that line (the drive's enable) is then
+    set low, so the drive stays off until the next run enables it. Raises ``InputError`` if the
+    card cannot be reached.
     """
     nidaqmx = nidaqmx_module if nidaqmx_module is not None else import_nidaqmx()
     daq_errors = _daq_error_types(nidaqmx)
@@ -402,14 +532,24 @@ def zero_output(config: DaqConfig = DaqConfig(), nidaqmx_module: Any = None) -> 
     try:
         from nidaqmx.system import WatchdogTask
 
-        wd = WatchdogTask(config.device, timeout=-1)
+        wd = WatchdogTask(config.device, timeout=-1)  # a watchdog that never expires: to look and clear
         try:
-            wd.clear_expiration()
-            done.append("watchdog expiration cleared")
+            try:
+                wd.start()
+                expired = bool(wd.expired)
+            except daq_errors:
+                expired = None
+            if expired is False:
+                done.append("no watchdog had expired")
+            else:
+                wd.clear_expiration()
+                done.append("an expired watchdog was cleared" if expired else
+                            "asked the card to clear a watchdog expiration (whether one had expired, the driver "
+                            "did not say)")
         finally:
             wd.close()
     except daq_errors:
-        pass  # no watchdog on this device, or none expired: nothing to clear
+        done.append(f"no watchdog on {config.device}")
     except BaseException as exc:
         err = _setup_error(exc, config.ao_channel, daq_errors)
         if err is exc:
@@ -423,6 +563,17 @@ def zero_output(config: DaqConfig = DaqConfig(), nidaqmx_module: Any = None) -> 
         task.ao_channels.add_ao_voltage_chan(config.ao_channel, min_val=config.ao_min_v, max_val=config.ao_max_v)
         AnalogSingleChannelWriter(task.out_stream, auto_start=True).write_one_sample(0.0, timeout=config.io_timeout_s)
         done.append(f"0 V written to {config.ao_channel}")
+        if config.watchdog_line is not None:
+            from nidaqmx.stream_writers import DigitalSingleChannelWriter
+
+            line = nidaqmx.Task()
+            try:
+                line.do_channels.add_do_chan(config.watchdog_line)
+                DigitalSingleChannelWriter(line.out_stream, auto_start=True).write_one_sample_one_line(
+                    False, timeout=config.io_timeout_s)
+            finally:
+                line.close()
+            done.append(f"{config.watchdog_line} (the drive's enable) set low")
     except BaseException as exc:
         err = _setup_error(exc, config.ao_channel, daq_errors)
         if isinstance(err, InputError):

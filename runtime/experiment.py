@@ -197,7 +197,7 @@ class StaircaseSchedule:
 
 def run_step_experiment(experiment: StepExperiment | StaircaseExperiment, backend: Any, log_path=None,
                         realtime: bool = False, limits: SafetyLimits = SafetyLimits(),
-                        clock: Any = None) -> RunResult:
+                        clock: Any = None, model: Any = None) -> RunResult:
     """Run ``experiment`` on ``backend`` (the loop, safety and log of ``servotune.runtime.loop.run``).
 
     The log's ``r`` column holds the scheduled input (an open-loop run has no set-point).
@@ -216,6 +216,8 @@ def run_step_experiment(experiment: StepExperiment | StaircaseExperiment, backen
         The safety limits, narrowed to the backend's output range.
     clock : object with ``now()`` and ``sleep(s)``, optional
         Default: the backend's clock, else the wall clock.
+    model : FopdtModel, optional
+        A model of the plant: the reading is checked against what it predicts (``servotune.runtime.follow``).
 
     Returns
     -------
@@ -241,4 +243,4 @@ def run_step_experiment(experiment: StepExperiment | StaircaseExperiment, backen
     # A settled simulated plant has been at the first input all along; the rig's card starts at 0 V.
     u0 = experiment.initial_v if getattr(backend, "name", "") == "sim" else 0.0
     return run(schedule, backend, u, LoopSettings(experiment.sample_time_s, realtime), limits, log_path, u0_v=u0,
-               clock=clock, closed_loop=False)
+               clock=clock, closed_loop=False, model=model)

@@ -12,8 +12,10 @@ Either way a cycle belongs to a sample instant, and a step is only run on a fres
 (``servotune.runtime.timing``): after a stall the instants that went by are skipped, counted in the log's
 ``missed`` column and flagged late, and the loop re-anchors on the next instant it can meet —
 never a burst of overdue steps. ``SafetyLimits.max_consecutive_late`` late cycles in a row
-end the run with 0 V. The controller steps once per cycle run (its Ts is fixed); the skipped
-instants are simply not seen by it.
+end the run with 0 V; each skipped instant counts as one (a 1 s freeze at 10 ms is 100 of them).
+A paced run collects garbage before its first cycle, freezes what survives (``gc.freeze``) and
+runs its cycles with the collector off; it is back on after the run. The controller steps once
+per cycle run (its Ts is fixed); the skipped instants are simply not seen by it.
 
 One cycle, in the order ``servotune.kernel.simulate`` uses: read y[k] → sensor checks → ``controller.step
 (state, r[k], y)`` → controller checks → clamp / slew limit → write u[k]. The controller's first
@@ -26,6 +28,7 @@ the cycle ends (``servotune.runtime.log``), so a killed process leaves its data 
 
 from __future__ import annotations
 
+import gc
 import math
 import traceback
 from dataclasses import dataclass, field
@@ -46,8 +49,8 @@ FLAG_FAULT = 8  # the reading (or the controller output) of this sample was a fa
 # FLAG_SHUTDOWN (16, the final 0 V write, last row) is defined with the log format in servotune.runtime.log.
 
 # How a run ended (``RunResult.ended``).
-ENDINGS = ("completed", "sensor fault", "sensor not responding", "wrong sign", "controller fault",
-           "late cycles", "signal", "exception")
+ENDINGS = ("completed", "sensor fault", "sensor not responding", "reading does not follow", "wrong sign",
+           "controller fault", "late cycles", "signal", "exception")
 PACINGS = ("none", "software", "hardware")
 # Bytes per sample of the in-memory record (9 float64 columns) and the most a run may take.
 BYTES_PER_SAMPLE = 9 * 8
@@ -180,7 +183,8 @@ def _percentiles(x: np.ndarray) -> dict | None:
 
 def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSettings,
              limits: SafetyLimits = SafetyLimits(), stop: StopRequest | None = None,
-             u0_v: float = 0.0, log: Any = None, clock: Any = None, closed_loop: bool = True) -> RunResult:
+             u0_v: float = 0.0, log: Any = None, clock: Any = None, closed_loop: bool = True,
+             model: Any = None) -> RunResult:
     """Run ``controller`` on ``backend`` over the sample instants of ``reference_v``; see the module doc.
 
     Parameters
@@ -204,6 +208,9 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
         Default: the backend's ``clock`` if it has one, else ``time.perf_counter``/``time.sleep``.
     closed_loop : bool
         False for an open-loop schedule (see ``SafetyGuard``).
+    model : FopdtModel, optional
+        The plant the controller was designed for: the reading is checked against what it
+        predicts from the commands written (``servotune.runtime.follow``).
 
     Returns
     -------
@@ -228,7 +235,7 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
     now, sleep = clock.now, clock.sleep
     hardware = bool(settings.realtime and getattr(backend, "hardware_timed", False))
     pacing = "hardware" if hardware else ("software" if settings.realtime else "none")
-    guard = SafetyGuard(limits, ts, closed_loop=closed_loop)
+    guard = SafetyGuard(limits, ts, closed_loop=closed_loop, model=model, u0_v=float(u0_v))
     guard.u_prev_v = float(u0_v)
     cols = np.full((9, n + 1), np.nan)
     t_col, r_col, y_col, u_col, ta_col, late_col, comp_col, miss_col, flag_col = cols
@@ -265,9 +272,26 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
         ended, reason = ending, why
         events.append((k * ts, why))
 
-    backend.open()
+    paced = pacing != "none"
+    gc_enabled = gc.isenabled()
+    if paced:
+        # Collect now, move what survives out of the collector's sight, and collect nothing during
+        # the cycles: a full collection in a big process (an autotune after its designs) takes
+        # 25-40 ms, several samples. Collection resumes after the run.
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+    try:
+        backend.open()
+    except BaseException:
+        if paced:
+            gc.unfreeze()
+            if gc_enabled:
+                gc.enable()
+        raise
     try:
         if stop is not None:
+            stop.emergency_zero = getattr(backend, "emergency_zero", None)  # for a third signal
             stop.armed = True  # inside the try: an escalation always reaches the 0 V write below
         while k_next < n:
             if hardware:
@@ -317,6 +341,7 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
                 k, lateness = k_next, 0.0
                 y = float(backend.read_y())
             missed = k - k_next
+            guard.skipped(missed)
             r = float(ref[k])
             flags = 0
             late = missed > 0 or lateness > late_tol
@@ -348,6 +373,7 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
                 break
             backend.write_u(u)
             u_written = u
+            guard.commanded(u)
             done = now()
             event = getattr(state, "event", "")
             if event:
@@ -358,7 +384,9 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
             if late:
                 flags |= FLAG_LATE
                 late_total += 1
-                consecutive += 1
+                # Every instant a stall or a freeze (SIGSTOP, a swapped-out process) skipped is a
+                # cycle that did not run: a 1 s freeze is 100 late instants, not one late cycle.
+                consecutive += missed + (1 if lateness > late_tol else 0)
             else:
                 consecutive = 0
             record(rows, k * ts, r, y, u, start - t0, lateness * 1e3, (done - start) * 1e3, missed, flags)
@@ -366,8 +394,8 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
             k_next = k + 1
             if max_late and consecutive >= max_late:
                 ended = "late cycles"
-                reason = (f"{consecutive} consecutive late cycles (each started > {late_tol * 1e3:.3g} ms after its "
-                          "sample instant, or missed instants before it)")
+                reason = (f"{consecutive} consecutive late cycles (sample instants missed, or cycles that started "
+                          f"> {late_tol * 1e3:.3g} ms after their instant)")
                 events.append((k * ts, reason))
                 break
             if stop is not None and stop.reason:
@@ -403,6 +431,10 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
         except Exception as exc:  # noqa: BLE001
             reason += f"; closing the backend failed: {type(exc).__name__}: {exc}"
         record(rows, k_final * ts, r, y_final, u_final, t_end - t0, 0.0, 0.0, end_skipped, FLAG_SHUTDOWN)
+        if paced:
+            gc.unfreeze()
+            if gc_enabled:
+                gc.enable()
         log_error = None
         if log is not None:
             try:
@@ -422,22 +454,30 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
 
 
 def _write_zero(backend: Any) -> tuple[bool, str]:
-    """The final 0 V write, tried twice; (succeeded, text to add to the reason)."""
-    problems = []
-    for _ in range(2):
+    """The final 0 V write, tried twice, then from a fresh task where the backend has one; (succeeded, text to add
+    to the reason)."""
+    problems: list[str] = []
+    attempts = [backend.write_u, backend.write_u]
+    fresh = getattr(backend, "emergency_zero", None)
+    if fresh is not None:
+        attempts.append(lambda _v: fresh())  # a new task: the run's own may be what is broken
+    for i, write in enumerate(attempts):
         try:
-            backend.write_u(0.0)
-            return True, ""
+            write(0.0)
+            return True, ("" if i < 2 else "; the run's output task refused the final 0 V write (" +
+                          "; ".join(problems) + "); 0 V was written from a fresh task")
         except EmergencyStop:
             problems.append("interrupted by a signal")
         except Exception as exc:  # noqa: BLE001 - reported, and the backend is still closed
-            problems.append(f"{type(exc).__name__}: {exc}")
+            # The first line only: a driver's message runs over several lines, the reason is one.
+            text = str(exc).strip().splitlines()
+            problems.append(f"{type(exc).__name__}: {text[0] if text else ''}")
     return False, "; the final 0 V write failed (" + "; ".join(problems) + "): the output may still be driven"
 
 
 def run(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSettings,
         limits: SafetyLimits = SafetyLimits(), log_path=None, u0_v: float = 0.0, clock: Any = None,
-        closed_loop: bool = True) -> RunResult:
+        closed_loop: bool = True, model: Any = None) -> RunResult:
     """``run_loop`` with the stop signals turned into a clean stop, and the log written as it goes.
 
     The rows go to ``log_path + ".partial"`` during the run; at the end it is renamed over
@@ -462,6 +502,8 @@ def run(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSe
         Default: the backend's ``clock`` if it has one, else the wall clock.
     closed_loop : bool
         False for an open-loop schedule (see ``SafetyGuard``).
+    model : FopdtModel, optional
+        The plant the controller was designed for (``run_loop``'s follow check).
 
     Returns
     -------
@@ -475,7 +517,7 @@ def run(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSe
         log = LogStream(log_path) if log_path is not None else None
         try:
             return run_loop(controller, backend, reference_v, settings, limits, stop, u0_v, log, clock,
-                            closed_loop)
+                            closed_loop, model)
         except BaseException:
             # Only set-up errors get here (the loop itself always closes the log): no row was
             # written, so no partial file is worth keeping.

@@ -26,6 +26,9 @@ The rules, whatever the controller does:
 - SIGINT, SIGTERM, SIGHUP, SIGQUIT (and on Windows SIGBREAK, and closing the console window
   through a console control handler) request a stop, honoured at the end of the current
   cycle; a second signal during the run escalates (``EmergencyStop``: the cycle is abandoned);
+  a third ends the process, even while the loop is blocked inside a driver call (where no Python
+  signal handler can run): a watcher thread tries 0 V from a fresh task for up to
+  ``EMERGENCY_ZERO_S``, says on stderr that the output may still be driven, and exits;
 - whatever ended the run, the loop writes 0 V last (no slew limit on that write: stopping the
   motor must not wait) and the log is closed with the truth about that write.
 """
@@ -33,13 +36,18 @@ The rules, whatever the controller does:
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import threading
 from collections import deque
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
+
+from servotune.kernel.model import FopdtModel
+from servotune.runtime.follow import FollowCheck, FollowSettings
 
 # A command this far beyond any actuator range is a broken controller, not a strong one.
 CONTROLLER_OUTPUT_LIMIT_V = 1e6
@@ -52,6 +60,8 @@ CHATTER_SAMPLES = 50
 CHATTER_SWITCHES = 4
 # Weight of the newest command in the smoothed command level (about a 5-sample average).
 COMMAND_SMOOTHING = 0.2
+# The longest the third signal waits for a fresh-task 0 V write before it ends the process [s].
+EMERGENCY_ZERO_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -84,6 +94,9 @@ class SafetyLimits:
         reversed wiring.
     max_consecutive_late : int or None
         Late cycles in a row that end the run; None or 0 to never stop for lateness.
+    follow : FollowSettings
+        The bound of the model-based follow check (``servotune.runtime.follow``), used when the run
+        knows the plant's model.
     """
 
     u_min_v: float = -10.0
@@ -98,6 +111,7 @@ class SafetyLimits:
     noise_band_floor_v: float = 0.005
     wrong_sign_samples: int = 30
     max_consecutive_late: int | None = 5
+    follow: FollowSettings = FollowSettings()
 
     def __post_init__(self) -> None:
         for name in ("u_min_v", "u_max_v", "y_min_v", "y_max_v", "response_du_v", "noise_band_floor_v"):
@@ -199,8 +213,12 @@ class SafetyGuard:
         asking for more than it gets); an open-loop experiment may hold the clamp on purpose.
     """
 
-    def __init__(self, limits: SafetyLimits, sample_time_s: float, closed_loop: bool = True) -> None:
+    def __init__(self, limits: SafetyLimits, sample_time_s: float, closed_loop: bool = True,
+                 model: FopdtModel | None = None, u0_v: float = 0.0) -> None:
         self.limits = limits
+        # The first line: does the reading move as the model says it must (servotune.runtime.follow)?
+        self.follow = None if model is None else FollowCheck(
+            model, sample_time_s, max(abs(limits.u_min_v), abs(limits.u_max_v)), limits.follow, u0_v)
         self.closed_loop = closed_loop
         self._max_du = None if limits.slew_v_per_s is None else limits.slew_v_per_s * sample_time_s
         self.u_prev_v = 0.0  # the output is 0 V when the run starts
@@ -236,6 +254,10 @@ class SafetyGuard:
         """
         lim = self.limits
         u = self.u_prev_v
+        if self.follow is not None:
+            self.follow.observe(y_v)
+            if self.follow.tripped:
+                return self.follow.reason()
         # The command's level, smoothed: a controller's sample-to-sample jitter (derivative
         # action on a noisy or oscillating reading) is not a move the plant must answer.
         self._u_f = u if self._u_f is None else self._u_f + COMMAND_SMOOTHING * (u - self._u_f)
@@ -255,7 +277,12 @@ class SafetyGuard:
                 push = 0 if abs(e) <= self.band_v else (1 if e > 0 else -1)
             at_clamp = closed and push != 0 and (u <= lim.u_min_v if push < 0 else u >= lim.u_max_v)
             moved = self._u_f - self._u_a
-            pushing = abs(moved) > lim.response_du_v and (not closed or moved * push > 0)
+            # With a model, a command that moves while the reading stays put is the follow check's
+            # to judge, on the plant's dynamics: a motor still approaching a set-point (friction,
+            # a slow tail) reads "still" to a noise band while its controller's command creeps on.
+            # What is left to this line is the command held at the clamp.
+            pushing = (self.follow is None and abs(moved) > lim.response_du_v
+                       and (not closed or moved * push > 0))
             if at_clamp or pushing:
                 self._driving += 1
                 if self._driving >= lim.response_samples:
@@ -283,11 +310,26 @@ class SafetyGuard:
         # Of the other sign and still running away from zero over the whole window: a plant of
         # positive gain cannot do that under a one-signed command lasting many dead times.
         if s * y_v < -band and s * (y_v - y_old) < -2.0 * band and s * (y_v - y_mid) < -band:
+            if self.follow is not None and not (self.follow.last is not None and self.follow.last.reversed_inside()):
+                # The reading runs the other way, but not as the reversed plant would: a load that
+                # drives the motor against a braking command, or a drifting input. The follow check
+                # judges those on the dynamics; this line names only what the model calls reversed.
+                return None
             return ("wrong sign",
                     f"wrong sign: command {'positive' if s > 0 else 'negative'} for {self._sign_run} samples while "
                     f"the speed ran the other way ({y_old:.4g} V -> {y_v:.4g} V); check the motor and tacho "
                     "wiring polarity")
         return None
+
+    def commanded(self, u_v: float) -> None:
+        """The command just written (the follow check's history)."""
+        if self.follow is not None:
+            self.follow.commanded(u_v)
+
+    def skipped(self, samples: int) -> None:
+        """``samples`` instants went by unobserved under the command in force."""
+        if self.follow is not None and samples > 0:
+            self.follow.skip(samples, self.u_prev_v)
 
     def controller_fault(self, u_cmd: float) -> str | None:
         """Why a controller output cannot be used (NaN, inf, absurdly large), or None."""
@@ -346,6 +388,17 @@ def stop_signals() -> tuple:
     return tuple(getattr(signal, n) for n in names if hasattr(signal, n))
 
 
+STOP_SIGNAL_NUMBERS = frozenset(int(s) for s in stop_signals())
+
+
+def _attempt(write_zero) -> str:
+    try:
+        write_zero()
+    except Exception as exc:  # noqa: BLE001 - the process ends anyway; say what happened
+        return f"the fresh-task 0 V write failed ({type(exc).__name__}: {exc})"
+    return "0 V was written from a fresh task"
+
+
 class StopRequest:
     """Signal handling of a run; the loop polls ``reason`` once per cycle.
 
@@ -385,7 +438,58 @@ class StopRequest:
                     pass  # a signal this process may not handle
             if sys.platform == "win32":
                 self._install_console_handler()
+            else:
+                self._start_watcher()
         return self
+
+    # A hung driver call. Python runs a signal's handler in the main thread between bytecodes: while
+    # that thread is blocked inside a driver call, no handler runs, however many signals come. The
+    # C-level handler still writes each signal's number to the wakeup fd; a watcher thread counts
+    # them, and at the third it tries 0 V from a fresh task (``emergency_zero``, where the driver
+    # allows a second caller; at most ``EMERGENCY_ZERO_S``), says so on stderr and ends the process.
+    emergency_zero: Any = None  # set by the loop: the backend's fresh-task 0 V write, or None
+
+    def _start_watcher(self) -> None:
+        try:
+            read_fd, write_fd = os.pipe()
+            os.set_blocking(write_fd, False)
+            self._old_wakeup = signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+        except (OSError, ValueError):
+            return
+        self._pipe: tuple[int, int] | None = (read_fd, write_fd)
+        self._watcher = threading.Thread(target=self._watch, args=(read_fd,), name="servotune-stop-watch", daemon=True)
+        self._watcher.start()
+
+    def _watch(self, read_fd: int) -> None:
+        seen = 0
+        while True:
+            try:
+                data = os.read(read_fd, 64)
+            except OSError:
+                return
+            if not data:
+                return  # closed by __exit__
+            for signum in data:
+                if signum not in STOP_SIGNAL_NUMBERS:
+                    continue
+                seen += 1
+                if seen >= 3:
+                    self._end_process(signum)
+
+    def _end_process(self, signum: int) -> None:
+        zero = self.emergency_zero
+        said = "no fresh-task 0 V write was possible"
+        if zero is not None:
+            done: list = []
+            worker = threading.Thread(target=lambda: done.append(_attempt(zero)), daemon=True)
+            worker.start()
+            worker.join(EMERGENCY_ZERO_S)
+            said = done[0] if done else f"the fresh-task 0 V write did not return within {EMERGENCY_ZERO_S:g} s"
+        name = signal.Signals(signum).name
+        os.write(2, (f"error: third stop signal ({name}) while the loop was held up (a hung driver call?): ending "
+                     f"the process now; {said}; the output may still be driven: switch off the CE110 drive and run "
+                     "'servotune zero --backend daq'\n").encode())
+        os._exit(128 + signum)
 
     def _install_console_handler(self) -> None:
         """Windows: closing the console window, logging off or shutting down is no signal.
@@ -415,6 +519,12 @@ class StopRequest:
 
     def __exit__(self, *exc) -> None:
         self._done.set()
+        pipe = getattr(self, "_pipe", None)
+        if pipe is not None:
+            signal.set_wakeup_fd(self._old_wakeup)
+            for fd in reversed(pipe):  # the write end first: the watcher's read then ends
+                os.close(fd)
+            self._pipe = None
         for sig, old in self._saved.items():
             signal.signal(sig, old)
         self._saved.clear()

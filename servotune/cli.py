@@ -8,14 +8,31 @@ and exit status 2.
 
 from __future__ import annotations
 
-import argparse
-import importlib
-import os
 import sys
 
-from servotune import __version__
-from servotune.interrupts import Terminated, sigterm_raises, sigterm_received
-from servotune.kernel.errors import InputError
+
+def _interrupted_while_importing(kind, value, tb, _previous=sys.excepthook):  # noqa: ANN001 - excepthook signature
+    # A Ctrl-C while the script imports this module (before main() and its handlers run) would end
+    # in a traceback; say it as main() would. Anything else goes to the hook that was there.
+    if issubclass(kind, KeyboardInterrupt):
+        sys.stderr.write("error: interrupted\n")
+        sys.stderr.flush()
+        import os
+
+        os._exit(130)
+    _previous(kind, value, tb)
+
+
+sys.excepthook = _interrupted_while_importing
+
+import argparse  # noqa: E402 - after the hook: a Ctrl-C from here on is one line
+import importlib  # noqa: E402
+import os  # noqa: E402
+import signal  # noqa: E402
+
+from servotune import __version__  # noqa: E402
+from servotune.interrupts import interrupt_signal, received_signal, stop_signals_raise  # noqa: E402
+from servotune.kernel.errors import InputError  # noqa: E402
 
 # Order is the order of the pipeline, and of ``servotune --help``.
 COMMAND_MODULES = ("identify", "design", "simulate", "reproduce", "pipeline", "run", "experiment", "autotune",
@@ -47,15 +64,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_usage(sys.stderr)
-        sys.stderr.write(f"error: no command given; choose one of {', '.join(COMMAND_MODULES)} "
-                         "(see 'servotune --help')\n")
-        return 2
     try:
-        with sigterm_raises():  # SIGTERM unwinds like Ctrl-C: staging folders are removed
+        # SIGTERM, SIGHUP and SIGQUIT unwind like Ctrl-C (staging folders and locks are removed),
+        # from the first import of a command module on: a Ctrl-C there is no traceback either.
+        with stop_signals_raise():
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            if not getattr(args, "func", None):
+                parser.print_usage(sys.stderr)
+                sys.stderr.write(f"error: no command given; choose one of {', '.join(COMMAND_MODULES)} "
+                                 "(see 'servotune --help')\n")
+                return 2
             return int(args.func(args) or 0)
     except InputError as exc:
         # One line, whatever a file name or a cell held (a newline in a name would split it).
@@ -69,11 +88,14 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("error: out of memory; shorten the run or lower the sample rate\n")
         return 2
     except KeyboardInterrupt as exc:
-        if isinstance(exc, Terminated) or sigterm_received():
-            sys.stderr.write("error: terminated (SIGTERM)\n")
-            return 143
-        sys.stderr.write("error: interrupted\n")
-        return 130
+        return _interrupted(exc)
+    except ImportError as exc:
+        # A signal that lands while a C extension initialises (scipy, CasADi, imported when a
+        # stage first needs them) comes out as "ImportError: initialization failed".
+        cause = _interrupt_behind(exc)
+        if cause is None and received_signal() is None:
+            raise
+        return _interrupted(cause or KeyboardInterrupt())
     except BrokenPipeError:
         # Output piped into `head` and the like: not an error of ours, and no traceback.
         try:
@@ -86,3 +108,25 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         sys.stderr.write(f"error: {where}{exc.strerror or exc}\n")
         return 2
+
+
+def _interrupt_behind(exc: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt (or ``Terminated``) an exception was raised from, if any."""
+    seen = set()
+    link: BaseException | None = exc
+    while link is not None and id(link) not in seen:
+        if isinstance(link, KeyboardInterrupt):
+            return link
+        seen.add(id(link))
+        link = link.__cause__ or link.__context__
+    return None
+
+
+def _interrupted(exc: KeyboardInterrupt) -> int:
+    """The error line and exit status of a command stopped by a signal: 130 for Ctrl-C, else 128 + signal."""
+    signum = interrupt_signal(exc)
+    if signum != signal.SIGINT:
+        sys.stderr.write(f"error: terminated ({signal.Signals(signum).name})\n")
+        return 128 + signum
+    sys.stderr.write("error: interrupted\n")
+    return 130

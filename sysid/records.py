@@ -59,6 +59,8 @@ def file_format(path: str | os.PathLike) -> str:
         raise InputError(f"{path}: no such file")
     if path.is_dir():
         raise InputError(f"{path}: is a folder, not a record file")
+    if path.is_fifo() or path.is_socket():  # a FIFO would block the open until a writer came
+        raise InputError(f"{path}: is a pipe or a socket, not a file; give a file saved on disk")
     try:
         with path.open("rb") as fh:
             head = fh.read(520)
@@ -153,6 +155,16 @@ def read_step_record(path: str | os.PathLike, time: str | None = None, input: st
             raise InputError(f"{source}: {label[role]!r}, sample {int(bad[0])}: {v[bad[0]]} is not a finite number")
     units = {role: _text_unit(table.units[table.names.index(label[role])]) or _text_unit(label[role])
              for role in values}
+    # The time unit wherever the file states it (a TDMS channel's unit_string, a name's bracket).
+    t, t_unit = values["time"], units["time"]
+    stated = table.units[table.names.index(label["time"])]
+    if t_unit is not None and t_unit.quantity == "time":
+        if t_unit.factor != 1.0:
+            t = t * t_unit.factor
+            notes = [*notes, f"time column {label['time']!r} is in {t_unit.symbol}: converted to s"]
+    elif stated and _text_unit(stated) is not None:
+        raise InputError(f"{source}: the time column {label['time']!r} gives its unit as {stated!r}; accepted "
+                         "units are s, ms, us, min, h")
     y, y_unit = values["output"], None
     if units["output"] is not None and units["output"].quantity == "voltage":
         y = y * units["output"].factor
@@ -160,7 +172,7 @@ def read_step_record(path: str | os.PathLike, time: str | None = None, input: st
         y_unit = units["output"].symbol
     u_unit = "%" if units["input"] is not None and units["input"].quantity == "percent" else "V"
     guessed = tuple(role for role in values if any(f"{role} = column" in n for n in notes))
-    return checked_step_record(source, values["time"], values["input"], y, label, rpm_per_volt,
+    return checked_step_record(source, t, values["input"], y, label, rpm_per_volt,
                                False, notes, y_unit=y_unit, u_unit=u_unit, keep_units=keep_units, guessed=guessed)
 
 

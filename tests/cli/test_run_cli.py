@@ -165,7 +165,7 @@ def test_learning_rule_without_learn_is_refused(files, tmp_path, capsys):
     (["--seed", "-1"], "--seed must be in [0,"),
     (["--max-late", "-2"], "--max-late must be in [0,"),
     (["--slew", "-5"], "--slew must be in (0, inf]"),
-    (["--watchdog", "0.001"], "--watchdog must be 0 (off) or at least two samples"),
+    (["--watchdog", "0.001", "--backend", "daq"], "--watchdog must be 0 (off) or at least two samples"),
     (["--ao-range", "1", "5"], "--ao-range must contain 0 V"),
     (["--ai-range", "-20", "10"], "--ai-range MIN must be in [-10, 10]"),
     (["--pacing", "hardware"], "--pacing hardware needs the card"),
@@ -320,11 +320,12 @@ def test_run_on_the_card_is_hardware_timed_and_ends_at_zero(files, tmp_path, cap
     rig = card(noise_lsb=1)
     log = tmp_path / "r.csv"
     code, summary, err = _json_run(capsys, ["run", files["pidnn"], "--backend", "daq", "--duration", "0.6",
-                                           *STEADY, "-o", str(log), "--json"])
+                                           "--watchdog-line", "Dev1/port0/line0", *STEADY, "-o", str(log), "--json"])
     assert code == 0, err
     assert summary["pacing"] == "hardware" and summary["final_write_v"] == 0.0 and summary["safe_stop_ok"]
-    assert "watchdog armed" in summary["watchdog"] and summary["clamp_v"] == [-10.0, 10.0]
-    assert rig.ao == {"Dev1/ao0": 0.0}
+    assert "watchdog armed: Dev1/port0/line0" in summary["watchdog"] and summary["clamp_v"] == [-10.0, 10.0]
+    assert rig.ao == {"Dev1/ao0": 0.0} and rig.do == {"Dev1/port0/line0": False}  # the drive disabled after
+    assert ("write", "Dev1/port0/line0", True) in rig.journal  # enabled during the run
     data = read_log(log)
     # Every instant of the 0.6 s is either a cycle or a missed sample (a busy machine misses some).
     assert data["final_ok"] and summary["cycles"] + summary["missed_samples"] == 60 == data["t"].size + \
@@ -386,8 +387,8 @@ def test_experiment_on_the_card_respects_the_ao_range(files, tmp_path, capsys, c
 def test_software_pacing_on_the_card(files, tmp_path, capsys, card):
     rig = card()
     code, summary, err = _json_run(capsys, ["run", files["pidnn"], "--backend", "daq", "--pacing", "software",
-                                           "--watchdog", "0", "--duration", "0.3", "-o", str(tmp_path / "r.csv"),
-                                           "--json"])
+                                           "--watchdog", "0", "--duration", "0.3", "--max-late", "0",  # real clock
+                                           "-o", str(tmp_path / "r.csv"), "--json"])
     assert code == 0, err
     assert summary["pacing"] == "software" and summary["watchdog"] == "watchdog off" and rig.ao["Dev1/ao0"] == 0.0
     names = [c[0] for c in rig.interp.calls]
@@ -443,3 +444,30 @@ def test_run_command_1000_cycles_with_a_35_ms_stall_on_the_card(files, tmp_path,
     assert data["missed"][500] >= 3  # the row after the stalled write (a busy PC may add its own misses)
     assert np.diff(data["t_actual"]).min() >= 0.5 * 0.01
     assert data["final_u_v"] == 0.0 and data["final_ok"] and rig.ao["Dev1/ao0"] == 0.0
+
+
+def test_a_sigstop_freeze_counts_every_sample_it_missed(files, tmp_path):
+    """Issue 21: frozen by SIGSTOP for 1 s, a paced run missed about 100 instants; they used to count as
+    one late cycle (exit 0 with --max-late 3). Each skipped instant counts: the run ends 'late cycles'
+    (--max-late 40 here, so that this busy machine's own jitter cannot end it first)."""
+    log = tmp_path / "r.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "servotune", "run", files["pidnn"], "--backend", "sim",
+                             "--realtime", "--duration", "6", "--max-late", "40", "-o", str(log), "--json"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "designed for" in proc.stderr.readline()  # printed just before the loop starts
+        time.sleep(0.8)
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGCONT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, err
+    summary = json.loads(out)
+    assert summary["ended"] == "late cycles" and summary["missed_samples"] >= 80, summary["reason"]
+    assert summary["final_write_v"] == 0.0
+    data = read_log(log)
+    assert data["missed"].max() >= 80 and data["final_ok"]  # the freeze is one row's skipped instants
+    assert summary["cycles"] < 300  # it ended at the freeze (0.8 s in), not at the end of the 6 s
