@@ -162,7 +162,7 @@ def read_step_record(path: str | os.PathLike, time: str | None = None, input: st
         if t_unit.factor != 1.0:
             t = t * t_unit.factor
             notes = [*notes, f"time column {label['time']!r} is in {t_unit.symbol}: converted to s"]
-    elif stated and _text_unit(stated) is not None:
+    elif stated.strip():  # the file states a unit, and it is none of time's
         raise InputError(f"{source}: the time column {label['time']!r} gives its unit as {stated!r}; accepted "
                          "units are s, ms, us, min, h")
     y, y_unit = values["output"], None

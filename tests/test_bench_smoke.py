@@ -31,6 +31,7 @@ RUNS = {
     "learning_bound": (["--quick", "--starts", "2", "--boxes", "guard", "--learned-reps", "1"], "frozen", 3600, True),
     "autotune": (["--quick"], "K", 1800, True),
     "motor": (["--seeds", "1"], "dead band error", 600, True),
+    "follow_check": (["--quick"], "fault-free runs", 1200, True),
     "envelope": (["--nominal", "--random-steps", "2"], "pipeline time: baseline", 1800, True),
 }
 

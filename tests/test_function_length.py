@@ -30,6 +30,7 @@ EXCEPTIONS = {
     ("sysid/identify.py", "identify"): MERGED,
     ("sysid/matload.py", "read_mat_table"): DEFERRED,
     ("servotune/kernel/simulate.py", "simulate_closed_loop"): LONG_DOC,
+    ("sysid/columns.py", "resolve_columns"): LONG_DOC,
     # Grown past the limit by the work merged in parallel in 0.2.0 (issues 20-22); they join the refactor.
     ("servotune/commands/run.py", "handle"): MERGED,
     ("sysid/csvload.py", "parse_step_csv"): MERGED,

@@ -42,7 +42,8 @@ EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
         "servotune.kernel.scenarios", "servotune.kernel.simulate", "servotune.runtime.experiment",
         "servotune.runtime.loop", "servotune.runtime.safety", "servotune.sysid.closed_loop",
         "servotune.sysid.identify", "signal"})),
-    "servotune.autotune_report": (APP, frozenset({"numpy", "servotune.kernel.jsonfile", "servotune.plots.style"})),
+    "servotune.autotune_report": (APP, frozenset({"servotune.autotune", "numpy", "servotune.kernel.jsonfile",
+                                                  "servotune.plots.style"})),
     "servotune.pipeline": (APP, frozenset({
         "servotune.design.export_mat", "servotune.design.metrics", "servotune.design.optimise",
         "servotune.design.reproduce", "servotune.kernel.controller_file", "servotune.kernel.errors",
@@ -61,7 +62,8 @@ EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
                                              "servotune.runtime.log", "servotune.sysid.csvload",
                                              "servotune.sysid.records"})),
     "servotune.commands.autotune": (COMMAND, frozenset({
-        "servotune.autotune", "servotune.autotune_report", "servotune.commands.loop_options",
+        "servotune.interrupts", "servotune.outputs", "servotune.autotune", "servotune.autotune_report",
+        "servotune.commands.loop_options",
         "servotune.kernel.errors", "servotune.kernel.jsonfile", "servotune.kernel.model_file",
         "servotune.runtime.backends", "servotune.runtime.timing"})),
     "servotune.commands.design": (COMMAND, frozenset({"servotune.design.envelope", "servotune.design.on_rig",
@@ -133,6 +135,8 @@ EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
     "servotune.commands.motor": (COMMAND, frozenset({"dataclasses", "servotune.kernel.errors",
     "servotune.kernel.model_file", "servotune.kernel.motor", "servotune.outputs"})),
     "servotune.commands.rig_options": (COMMAND, frozenset({"servotune.kernel.errors"})),
+    # The excepthook for a Ctrl-C before the imports: it runs before the module's own.
+    "servotune.cli": (PLATFORM, frozenset({"os"})),
 }
 
 # Cycles through imports inside functions (there is none through top-level imports alone).

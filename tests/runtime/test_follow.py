@@ -120,6 +120,10 @@ def _fault_free(seed, plant="fopdt"):
     noise = float(rng.uniform(0.0, 3.0))
     if plant == "fopdt":
         backend = SimBackend(_box_plant(rng), TS, load_v=load, noise_rpm=noise, seed=seed)
+    elif plant == "physical":  # issue 20's physical CE110, a seeded random one (friction 0-0.4 V, ripple, lag)
+        from servotune.kernel.motor import random_motor
+
+        backend = SimBackend(random_motor(seed), TS, load_v=load, noise_rpm=noise, seed=seed)
     else:  # the motor issue's ranges: Coulomb 0-0.4 V, static 1-1.3 times it, a lag of 0-30 ms
         coulomb = float(rng.uniform(0.0, 0.4))
         backend = FrictionMotor(_box_plant(rng), TS, friction_v=coulomb, static_v=coulomb * rng.uniform(1.0, 1.3),
@@ -128,14 +132,14 @@ def _fault_free(seed, plant="fopdt"):
     return run(PidnnController.from_pid(*KUHN_GAINS), backend, reference, LoopSettings(TS), model=PAPER_MODEL)
 
 
-@pytest.mark.parametrize("plant", ["fopdt", "friction"])
+@pytest.mark.parametrize("plant", ["fopdt", "friction", "physical"])
 def test_no_false_trip_fast_subset(plant):
     endings = [_fault_free(seed, plant) for seed in range(6)]
     assert [r.ended for r in endings] == ["completed"] * 6, [r.reason for r in endings if r.ended != "completed"]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("plant", ["fopdt", "friction"])
+@pytest.mark.parametrize("plant", ["fopdt", "friction", "physical"])
 def test_no_false_trip_in_200_fault_free_runs_over_the_robust_box(plant):
     bad = [(seed, r.reason) for seed in range(1000, 1200) if (r := _fault_free(seed, plant)).ended != "completed"]
     assert not bad, bad
