@@ -124,7 +124,9 @@ nb_execution_show_tb = True
 nb_merge_streams = True
 
 exclude_patterns = ["_build", "Thumbs.db", ".DS_Store", "**.ipynb_checkpoints", "README.md",
-                    "apigen.py", "measurements.py", "conf.py", "measurements/*"]
+                    "apigen.py", "measurements.py", "conf.py", "measurements/*",
+                    # scripts the guide pages run by hand (their records), not notebooks
+                    "guide/*.py"]
 # Only the numbered notebooks are pages; nothing else in notebooks/ is a source.
 include_patterns = ["**"]
 
