@@ -544,9 +544,24 @@ def _interrupt_signal(exc: KeyboardInterrupt) -> int:
 
 def _design(designer: Designer, model: FopdtModel, box: ModelBox, robust: bool, settings: AutotuneSettings,
             progress: Progress, stage: str) -> Design:
+    import signal
+
+    from servotune.interrupts import Terminated, received_signal
+
     t0 = time.perf_counter()
-    ctrl, data = designer(model, box, robust, settings, progress)
-    predicted = predicted_metrics(ctrl, box, settings)
+    try:
+        ctrl, data = designer(model, box, robust, settings, progress)
+        predicted = predicted_metrics(ctrl, box, settings)
+    except KeyboardInterrupt:
+        raise
+    except Exception as exc:
+        # A stop signal that lands inside a C extension (scipy's LP, CasADi, their first import)
+        # can surface as another exception; it is still the signal that stopped the design.
+        signum = received_signal()
+        if signum is None:
+            raise
+        raise (KeyboardInterrupt() if signum == int(signal.SIGINT)
+               else Terminated(signal.Signals(signum).name, signum)) from exc
     data = {**data, "autotune": {"stage": stage, "box": box.to_dict(), "predicted": predicted}}
     return Design(ctrl, data, stage, model, box, predicted, time.perf_counter() - t0)
 
