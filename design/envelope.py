@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from servotune.design.metrics import BAND_FRACTION, STEADY_FRACTION, _settled_from
 from servotune.design.zoh_limit import zoh_settling_limit
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
@@ -40,8 +41,6 @@ from servotune.kernel.simulate import simulate_closed_loop
 ENVELOPE_SCHEMA = 1
 HEADROOM_FRACTION = 0.10  # of the actuator range kept free at the top speed under the largest load
 STEP_MIN_RPM = 10.0
-BAND_FRACTION = 0.02
-STEADY_FRACTION = 0.10
 # Log-spaced step sizes the check always runs (RPM), cut to the envelope; the top itself is added.
 STEP_SIZES_RPM = (10.0, 20.0, 50.0, 100.0, 200.0, 400.0, 800.0, 1200.0, 1600.0)
 SEGMENT_S = 4.0  # each step is watched this long: the slow corners settle well inside it
@@ -199,8 +198,8 @@ def parse_envelope(text: str) -> dict:
         if len(bits) != 2:
             raise InputError(f"--envelope: {what} must be MIN:MAX, got {s!r}")
         vals: list[float | None] = []
-        for b in bits:
-            if allow_auto and b.strip() == "auto" and b is bits[1]:
+        for i, b in enumerate(bits):
+            if allow_auto and i == 1 and b.strip() == "auto":
                 vals.append(None)
                 continue
             try:
@@ -446,11 +445,8 @@ def _judge_one(i: int, step: EnvelopeStep, t: np.ndarray, y_v: np.ndarray, model
     size_v = abs(to_v - from_v)
     direction = math.copysign(1.0, to_v - from_v)
     overshoot = max(0.0, float(np.max(direction * (y_v - to_v)))) / size_v * 100.0
-    inside = np.abs(y_v - to_v) <= BAND_FRACTION * size_v
-    settle = None
-    if inside[-1]:
-        outside = np.flatnonzero(~inside)
-        settle = float(round(t[0 if outside.size == 0 else outside[-1] + 1], 12))
+    # The definitions of servotune.design.metrics: the ±2 % band held to the end, the last 10 % mean.
+    settle = _settled_from(t, np.abs(y_v - to_v) <= BAND_FRACTION * size_v, float(t[0]))
     n_tail = max(1, int(math.ceil(STEADY_FRACTION * t.size)))
     sse = float(np.mean(to_v - y_v[-n_tail:]) * RPM_PER_VOLT)
     limit = held_input_limit_s(model, step.from_rpm, step.to_rpm, sample_time_s, u_min_v, u_max_v)

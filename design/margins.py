@@ -58,17 +58,15 @@ def controller_polynomials(controller) -> tuple[np.ndarray, np.ndarray]:
     Parameters
     ----------
     controller : PidController or PidnnController
-        Other wrappers are unwrapped through their ``base`` or ``controller`` attribute.
+        A dead-band compensation (``servotune.runtime.compensation``) is unwrapped through its
+        ``inner`` controller: the compensation acts near zero command only.
 
     Returns
     -------
     (ndarray, ndarray)
         Numerator and denominator coefficients of z⁰, z⁻¹, ….
     """
-    c = controller
-    for attr in ("base", "controller", "inner"):
-        if not isinstance(c, (PidController, PidnnController)) and hasattr(c, attr):
-            c = getattr(c, attr)
+    c = getattr(controller, "inner", controller)
     ts = c.sample_time_s
     if isinstance(c, PidController):
         kp, ki, kd = c.kp, c.ki_per_s, c.kd_s

@@ -46,9 +46,6 @@ class DesignLoop:
         Actuator range [V].
     load_v : float or None
         Input-referred load step of the ``load`` scenario [V]; None: the scenarios' default.
-    envelope : Envelope or None
-        The operating envelope the controller file's check covers
-        (:mod:`servotune.design.envelope`); None: no envelope check.
     anti_windup : {"conditional", "clamp", "back-calculation", "none"}
         The PID's anti-windup scheme (``servotune.kernel.pid``), written into the file and used by
         its simulated metrics.
@@ -59,7 +56,6 @@ class DesignLoop:
     u_max_v: float = 10.0
     load_v: float | None = None
     anti_windup: str = "conditional"
-    envelope: Envelope | None = None
 
 
 def _check_controller(controller: str | None) -> None:
@@ -477,8 +473,8 @@ def _file(ctrl: Controller, method: str, model: FopdtModel, form: str, extra: di
         ctrl = replace(cast(Any, ctrl), anti_windup=loop.anti_windup)
         extra["anti_windup_note"] = _ANTI_WINDUP_NOTES[loop.anti_windup]
     extra["metrics"] = simulated_metrics(ctrl, model, u_min_v=loop.u_min_v, u_max_v=loop.u_max_v, load_v=loop.load_v)
-    extra.update(robustness_summary(ctrl, model, loop.envelope if "envelope" not in extra else
-                                    Envelope.from_dict(extra["envelope"])))
+    extra.update(robustness_summary(ctrl, model, Envelope.from_dict(extra["envelope"]) if "envelope" in extra
+                                    else None))
     return controller_to_dict(ctrl, method, model, form, **extra)
 
 
@@ -511,9 +507,7 @@ def robustness_summary(ctrl: Controller, model: FopdtModel, envelope: Envelope |
     except (TypeError, ValueError) as exc:
         out["margins"] = {"not_computed": str(exc)}  # a kind with no small-signal form, or a huge delay
     if envelope is not None:
-        check = check_envelope(ctrl, model, envelope)
-        out["envelope_check"] = {"envelope": envelope.to_dict(), "ok": check.ok, "worst": check.worst(),
-                                 "by_size": check.by_size()}
+        out["envelope_check"] = check_envelope(ctrl, model, envelope).to_dict()
     return out
 
 

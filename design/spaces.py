@@ -137,8 +137,8 @@ def envelope_starts(model: FopdtModel, sample_time_s: float, limits: tuple) -> n
     the actuator range (so the I path holds the top speed whatever the set-point weight) and a
     few set-point weights b on P and c on D. Small steps decide b and c; the back-calculation
     anti-windup lets the I path be this wide without winding up on the large steps."""
-    g = amigo_pid(model)
-    kp, ki, kd = g.kp, g.kp * g.ki, g.kp * g.kd  # ideal form -> parallel
+    g = amigo_pid(model).to_parallel()
+    kp, ki, kd = g.kp, g.ki, g.kd
     span = limits[3] - limits[2]
     b, c = (np.array(v) for v in zip(*[(b, c) for b in (0.3, 0.5, 0.7) for c in (0.0, 0.05)]))
     one = np.ones(b.size)

@@ -94,9 +94,8 @@ def test_the_check_measures_the_p_controllers_steady_state_error_as_the_closed_f
     res = simulate_steps(ctrl, model, [(0.0, 200.0), (0.0, 20.0)])
     for r, to in zip(res, (200.0, 20.0)):
         assert r.steady_state_error_rpm == pytest.approx(to / (1.0 + kp * model.gain), rel=1e-6)
-        allowed = 0.005 * to + 1.0
-        assert r.sse_allowed_rpm == pytest.approx(allowed) and r.ok_sse is (r.steady_state_error_rpm <= allowed)
-        assert not r.ok  # 40 RPM / 4 RPM off: never inside ±2 %
+        assert r.sse_allowed_rpm == pytest.approx(0.005 * to + 1.0)
+        assert not r.ok_sse and not r.ok  # 40 RPM / 4 RPM off (allowed 2 / 1.1): never inside ±2 % either
         assert r.settling_time_s is None
 
 
