@@ -13,14 +13,14 @@ and a load segment's |sse| / 0.45 RPM; ≤ 1 exactly when every target is met.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from servotune.design.windows import WindowSpec, can_rest
 from servotune.kernel.model import RPM_PER_VOLT
-from servotune.kernel.pid import PidState, pid_law, pid_start
+from servotune.kernel.pid import PidState, pid_law, pid_start, setpoint_filter
 from servotune.kernel.pidnn import integral_need, pidnn_forward, rest_nets, state_before
 from servotune.kernel.plant import delayed_inputs, fopdt_next
 from servotune.kernel.saturation import clip
@@ -28,6 +28,13 @@ from servotune.kernel.saturation import clip
 # The judgement's aim for the steady-state error of a load segment (servotune.design.metrics: mean of r − y
 # over the last 10 % of the segment), a little under the 0.5 RPM target.
 SSE_AIM_V = 0.45 / RPM_PER_VOLT
+
+
+# Up to this many candidates one loop over all windows beats a loop per window (CMA-ES's
+# generations, the polish); above it the arrays are long enough that numpy's per-call cost no
+# longer dominates, and the per-window loop is faster (measured: 64 candidates 6.7× faster fused,
+# 2000 candidates 2.3× slower).
+FUSED_MAX_CANDIDATES = 256
 
 
 def _tracking(limits: tuple) -> tuple | None:
@@ -74,11 +81,21 @@ def pidnn_batch(weights: np.ndarray, win: WindowSpec, limits: tuple, n_samples: 
 
 
 def pid_batch(gains: np.ndarray, win: WindowSpec, limits: tuple, sample_time_s: float,
-               n_samples: int | None = None):
-    """y, u of the 2-DOF PID (b, c = 0, conditional integration): the kernel's ``pid_law`` over gains."""
-    _, _, u_min, u_max = limits
+              n_samples: int | None = None):
+    """y, u of the 2-DOF PID: the kernel's ``pid_law`` over gains.
+
+    Rows of ``gains`` are (Kp, Ki, Kd, b): c = 0 and conditional integration (the comparison
+    family); or (Kp, Ki, Kd, b, c, Kt, Tf, a): back-calculation at Kt [1/s] behind the lead-lag
+    set-point filter (Tf [s], a) (the envelope family, :data:`servotune.design.search.PID_BC_SPACE`).
+    """
+    _, _, u_min, u_max = limits[:4]
     g = np.asarray(gains, dtype=float)
     kp, ki, kd, b = g[:, 0], g[:, 1], g[:, 2], g[:, 3]
+    back = g.shape[1] >= 6
+    c, kt = (g[:, 4], g[:, 5]) if back else (0.0, 0.0)
+    filtered = g.shape[1] >= 8
+    lag = np.full(g.shape[0], win.event.r0_v)
+    scheme = "back-calculation" if back else "conditional"
     ev = win.event
     n = win.n_samples if n_samples is None else n_samples
     plant = win.plant
@@ -86,7 +103,7 @@ def pid_batch(gains: np.ndarray, win: WindowSpec, limits: tuple, sample_time_s: 
     u_in0 = ev.r0_v / win.gain
     u0 = u_in0 - ev.load0_v
     r0 = np.full(n_cand, ev.r0_v)
-    state = pid_start(kp, ki, b, 0.0, sample_time_s, u_min, u_max, "conditional", r0, r0, u0)
+    state = pid_start(kp, ki, b, c, sample_time_s, u_min, u_max, scheme, r0, r0, u0)
     # The integral's clamp may leave it short of the rest command: such a start is no steady state.
     feasible = np.abs(u0 - kp * (b - 1.0) * ev.r0_v - state.integral_v) < 1e-9
     y = np.full(n_cand, ev.r0_v)
@@ -95,12 +112,87 @@ def pid_batch(gains: np.ndarray, win: WindowSpec, limits: tuple, sample_time_s: 
     u_out = np.empty((n_cand, n))
     for k in range(n):
         y_out[:, k] = y
-        u, *parts = pid_law(kp, ki, kd, b, 0.0, sample_time_s, 0.0, u_min, u_max, "conditional", state, ev.r1_v, y)
+        r = ev.r1_v
+        if filtered:
+            lag, r = setpoint_filter(g[:, 6], g[:, 7], sample_time_s, lag, r)
+        u, *parts = pid_law(kp, ki, kd, b, c, sample_time_s, 0.0, u_min, u_max, scheme, state, r, y,
+                            tracking_gain_per_s=kt)
         state = PidState(*parts)
         u_out[:, k] = u
         hist = hist[1:] + [u + ev.load1_v]
         y = fopdt_next(plant.a, plant.b_new, plant.b_old, y, *delayed_inputs(hist, plant.delay_samples))
     return y_out, u_out, feasible
+
+
+def pid_batch_many(gains: np.ndarray, windows: Sequence[WindowSpec], limits: tuple, sample_time_s: float,
+                   chunk_rows: int = 200_000) -> list:
+    """:func:`pid_batch` over many windows at once: the (window, candidate) pairs are the rows of
+    one loop of max(n_samples) steps, each row with its own plant, delay and step (the per-step
+    cost of numpy is the call, not the row: one loop instead of one per window).
+
+    Returns, per window, (y, None, feasible) as :func:`pid_batch` does (without u).
+    """
+    _, _, u_min, u_max = limits[:4]
+    g = np.asarray(gains, dtype=float)
+    n_cand, n_win = g.shape[0], len(windows)
+    # Rows grouped by the plant's whole-sample delay, so each group reads its delayed inputs as a
+    # slice of the ring buffer (a gather per sample costs more than the loop it saves).
+    order = sorted(range(n_win), key=lambda j: windows[j].plant.delay_samples)
+    if order != list(range(n_win)):
+        done = pid_batch_many(g, [windows[j] for j in order], limits, sample_time_s, chunk_rows)
+        back_to = {j: i for i, j in enumerate(order)}
+        return [done[back_to[j]] for j in range(n_win)]
+    per_chunk = max(1, chunk_rows // max(1, n_win))
+    if n_cand > per_chunk:  # bounded memory: y is (rows, samples)
+        parts = [pid_batch_many(g[i:i + per_chunk], windows, limits, sample_time_s, chunk_rows)
+                 for i in range(0, n_cand, per_chunk)]
+        return [(np.vstack([p[j][0] for p in parts]), None, np.concatenate([p[j][2] for p in parts]))
+                for j in range(n_win)]
+    col = lambda k: np.tile(g[:, k], n_win)  # noqa: E731 (row = window-major, candidate-minor)
+    per_win = lambda f: np.repeat(np.array([f(w) for w in windows], dtype=float), n_cand)  # noqa: E731
+    kp, ki, kd, b = col(0), col(1), col(2), col(3)
+    back = g.shape[1] >= 6
+    c, kt = (col(4), col(5)) if back else (0.0, 0.0)
+    filtered = g.shape[1] >= 8
+    tf, lead = (col(6), col(7)) if filtered else (0.0, 1.0)
+    scheme = "back-calculation" if back else "conditional"
+    a, b_new, b_old = (per_win(lambda w, k=k: getattr(w.plant, k)) for k in ("a", "b_new", "b_old"))
+    d = per_win(lambda w: w.plant.delay_samples).astype(int)
+    r0, r1 = per_win(lambda w: w.event.r0_v), per_win(lambda w: w.event.r1_v)
+    load0, load1 = per_win(lambda w: w.event.load0_v), per_win(lambda w: w.event.load1_v)
+    u_in0 = r0 / per_win(lambda w: w.gain)
+    u0 = u_in0 - load0
+    state = pid_start(kp, ki, b, c, sample_time_s, u_min, u_max, scheme, r0, r0, u0)
+    feasible = np.abs(u0 - kp * (b - 1.0) * r0 - state.integral_v) < 1e-9
+    n = max(w.n_samples for w in windows)
+    h = int(d.max()) + 2
+    groups = [(int(dv), slice(int(np.searchsorted(d, dv)), int(np.searchsorted(d, dv, side="right"))))
+              for dv in np.unique(d)]
+    buf = np.tile(u_in0, (h, 1))  # ring buffer of the plant's inputs; the newest at ``head``
+    head = 0
+    y = r0.copy()
+    lag = r0.copy()
+    y_out = np.empty((r0.size, n))
+    for k in range(n):
+        y_out[:, k] = y
+        r = r1
+        if filtered:
+            lag, r = setpoint_filter(tf, lead, sample_time_s, lag, r1)
+        u, *parts = pid_law(kp, ki, kd, b, c, sample_time_s, 0.0, u_min, u_max, scheme, state, r, y,
+                            tracking_gain_per_s=kt)
+        state = PidState(*parts)
+        head = (head + 1) % h
+        buf[head] = u + load1
+        y_next = np.empty_like(y)
+        for dv, sl in groups:
+            y_next[sl] = fopdt_next(a[sl], b_new[sl], b_old[sl], y[sl], buf[(head - dv) % h, sl],
+                                    buf[(head - dv - 1) % h, sl])
+        y = y_next
+    out = []
+    for j, w in enumerate(windows):
+        sl = slice(j * n_cand, (j + 1) * n_cand)
+        out.append((y_out[sl, :w.n_samples], None, feasible[sl]))
+    return out
 
 
 def window_score(y: np.ndarray, feasible: np.ndarray, win: WindowSpec,
@@ -149,19 +241,22 @@ class Judged:
 
 
 def judge(batch: Callable, candidates: np.ndarray, windows, holds: tuple, limits: tuple,
-          sample_time_s: float = 0.01, sse_all: bool = False) -> Judged:
+          sample_time_s: float = 0.01, sse_all: bool = False, many: Callable | None = None) -> Judged:
     """The exact-loop judgement of ``candidates`` on ``windows`` (hard saturations everywhere).
 
     A window's sse run (``sse_samples`` > 0) is long, so it is done only for candidates whose
     margin is already < 1.5 (``sse_all``: for every candidate); the others are out of the running.
+    ``many`` (candidates, windows) -> per window what ``batch`` gives, all windows in one loop
+    (:func:`pid_batch_many`); None: ``batch`` window by window.
     """
+    fused = many(candidates, list(windows)) if many is not None and len(candidates) <= FUSED_MAX_CANDIDATES else None
     n = candidates.shape[0]
     per = np.zeros((n, len(windows)))
     settle = np.zeros((n, len(windows)))
     other = np.zeros((n, len(windows)))
     itae = np.zeros(n)
     for j, win in enumerate(windows):
-        y, _, feasible = batch(candidates, win)
+        y, _, feasible = fused[j] if fused is not None else batch(candidates, win)
         excess = np.abs(win.event.r1_v - y) / (win.scale_v * win.band)
         start = win.target_k if win.target_k is not None else y.shape[1] - 1
         v = np.max(excess[:, min(start, y.shape[1] - 1):], axis=1)

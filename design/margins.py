@@ -249,10 +249,53 @@ def pidnn_ms(weights: np.ndarray, models: Sequence[FopdtModel], sample_time_s: f
         max over models and the grid of 1/|1 + L|; inf where 1 + L reaches 0.
     """
     w = np.asarray(weights, dtype=float)
-    p, i, d = (x[:, None] for x in pidnn_pid_terms(w.T, u_scale_v, y_scale_v))
+    p, i, d = pidnn_pid_terms(w.T, u_scale_v, y_scale_v)
+    return terms_ms(p, i, d, models, sample_time_s, n)
+
+
+def pid_ms(gains: np.ndarray, models: Sequence[FopdtModel], sample_time_s: float,
+           n: int = MS_JUDGE_POINTS) -> np.ndarray:
+    """:func:`pidnn_ms` for PID candidates: rows (Kp, Ki [1/s], Kd [s], ...) of the kernel's PID law.
+
+    Its feedback is C = Kp + Ki·Ts/(1 − z⁻¹) + (Kd/Ts)·(1 − z⁻¹) (the integral includes this
+    sample's error); set-point weights and filters do not enter the loop.
+
+    Parameters
+    ----------
+    gains : ndarray, shape (n_candidates, >= 3)
+    models : sequence of FopdtModel
+    sample_time_s : float
+    n : int
+        Grid points.
+
+    Returns
+    -------
+    ndarray, shape (n_candidates,)
+    """
+    g = np.asarray(gains, dtype=float)
+    return terms_ms(g[:, 0], g[:, 1] * sample_time_s, g[:, 2] / sample_time_s, models, sample_time_s, n)
+
+
+def terms_ms(p: np.ndarray, i: np.ndarray, d: np.ndarray, models: Sequence[FopdtModel], sample_time_s: float,
+             n: int = MS_JUDGE_POINTS) -> np.ndarray:
+    """The largest sensitivity peak over ``models`` of C = p + i/(1 − z⁻¹) + d·(1 − z⁻¹) per candidate.
+
+    Parameters
+    ----------
+    p, i, d : ndarray, shape (n_candidates,)
+    models : sequence of FopdtModel
+    sample_time_s : float
+    n : int
+        Grid points.
+
+    Returns
+    -------
+    ndarray, shape (n_candidates,)
+    """
+    p, i, d = (np.asarray(x, dtype=float)[:, None] for x in (p, i, d))
     omega = frequency_grid(sample_time_s, n)
     cos_w, sin_w = np.cos(omega * sample_time_s), np.sin(omega * sample_time_s)
-    out = np.zeros(w.shape[0])
+    out = np.zeros(p.shape[0])
     for m in models:
         g = plant_response(m, sample_time_s, omega)
         re, im = return_difference(p, i, d, g.real, g.imag, cos_w, sin_w)

@@ -207,16 +207,68 @@ class PidnnOptOptions:
         -------
         PidnnOptOptions
         """
-        from servotune.design.reverse_acting import mirrored_interval, mirrored_model
+        return _mirrored_set(self)
 
-        ci = None if self.ci95 is None else {k: (mirrored_interval(v) if k == "K" else v)
-                                             for k, v in self.ci95.items()}
-        ms = None if self.model_set is None else tuple(mirrored_model(m) for m in self.model_set)
-        return replace(self, ci95=ci, model_set=ms)
+
+def _mirrored_set(options: Any) -> Any:
+    """``options`` (with ``ci95`` and ``model_set``) for the mirrored plant: K's interval and the set mirrored."""
+    from servotune.design.reverse_acting import mirrored_interval, mirrored_model
+
+    ci = None if options.ci95 is None else {k: (mirrored_interval(v) if k == "K" else v)
+                                            for k, v in options.ci95.items()}
+    ms = None if options.model_set is None else tuple(mirrored_model(m) for m in options.model_set)
+    return replace(options, ci95=ci, model_set=ms)
+
+
+# The 2-DOF PID's search without the paper-grid level descent: for an envelope design the descent
+# finds no lower level (bench/envelope.py --level-descent shows why) and costs a third of the time.
+PID_ENVELOPE_STAGES = ("presearch", "cma", "polish")
+# Its pre-search: the CMA-ES starts from the best of these (bench/envelope.py's figures with it).
+PID_ENVELOPE_CANDIDATES = 4000
+
+
+@dataclass(frozen=True)
+class PidOptOptions:
+    """The 2-DOF PID with optimised gains (``pid-opt``; ``servotune.design.optimise.optimise_pid``).
+
+    Attributes
+    ----------
+    robust : bool
+        Optimise the worst case over a model set (``model_set``, else the default grid or ``ci95``).
+    ci95 : mapping or None
+        With ``robust`` and no ``model_set``: the model file's 95 % intervals of K, T, L.
+    model_set : tuple of FopdtModel or None
+        The models of the worst case (the nominal model is added when missing).
+    settings : SearchSettings or None
+        Budgets and stages of the search; None: the defaults (with an envelope,
+        ``PID_ENVELOPE_STAGES``).
+    envelope : Envelope or None
+        Hold this operating envelope: the back-calculation PID with set-point weights b, c and
+        tracking gain Kt searched; None: the paper's scenarios, conditional integration, c = 0.
+    """
+
+    robust: bool = False
+    ci95: Mapping[str, Sequence[float]] | None = None
+    model_set: tuple[FopdtModel, ...] | None = None
+    settings: SearchSettings | None = None
+    envelope: Envelope | None = None
+
+    def __post_init__(self) -> None:
+        if self.model_set is not None:
+            object.__setattr__(self, "model_set", tuple(self.model_set))
+
+    def mirrored(self) -> PidOptOptions:
+        """The options for the mirrored plant of a reverse-acting design (as :class:`PidnnOptOptions`).
+
+        Returns
+        -------
+        PidOptOptions
+        """
+        return _mirrored_set(self)
 
 
 # The options of some method of the registry (each method names its own class).
-MethodOptions = NoOptions | RuleOptions | PidnnOptOptions
+MethodOptions = NoOptions | RuleOptions | PidnnOptOptions | PidOptOptions
 
 
 @dataclass(frozen=True)
@@ -348,6 +400,26 @@ def _build_pidnn_opt(model: FopdtModel, loop: DesignLoop, options: PidnnOptOptio
     return Designed(result.controller, "parallel", extra)
 
 
+def _build_pid_opt(model: FopdtModel, loop: DesignLoop, options: PidOptOptions, progress: Progress) -> Designed:
+    from servotune.design.optimise import optimise_pid
+    from servotune.design.search import SearchSettings
+    from servotune.kernel.scenarios import DEFAULT_LOAD_V
+
+    settings = options.settings or SearchSettings()
+    if options.envelope is not None:
+        settings = replace(settings, stages=settings.stages or PID_ENVELOPE_STAGES,
+                           candidates=settings.candidates or PID_ENVELOPE_CANDIDATES)
+    result = optimise_pid(model, sample_time_s=loop.sample_time_s, u_min_v=loop.u_min_v, u_max_v=loop.u_max_v,
+                          robust=options.robust, model_set=options.model_set, progress=progress,
+                          ci95=None if options.ci95 is None else dict(options.ci95), settings=settings,
+                          load_v=DEFAULT_LOAD_V if loop.load_v is None else loop.load_v, envelope=options.envelope,
+                          anti_windup="conditional" if options.envelope is None else "back-calculation")
+    extra: dict = {"optimisation": result.to_dict()}
+    if options.envelope is not None:
+        extra["envelope"] = options.envelope.to_dict()
+    return Designed(result.controller, "parallel", extra)
+
+
 def _shape_options(options: PidnnOptOptions) -> dict:
     # Only what is set: a paper-only design makes the very call it always made (tests/golden).
     given = {"envelope": options.envelope, "tracking_gain": options.tracking_gain or None,
@@ -382,6 +454,10 @@ def _registry() -> dict[str, DesignMethod]:
     out["pidnn-opt"] = DesignMethod("pidnn-opt", "pidnn", ("PIDNN",),
                                     _SHU + "; weights optimised on the exact hard-saturation loop (CasADi, IPOPT)",
                                     PidnnOptOptions, _build_pidnn_opt)
+    out["pid-opt"] = DesignMethod("pid-opt", "pid", ("PID",),
+                                  "2-DOF PID (set-point weights; with an envelope, back-calculation anti-windup, "
+                                  "Åström & Hägglund) with gains optimised on the exact hard-saturation loop",
+                                  PidOptOptions, _build_pid_opt)
     return out
 
 

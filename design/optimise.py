@@ -34,7 +34,7 @@ import numpy as np
 from servotune.design.envelope import Envelope
 from servotune.design.exact_loop import judge
 from servotune.design.problem import TuningProblem, build_problem
-from servotune.design.search import PID_SPACE, PIDNN_SPACE, SearchSettings, run_search
+from servotune.design.search import PID_BC_SPACE, PID_SPACE, PIDNN_SPACE, SearchSettings, run_search
 from servotune.design.windows import SCENARIOS, robust_model_set  # robust_model_set: part of the front end
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
@@ -293,7 +293,8 @@ def _design(space, model: FopdtModel, sample_time_s: float, u_min_v: float, u_ma
     _check_inputs(model, sample_time_s, u_min_v, u_max_v)
     robust = robust or model_set is not None
     models, nominal_index = _model_set(model, robust, model_set, ci95)
-    problem = build_problem(models, nominal_index, sample_time_s, limits, load_v, robust, envelope)
+    problem = build_problem(models, nominal_index, sample_time_s, limits, load_v, robust, envelope,
+                            dense=not space.has_nlp)
     if not any(problem.is_setpoint(j) for j in range(len(problem.windows))):
         raise InputError("no scenario step can be settled with this input range: nothing to optimise")
     result = run_search(problem, space, settings, progress, extra)
@@ -398,7 +399,8 @@ def optimise_pid(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: float 
                  u_max_v: float = 10.0, robust: bool = False, model_set: Sequence[FopdtModel] | None = None,
                  progress: Progress = None, ci95: dict | None = None, load_v: float = DEFAULT_LOAD_V,
                  settings: SearchSettings | None = None, seed: int | None = None,
-                 verify_result: bool = True) -> Optimisation:
+                 verify_result: bool = True, envelope: Envelope | None = None,
+                 anti_windup: str = "conditional") -> Optimisation:
     """The comparison: 2-DOF PID gains on the same problem, judgement and stages as the PIDNN.
 
     The PID of :mod:`servotune.kernel.pid` with set-point weight b on P, derivative on measurement
@@ -431,20 +433,36 @@ def optimise_pid(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: float 
         Overrides ``settings.seed`` (the result is reproducible for a given seed).
     verify_result : bool
         Run :func:`verify` on the result; False leaves ``verification`` without segments.
+    envelope : Envelope, optional
+        Also hold the operating envelope's steps (:func:`servotune.design.problem.envelope_windows`).
+    anti_windup : {"conditional", "back-calculation"}
+        "conditional": (Kp, Ki, Kd, b) with c = 0, the comparison; "back-calculation": also the
+        derivative's set-point weight c, the tracking gain Kt and the lead-lag set-point filter
+        (Tf, a) are searched
+        (:data:`servotune.design.search.PID_BC_SPACE`), the family an envelope design needs: its
+        large steps are decided by the anti-windup, its small ones by b and c.
 
     Returns
     -------
     Optimisation
         ``controller`` is a :class:`servotune.kernel.pid.PidController`; ``status`` "no IPOPT stage".
     """
+    if anti_windup not in ("conditional", "back-calculation"):
+        raise InputError(f"anti_windup must be 'conditional' or 'back-calculation', got {anti_windup!r}")
     settings = settings or SearchSettings()
     if seed is not None:
         settings = dataclasses.replace(settings, seed=int(seed))
     limits = (10.0, 10.0, float(u_min_v), float(u_max_v))
 
+    back = anti_windup == "back-calculation"
+
     def to_controller(g: np.ndarray) -> PidController:
         return PidController(float(g[0]), float(g[1]), float(g[2]), sample_time_s, u_min_v, u_max_v,
-                             setpoint_weight_p=float(g[3]), setpoint_weight_d=0.0, anti_windup="conditional")
+                             setpoint_weight_p=float(g[3]), setpoint_weight_d=float(g[4]) if back else 0.0,
+                             anti_windup=anti_windup, tracking_gain_per_s=float(g[5]) if back else None,
+                             setpoint_filter_s=float(g[6]) if back else 0.0,
+                             setpoint_lead=float(g[7]) if back else 1.0)
 
-    return _design(PID_SPACE, model, sample_time_s, u_min_v, u_max_v, robust, model_set, ci95, load_v,
-                   settings, progress, limits, to_controller, verify_result=verify_result)
+    return _design(PID_BC_SPACE if back else PID_SPACE, model, sample_time_s, u_min_v, u_max_v, robust, model_set,
+                   ci95, load_v, settings, progress, limits, to_controller, verify_result=verify_result,
+                   envelope=envelope)

@@ -188,13 +188,17 @@ def _is_corner(m: FopdtModel, models: Sequence[FopdtModel]) -> bool:
 
 
 def envelope_windows(models: Sequence[FopdtModel], nominal_index: int, sample_time_s: float, limits: tuple,
-                     envelope: Envelope, robust: bool) -> list[WindowSpec]:
+                     envelope: Envelope, robust: bool, dense: bool = False) -> list[WindowSpec]:
     """The envelope's steps as fixed-target windows (:mod:`servotune.design.envelope`'s targets).
 
     The nominal model sees the smallest step from the bottom and at the top, the largest step up
     and down, and a middle step in motion, at the nominal targets (2 % overshoot, settled by
     max(2 × the held-input limit, 0.3 s)). A robust design also sees, on each corner of the model
     box, the largest step up and the smallest at the top, at the robust targets (5 %, 5 ×, 0.6 s).
+    ``dense`` (a family without an NLP, whose windows cost only simulation): the corners also see
+    200, 400 and 800 RPM steps up from the bottom and down to it, where a partly saturated step
+    overshoots most on the slow, long-delay corner, and the nominal model steps of 100 to 800 RPM
+    up and down, where the actuator starts to saturate.
     """
     u_min_v, u_max_v = limits[2], limits[3]
     lo, hi = envelope.setpoint_min_rpm / RPM_PER_VOLT, envelope.top_v
@@ -204,6 +208,15 @@ def envelope_windows(models: Sequence[FopdtModel], nominal_index: int, sample_ti
     nominal_steps = [(lo, lo + s) for s in sizes] + [(hi - small, hi), (lo, lo + large), (lo + large, lo),
                                                      (mid - 0.5 * mid_step, mid + 0.5 * mid_step)]
     corner_steps = [(lo, lo + large), (hi - small, hi)]
+    if dense:
+        medium = sorted({min(large, v / RPM_PER_VOLT) for v in (200.0, 400.0, 800.0)})
+        corner_steps += [(lo, lo + s) for s in medium] + [(lo + s, lo) for s in medium]
+        # Where the step starts to saturate the actuator, the nominal settling binds at its 0.3 s
+        # floor, one sample either side: every 50 RPM there, from rest, to rest, and at the top.
+        between = sorted({min(large, v / RPM_PER_VOLT) for v in range(100, 1001, 50)})
+        nominal_steps += [(lo, lo + s) for s in between] + [(lo + s, lo) for s in between]
+        nominal_steps += [(hi - s, hi) for s in between if s <= 300.0 / RPM_PER_VOLT]
+        nominal_steps += [(hi, hi - s) for s in between if s >= 500.0 / RPM_PER_VOLT]
     out = []
     for i, m in enumerate(models):
         if i == nominal_index:
@@ -245,7 +258,8 @@ def envelope_holds(models: Sequence[FopdtModel], envelope: Envelope) -> tuple:
 
 
 def build_problem(models: Sequence[FopdtModel], nominal_index: int, sample_time_s: float, limits: tuple,
-                  load_v: float, robust: bool, envelope: Envelope | None = None) -> TuningProblem:
+                  load_v: float, robust: bool, envelope: Envelope | None = None,
+                  dense: bool = False) -> TuningProblem:
     """The windows and targets of a design over ``models`` (see the module docstring); with an
     ``envelope``, also its steps (:func:`envelope_windows`) and its steady states (:func:`envelope_holds`)."""
     u_min_v, u_max_v = limits[2], limits[3]
@@ -293,7 +307,7 @@ def build_problem(models: Sequence[FopdtModel], nominal_index: int, sample_time_
             bound_k.append(b)
     holds = rest_points(models, load_v)
     if envelope is not None:
-        extra = envelope_windows(models, nominal_index, sample_time_s, limits, envelope, robust)
+        extra = envelope_windows(models, nominal_index, sample_time_s, limits, envelope, robust, dense)
         windows += extra
         limit_k += [None] * len(extra)
         bound_k += [None] * len(extra)

@@ -46,8 +46,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from servotune.design.exact_loop import judge
-from servotune.design.margins import pidnn_ms
+from servotune.design.exact_loop import FUSED_MAX_CANDIDATES, judge
+from servotune.design.margins import pid_ms, pidnn_ms
 from servotune.design.problem import ROBUST_OVERSHOOT_HARD, ROBUST_OVERSHOOT_TARGET, TuningProblem
 from servotune.design.spaces import _distinct_best
 
@@ -170,17 +170,19 @@ def _judge(ctx: _Context, params: np.ndarray, problem: TuningProblem | None = No
     ctx.evaluations += params.shape[0]
     # The network's I neuron must be able to hold every rest state; the PID's batch loop checks its own.
     holds = problem.holds if ctx.space.has_nlp else ()
+    many = ctx.space.many
     j = judge(lambda c, w: ctx.space.batch(c, w, problem), params, problem.windows, holds,
-              problem.limits, problem.sample_time_s)
-    if problem.ms_bounds and ctx.space.has_nlp:
-        j = _with_ms(j, params, problem)
+              problem.limits, problem.sample_time_s,
+              many=None if many is None else (lambda c, ws: many(c, ws, problem)))
+    if problem.ms_bounds and ctx.space.ms is not None:
+        j = _with_ms(j, params, problem, ctx.space.ms)
     bounds = np.array([b if (b and problem.is_setpoint(i)) else np.nan for i, b in enumerate(problem.bound_k)])
     sp = np.isfinite(bounds)
     ratio = np.max(j.settle_k[:, sp] / bounds[sp], axis=1) if sp.any() else np.zeros(params.shape[0])
     return j, ratio
 
 
-def _with_ms(j, params: np.ndarray, problem: TuningProblem):
+def _with_ms(j, params: np.ndarray, problem: TuningProblem, ms_of: Callable):
     """The judgement with each candidate's sensitivity peaks over their bounds folded into its
     margin (and, for the miss, into every window's non-settling part); only candidates still in
     the running (margin < 1.5) are computed, the rest keep their margin."""
@@ -188,8 +190,7 @@ def _with_ms(j, params: np.ndarray, problem: TuningProblem):
     ratio = np.zeros(params.shape[0])
     for i, ms_max in problem.ms_bounds:
         if alive.size:
-            ms = pidnn_ms(params[alive], [problem.models[i]], problem.sample_time_s, problem.limits[1],
-                          problem.limits[0])
+            ms = ms_of(params[alive], problem.models[i], problem)
             ratio[alive] = np.maximum(ratio[alive], ms / ms_max)
     ratio = np.where(np.isfinite(ratio), ratio, 1e3)
     return dataclasses.replace(j, margin=np.maximum(j.margin, ratio), other=np.maximum(j.other, ratio[:, None]))
@@ -490,7 +491,9 @@ def _polish_on(ctx: _Context, cand: Candidate, problem: TuningProblem, rounds: i
 
 def stage_polish(ctx: _Context, cands: list[Candidate]) -> list[Candidate]:
     cur = best(cands)
-    new = _polish_on(ctx, cur, ctx.problem, ctx.settings.polish_rounds)
+    # A family with the fused loop polishes in batches it runs fastest (exact_loop.FUSED_MAX_CANDIDATES).
+    size = FUSED_MAX_CANDIDATES if ctx.space.many is not None else 1000
+    new = _polish_on(ctx, cur, ctx.problem, ctx.settings.polish_rounds, batch_size=size)
     new = _candidates(ctx, new.params, new.origin, new.ipopt)[0]
     ctx.report(f"polish: margin {cur.margin:.3g} -> {new.margin:.3g}, worst ratio {cur.worst_ratio:.4g} -> "
                f"{new.worst_ratio:.4g}")
@@ -564,6 +567,10 @@ class SearchSpace:
     from_free: Callable
     fix: Callable
     has_nlp: bool
+    # (candidates, model, problem) -> each candidate's sensitivity peak on the model; None: unbounded.
+    ms: Callable | None = None
+    # (candidates, windows, problem) -> every window's batch in one loop; None: window by window.
+    many: Callable | None = None
 
 
 def _pidnn_space() -> SearchSpace:
@@ -580,7 +587,8 @@ def _pidnn_space() -> SearchSpace:
         return fix(w)
 
     return SearchSpace("pidnn", random, lambda c, w, p: pidnn_batch(c, w, p.limits), spaces.pidnn_to_free,
-                       spaces.pidnn_from_free, fix, True)
+                       spaces.pidnn_from_free, fix, True,
+                       lambda c, m, p: pidnn_ms(c, [m], p.sample_time_s, p.limits[1], p.limits[0]))
 
 
 def _pid_space() -> SearchSpace:
@@ -596,5 +604,26 @@ def _pid_space() -> SearchSpace:
                        lambda x: spaces._pid_from_free(x), fix, False)
 
 
+def _pid_bc_space() -> SearchSpace:
+    from servotune.design import spaces
+    from servotune.design.exact_loop import pid_batch, pid_batch_many
+
+    def fix(trial):
+        trial[:, :3] = np.abs(trial[:, :3])
+        trial[:, 5:7] = np.abs(trial[:, 5:7])
+        return trial
+
+    def random(problem, n, rng):
+        return spaces.random_pid_bc(problem.models[problem.nominal_index], n, problem.sample_time_s, rng)
+
+    return SearchSpace("pid-bc", random, lambda c, w, p: pid_batch(c, w, p.limits, p.sample_time_s),
+                       spaces.pid_bc_to_free, spaces.pid_bc_from_free, fix, False,
+                       lambda c, m, p: pid_ms(c, [m], p.sample_time_s),
+                       lambda c, ws, p: pid_batch_many(c, ws, p.limits, p.sample_time_s))
+
+
 PIDNN_SPACE = _pidnn_space()
 PID_SPACE = _pid_space()
+# The envelope's 2-DOF PID: set-point weights b and c, back-calculation at a searched Kt, and a
+# lead-lag set-point filter (bench/envelope.py: without it the nominal steps miss by a sample).
+PID_BC_SPACE = _pid_bc_space()

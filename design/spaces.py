@@ -15,6 +15,7 @@ from servotune.design import cmaes
 from servotune.design.kuhn import kuhn_pid
 from servotune.design.rules import amigo_pid
 from servotune.kernel.model import FopdtModel
+from servotune.kernel.pid import PidController
 from servotune.kernel.pidnn import PidnnController, integral_need, rest_nets
 
 CMA_POPSIZE = 32  # a batch of 32 costs the vectorised loop little more than the textbook 10
@@ -146,6 +147,23 @@ def envelope_starts(model: FopdtModel, sample_time_s: float, limits: tuple) -> n
                                      span * one, limits, sample_time_s)
 
 
+def network_of_pid(pid: PidController, limits: tuple, span_factor: float = 4.0) -> np.ndarray:
+    """The nine weights of the network that runs ``pid`` (a 2-DOF PID) wherever no neuron saturates.
+
+    P and I paths span ``span_factor`` × the actuator range, so that neither saturates where the
+    PID's own terms would not (with b < 1 the integral holds u + Kp·(1 − b)·r, beyond the
+    actuator range at the top speed); the D path spans half that. With the I neuron's
+    back-calculation at beta = Kt·Ts the network is the PID up to where, within the sample, the
+    tracking acts (:func:`servotune.kernel.pidnn.pidnn_forward`).
+    """
+    span = span_factor * (limits[3] - limits[2])
+    one = np.ones(1)
+    w = _interpretable_to_weights(pid.kp * one, pid.setpoint_weight_p * one, span * one, pid.ki_per_s * one,
+                                  span * one, pid.kd_s * one, pid.setpoint_weight_d * one, 0.5 * span * one,
+                                  limits, pid.sample_time_s)
+    return w[0]
+
+
 def _random_pidnn(model: FopdtModel, n: int, sample_time_s: float, limits: tuple,
                   rng: np.random.Generator, wide: bool = False) -> np.ndarray:
     """``n`` random weight sets (row 0: the Kuhn mapping), log-uniform around PID-like gains.
@@ -199,6 +217,50 @@ def _random_pid(model: FopdtModel, n: int, rng: np.random.Generator) -> np.ndarr
     b = 1.0 + rng.uniform(-0.5, 1.5, m) / (model.gain * kp)
     kuhn = np.array([[*kuhn_gains(model), 1.0]])
     return np.vstack([kuhn, np.column_stack([kp, ki, kd, b])])
+
+
+def random_pid_bc(model: FopdtModel, n: int, sample_time_s: float, rng: np.random.Generator) -> np.ndarray:
+    """``n`` random (Kp, Ki, Kd, b, c, Kt, Tf, a) of the envelope's 2-DOF PID.
+
+    Back-calculation at Kt behind a lead-lag set-point filter (Tf, a). Row 0 is the AMIGO PID
+    with b = 0.5, c = 0, Kt·Ts = 0.1 and no filter (a = 1); row 1 the feasibility study's point
+    of issue 19; the rest are log-uniform around them, wider on the fast side: the envelope's
+    0.3 s floor on small steps asks for a loop several times faster than AMIGO's, and the
+    set-point weights and filter keep its small steps from overshooting on the slow corners.
+    """
+    def lu(lo, hi, size):
+        return np.exp(rng.uniform(math.log(lo), math.log(hi), size))
+
+    g = amigo_pid(model).to_parallel()
+    m = n - 2
+    kp = lu(0.5, 15.0, m) / model.gain
+    ki = kp / (model.t_sum_s * lu(0.1, 2.0, m))
+    kd = kp * model.t_sum_s * lu(3e-3, 0.2, m)
+    b = rng.uniform(0.1, 1.0, m)
+    c = rng.uniform(0.0, 0.6, m) * (rng.uniform(size=m) < 0.5)
+    kt = lu(0.01, 0.5, m) / sample_time_s
+    tf = lu(0.01, 0.6, m) * model.t_sum_s
+    a = np.where(rng.uniform(size=m) < 0.25, 1.0, rng.uniform(0.0, 2.0, m))
+    first = [g.kp, g.ki, g.kd, 0.5, 0.0, 0.1 / sample_time_s, 0.1 * model.t_sum_s, 1.0]
+    # The feasibility study's point on the CE110 (Kp 8.40, Ki 49.1 1/s, Kd 0.142 s, b 0.51,
+    # c 0.017, Kt·Ts 0.09, no filter), relative to K and TΣ: a start, judged like any other.
+    kp_s = 7.95 / model.gain
+    study = [kp_s, kp_s / (0.36 * model.t_sum_s), kp_s * 0.0355 * model.t_sum_s, 0.51, 0.017,
+             0.09 / sample_time_s, 0.1 * model.t_sum_s, 1.0]
+    rows = np.column_stack([kp, ki, kd, b, c, kt, tf, a])
+    return np.vstack([np.array([first, study]), rows])[:n]
+
+
+def pid_bc_from_free(x: np.ndarray) -> np.ndarray:
+    """(log Kp, log Ki, log Kd, b, c, log Kt, log Tf, a) -> (Kp, Ki, Kd, b, c, Kt, Tf, a)."""
+    x = np.atleast_2d(x)
+    return np.column_stack([np.exp(x[:, :3]), x[:, 3:5], np.exp(x[:, 5:7]), x[:, 7]])
+
+
+def pid_bc_to_free(gains: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`pid_bc_from_free` for one parameter vector."""
+    g = np.asarray(gains, dtype=float)
+    return np.concatenate([np.log(np.abs(g[:3]) + 1e-12), g[3:5], np.log(np.abs(g[5:7]) + 1e-12), g[7:8]])
 
 
 def _pid_from_free(x: np.ndarray) -> np.ndarray:

@@ -253,6 +253,8 @@ def _pid_from_dict(data: dict, where: str, common: Common) -> PidController:
         anti_windup=anti_windup,
         tracking_gain_per_s=(None if data.get("tracking_gain_per_s") is None
                              else file_number(data, "tracking_gain_per_s", where)),
+        setpoint_filter_s=file_number(data, "setpoint_filter_s", where, 0.0),
+        setpoint_lead=file_number(data, "setpoint_lead", where, 1.0),
     )
     if form == "ideal":
         return PidController.from_ideal(kp, ki, kd, **extra)
@@ -271,6 +273,9 @@ def _pid_to_dict(controller: PidController, form: str) -> dict:
                anti_windup=controller.anti_windup)
     if controller.anti_windup == "back-calculation":  # only then: the other schemes' files stay as they were
         out["tracking_gain_per_s"] = controller.tracking_gain()
+    if controller.setpoint_filter_s > 0.0:  # only then, as above
+        out["setpoint_filter_s"] = controller.setpoint_filter_s
+        out["setpoint_lead"] = controller.setpoint_lead
     return out
 
 
@@ -286,7 +291,8 @@ def _pid_mat(controller: PidController, data: dict) -> dict:
                else (controller.kp, controller.ki_per_s, controller.kd_s))
     return dict(Kp=controller.kp, Ki=controller.ki_per_s, Kd=controller.kd_s, form=form,
                 b=controller.setpoint_weight_p, c=controller.setpoint_weight_d,
-                N=float(controller.derivative_filter_n or 0.0), P=p, I=i, D=d)
+                N=float(controller.derivative_filter_n or 0.0), P=p, I=i, D=d,
+                Tf=controller.setpoint_filter_s, a=controller.setpoint_lead)
 
 
 def _pid_inverted(controller: PidController, u_min_v: float, u_max_v: float) -> PidController:

@@ -11,7 +11,8 @@ an optional first-order derivative filter, output clamped to [u_min, u_max], and
 conditional integration (the integral is frozen while the output is saturated in the direction the
 error pushes) with the integral itself kept inside the actuator range (the default), by that clamp
 alone, by back-calculation (the integral is driven back by Kt·Ts·(sat(v) − v), Åström & Hägglund's
-tracking with Tt = √(Ti·Td) for a PID, Ti for a PI), or not at all ("none").
+tracking with Tt = √(Ti·Td) for a PID, Ti for a PI; the integral is not clamped then, see
+``CLAMPED``), or not at all ("none").
 """
 
 from __future__ import annotations
@@ -25,15 +26,22 @@ import numpy as np
 from servotune.kernel.saturation import clip
 
 ANTI_WINDUP = ("conditional", "clamp", "back-calculation", "none")
+# The schemes whose integral is also kept inside the actuator range. Not back-calculation: its
+# tracking already bounds the integral, and with a set-point weight b < 1 the steady state needs
+# integral = u + Kp·(1 − b)·r, beyond the actuator's range at high speed (about 25 V at 1200 RPM
+# for Kp 8.4, b 0.5 on the CE110), so a clamp there would leave a steady-state error.
+CLAMPED = ("conditional", "clamp")
 FORMS = ("parallel", "ideal")
 
 
 class PidState(NamedTuple):
-    """Integral term [V], previous derivative error [V], previous derivative term [V]."""
+    """Integral term [V], previous derivative error [V], previous derivative term [V], and the
+    set-point filter's lag state [V] (None without a set-point filter)."""
 
     integral_v: Any
     e_d_prev_v: Any
     d_prev_v: Any
+    setpoint_lag_v: Any = None
 
 
 @dataclass(frozen=True)
@@ -53,10 +61,16 @@ class PidController:
     derivative_filter_n : float or None
         N of the filter Kd·s/(1 + Kd/(Kp·N)·s); None for the pure backward difference.
     anti_windup : {"conditional", "clamp", "back-calculation", "none"}
-        "clamp" only keeps the integral inside the actuator range; "back-calculation" also tracks
-        the saturated output with ``tracking_gain_per_s``; "none" is the linear PID.
+        "clamp" only keeps the integral inside the actuator range; "back-calculation" instead tracks
+        the saturated output with ``tracking_gain_per_s`` (no clamp); "none" is the linear PID.
     tracking_gain_per_s : float or None
         Kt [1/s] of back-calculation; None: 1/Tt with Tt = √(Ti·Td) (PID) or Ti (PI), Ti = Kp/Ki.
+    setpoint_filter_s : float
+        Tf [s] of the lead-lag set-point filter (1 + a·Tf·s)/(1 + Tf·s) the law sees instead of r
+        (backward Euler); 0: no filter. It shapes the set-point response beyond b and c and
+        leaves the feedback loop (and its margins) as they are.
+    setpoint_lead : float
+        a of that filter (1: no filter; below 1 a lag, above a lead).
     """
 
     kp: float
@@ -70,6 +84,8 @@ class PidController:
     derivative_filter_n: float | None = None
     anti_windup: str = "conditional"
     tracking_gain_per_s: float | None = None
+    setpoint_filter_s: float = 0.0
+    setpoint_lead: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("kp", "ki_per_s", "kd_s", "sample_time_s", "u_min_v", "u_max_v",
@@ -90,6 +106,12 @@ class PidController:
         if kt is not None and (isinstance(kt, bool) or not isinstance(kt, (int, float)) or not math.isfinite(kt)
                                or kt < 0.0):
             raise ValueError(f"tracking_gain_per_s must be >= 0 or None, got {kt!r}")
+        for name in ("setpoint_filter_s", "setpoint_lead"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+        if self.setpoint_filter_s < 0.0:
+            raise ValueError(f"setpoint_filter_s must be >= 0, got {self.setpoint_filter_s!r}")
 
     def tracking_gain(self) -> float:
         """Kt [1/s] of back-calculation: the given one, else 1/√(Ti·Td) (PID) or 1/Ti (PI); 0 for a P or PD.
@@ -158,10 +180,11 @@ class PidController:
         """
         r = np.asarray(r, dtype=float)
         y = np.asarray(y, dtype=float)
-        integral, e_d, zero = pid_start(self.kp, self.ki_per_s, self.setpoint_weight_p, self.setpoint_weight_d,
-                                        self.sample_time_s, self.u_min_v, self.u_max_v, self.anti_windup,
-                                        r, y, np.asarray(u, dtype=float))
-        return PidState(_scalar(integral), _scalar(e_d), _scalar(zero))
+        integral, e_d, zero, _ = pid_start(self.kp, self.ki_per_s, self.setpoint_weight_p, self.setpoint_weight_d,
+                                           self.sample_time_s, self.u_min_v, self.u_max_v, self.anti_windup,
+                                           r, y, np.asarray(u, dtype=float))
+        # The filter starts at rest at r: the first sample's filtered set-point is r itself.
+        return PidState(_scalar(integral), _scalar(e_d), _scalar(zero), _scalar(r))
 
     def step(self, state: PidState, r: Any, y: Any) -> tuple[Any, PidState]:
         """One sample of the control law (:func:`pid_law`); see the module docstring.
@@ -178,12 +201,41 @@ class PidController:
         (u, PidState)
             The clipped command [V] and the state after this sample.
         """
+        lag = state.setpoint_lag_v
+        if self.setpoint_filter_s > 0.0:
+            lag, r = setpoint_filter(self.setpoint_filter_s, self.setpoint_lead, self.sample_time_s,
+                                     r if lag is None else lag, r)
+            lag = _scalar(lag)
         u, integral, e_d, d = pid_law(self.kp, self.ki_per_s, self.kd_s, self.setpoint_weight_p,
                                       self.setpoint_weight_d, self.sample_time_s, self._filter_time_s(),
                                       self.u_min_v, self.u_max_v, self.anti_windup, state, r, y,
                                       tracking_gain_per_s=(self.tracking_gain()
                                                            if self.anti_windup == "back-calculation" else 0.0))
-        return _scalar(u), PidState(_scalar(integral), e_d, d)
+        return _scalar(u), PidState(_scalar(integral), e_d, d, lag)
+
+
+def setpoint_filter(filter_time_s: Any, lead: Any, sample_time_s: float, lag_v: Any, r: Any) -> tuple:
+    """One sample of the lead-lag set-point filter (1 + a·Tf·s)/(1 + Tf·s), backward Euler.
+
+    Written as a + (1 − a)/(1 + Tf·s): the lag state moves towards r by Ts/(Tf + Ts) of the
+    gap, and the filtered set-point is a·r + (1 − a)·lag (elementwise: arrays over candidates).
+
+    Parameters
+    ----------
+    filter_time_s, lead : float or ndarray
+        Tf [s] (> 0) and a.
+    sample_time_s : float
+        Ts [s].
+    lag_v, r : float or ndarray
+        The lag's previous state and this sample's set-point [V].
+
+    Returns
+    -------
+    (lag, r_filtered) : tuple
+        The lag's new state and the set-point the law sees [V].
+    """
+    lag = lag_v + sample_time_s / (filter_time_s + sample_time_s) * (r - lag_v)
+    return lag, lead * r + (1.0 - lead) * lag
 
 
 def pid_start(kp: Any, ki_per_s: Any, weight_p: Any, weight_d: Any, sample_time_s: float, u_min_v: float,
@@ -192,7 +244,7 @@ def pid_start(kp: Any, ki_per_s: Any, weight_p: Any, weight_d: Any, sample_time_
 
     The derivative starts at rest (its previous error is this sample's, its filter at zero), so
     u = Kp·(b·r − y) + integral + Ki·Ts·e: the integral is set to make up the rest, kept inside
-    the actuator range unless ``anti_windup`` is "none".
+    the actuator range when ``anti_windup`` is one of ``CLAMPED``.
 
     Parameters
     ----------
@@ -217,7 +269,7 @@ def pid_start(kp: Any, ki_per_s: Any, weight_p: Any, weight_d: Any, sample_time_
     e = r - y
     e_d = weight_d * r - y
     integral = u - kp * (weight_p * r - y) - ki_per_s * sample_time_s * e
-    if anti_windup != "none":
+    if anti_windup in CLAMPED:
         integral = clip(integral, u_min_v, u_max_v)
     return PidState(integral, e_d, np.zeros_like(e))
 
@@ -276,7 +328,7 @@ def pid_law(kp: Any, ki_per_s: Any, kd_s: Any, weight_p: Any, weight_d: Any, sam
         # This sample's output is v clipped; the next sample's integral is pulled back by how far
         # v went beyond the actuator, at the tracking rate.
         integral = integral + tracking_gain_per_s * ts * (u - v)
-    if anti_windup != "none":
+    if anti_windup in CLAMPED:
         integral = clip(integral, u_min_v, u_max_v)
     return u, integral, e_d, d
 

@@ -40,7 +40,7 @@ def _parallel_gains(data):
 
 def test_registry_describes_every_method():
     assert set(METHODS) == {"kuhn", "kuhn-fast", "kuhn-pi", "simc", "amigo", "zn", "cohen-coon", "imc",
-                            "pidnn", "pidnn-opt"}
+                            "pidnn", "pidnn-opt", "pid-opt"}
     for name, spec in METHODS.items():
         assert spec.name == name and spec.reference and spec.structures
         assert spec.kind == ("pidnn" if "PIDNN" in spec.structures else "pid")
