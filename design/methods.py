@@ -223,8 +223,10 @@ def _mirrored_set(options: Any) -> Any:
 # The 2-DOF PID's search without the paper-grid level descent: for an envelope design the descent
 # finds no lower level (bench/envelope.py --level-descent shows why) and costs a third of the time.
 PID_ENVELOPE_STAGES = ("presearch", "cma", "polish")
-# Its pre-search: the CMA-ES starts from the best of these (bench/envelope.py's figures with it).
+# Its pre-search, and how many of its best (distinct) candidates start a CMA-ES each: the
+# feasible set is thin (bench/envelope_level.py), and one start may end a sample short.
 PID_ENVELOPE_CANDIDATES = 4000
+PID_ENVELOPE_STARTS = 4
 
 
 @dataclass(frozen=True)
@@ -408,7 +410,8 @@ def _build_pid_opt(model: FopdtModel, loop: DesignLoop, options: PidOptOptions, 
     settings = options.settings or SearchSettings()
     if options.envelope is not None:
         settings = replace(settings, stages=settings.stages or PID_ENVELOPE_STAGES,
-                           candidates=settings.candidates or PID_ENVELOPE_CANDIDATES)
+                           candidates=settings.candidates or PID_ENVELOPE_CANDIDATES,
+                           starts=settings.starts or PID_ENVELOPE_STARTS)
     result = optimise_pid(model, sample_time_s=loop.sample_time_s, u_min_v=loop.u_min_v, u_max_v=loop.u_max_v,
                           robust=options.robust, model_set=options.model_set, progress=progress,
                           ci95=None if options.ci95 is None else dict(options.ci95), settings=settings,

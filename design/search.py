@@ -249,7 +249,7 @@ def stage_cma(ctx: _Context, cands: list[Candidate]) -> list[Candidate]:
     from servotune.design import cmaes
 
     sp = ctx.space
-    starts = sorted(cands, key=Candidate.key)[:2]
+    starts = sorted(cands, key=Candidate.key)[:max(2, ctx.settings.starts or 0)]
     objective = lambda x: _judge(ctx, sp.from_free(x))[0].margin  # noqa: E731
     res = cmaes.minimise(objective, [sp.to_free(c.params) for c in starts], 0.5, ctx.settings.cma_generations,
                          ctx.rng, popsize=32, f_stop=0.95, stop_all=True)
