@@ -54,8 +54,8 @@ def _binding(problem, params: np.ndarray, nominal, top: int) -> list[str]:
     for k in order:
         w = problem.windows[k]
         part = "overshoot/sse" if j.other[0, k] >= j.per_window[0, k] - 1e-12 else "settling"
-        out.append(f"    {j.per_window[0, k]:.3f}  {w.event.name:<28} {_relative(problem.models[w.model_index], nominal):<18}"
-                   f" binds on {part}")
+        where = _relative(problem.models[w.model_index], nominal)
+        out.append(f"    {j.per_window[0, k]:.3f}  {w.event.name:<28} {where:<18} binds on {part}")
     return out
 
 
