@@ -28,6 +28,7 @@ import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -35,6 +36,7 @@ from servotune.design.metrics import BAND_FRACTION, STEADY_FRACTION, _settled_fr
 from servotune.design.zoh_limit import zoh_settling_limit
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
+from servotune.kernel.rig import CE110, Rig
 from servotune.kernel.scenarios import DEFAULT_LOAD_V, Scenario
 from servotune.kernel.simulate import simulate_closed_loop
 
@@ -174,23 +176,26 @@ def default_envelope(models: Sequence[FopdtModel], u_max_v: float = 10.0,
     return Envelope(0.0, top_speed_rpm(models, u_max_v, load_max_v), load_max_v=load_max_v)
 
 
-def parse_envelope(text: str) -> dict:
-    """Parse ``--envelope`` text ``MIN:MAX[,step=MIN:MAX][,load=MIN:MAX]`` (RPM, RPM, V) into
-    Envelope keyword arguments; ``MAX`` may be ``auto`` (the default top for the design set).
+def parse_envelope(text: str, unit: str = "RPM") -> dict:
+    """Parse ``--envelope`` text ``MIN:MAX[,step=MIN:MAX][,load=MIN:MAX]`` (output, output, input
+    units: RPM, RPM, V on the CE110) into Envelope keyword arguments; ``MAX`` may be ``auto`` (the
+    default top for the design set).
 
     Parameters
     ----------
     text : str
         The option's value, e.g. ``0:1200``, ``0:auto,step=20:800``, ``100:900,load=0:0.5``.
+    unit : str
+        The output unit the text is in (for the messages; :func:`build_envelope` converts).
 
     Returns
     -------
     dict
-        Keyword arguments; ``setpoint_max_rpm`` is None for ``auto``.
+        Keyword arguments (the ``*_rpm`` keys in ``unit``); ``setpoint_max_rpm`` is None for ``auto``.
     """
     parts = [p.strip() for p in text.split(",") if p.strip()]
     if not parts:
-        raise InputError("--envelope: give MIN:MAX RPM, e.g. 0:1200")
+        raise InputError(f"--envelope: give MIN:MAX {unit}, e.g. 0:1200")
     out: dict = {}
 
     def pair(s: str, what: str, allow_auto: bool = False) -> tuple:
@@ -224,36 +229,107 @@ def parse_envelope(text: str) -> dict:
     return out
 
 
-def build_envelope(spec: Mapping | None, models: Sequence[FopdtModel], u_max_v: float) -> Envelope:
+def build_envelope(spec: Mapping | None, models: Sequence[FopdtModel], u_max_v: float,
+                   rig: Rig | None = None, u_min_v: float | None = None) -> Envelope:
     """The envelope a design uses: ``spec`` (from :func:`parse_envelope`) completed by the defaults.
 
     Parameters
     ----------
     spec : dict or None
-        Keyword arguments of :class:`Envelope`; None or a missing top: :func:`default_envelope`.
+        Keyword arguments of :class:`Envelope`, in ``rig``'s output unit; None or a missing top:
+        :func:`default_envelope`.
     models : sequence of FopdtModel
-        The design set.
+        The design set, in the design frame (``Rig.to_design``; the CE110's own models).
     u_max_v : float
-        The actuator's upper limit [V].
+        The actuator's upper limit [its unit].
+    rig : Rig, optional
+        The rig ``spec`` is written for (default the CE110, in RPM): the envelope returned is in the
+        design frame's RPM (``Rig.design_scale``), where the design layer works.
+    u_min_v : float, optional
+        The actuator's lower limit: above 0 (a drive that cannot stop), the default bottom is
+        what every plant reaches at it.
 
     Returns
     -------
     Envelope
     """
-    spec = dict(spec or {})
+    rig = CE110 if rig is None else rig
+    unit, to_frame = _frame_factor(rig)
+    spec = {k: (v * to_frame if k.endswith("_rpm") and v is not None else v) for k, v in dict(spec or {}).items()}
     load_max = spec.get("load_max_v", DEFAULT_LOAD_V)
     top = top_speed_rpm(models, u_max_v, load_max)
     if spec.get("setpoint_max_rpm") is None:
         spec["setpoint_max_rpm"] = top
-    elif spec["setpoint_max_rpm"] > top + 1e-9:
-        raise InputError(f"--envelope: {spec['setpoint_max_rpm']:g} RPM is above what every plant of the design "
-                         f"set holds with {HEADROOM_FRACTION:.0%} headroom under a {load_max:g} V load "
-                         f"({top:g} RPM)")
-    spec.setdefault("setpoint_min_rpm", 0.0)
+    elif spec["setpoint_max_rpm"] > top * (1 + 1e-9) + 1e-9:
+        raise InputError(f"--envelope: {spec['setpoint_max_rpm'] / to_frame:g} {unit} is above what every plant of "
+                         f"the design set holds with {HEADROOM_FRACTION:.0%} headroom under a {load_max:g} "
+                         f"{rig.u_unit} load ({top / to_frame:g} {unit})")
+    # A drive whose range starts above 0 cannot stop: the bottom is where its lowest command leaves it.
+    bottom = 0.0 if not u_min_v or u_min_v <= 0 else math.ceil(max(m.gain for m in models) * u_min_v
+                                                                * RPM_PER_VOLT / 10.0) * 10.0
+    spec.setdefault("setpoint_min_rpm", bottom)
     try:
         return Envelope(**spec)
     except ValueError as exc:
-        raise InputError(f"--envelope: {exc}") from None
+        message = str(exc)
+    if to_frame != 1.0:  # the same check in the user's unit, for a message with the user's numbers
+        try:
+            Envelope(**{**{k: v / to_frame if k.endswith("_rpm") and v is not None else v for k, v in spec.items()},
+                        "step_min_rpm": spec.get("step_min_rpm", STEP_MIN_RPM) / to_frame})
+        except ValueError as exc:
+            message = str(exc).replace(" RPM", f" {unit}")
+    raise InputError(f"--envelope: {message}") from None
+
+
+def _frame_factor(rig: Rig) -> tuple[str, float]:
+    """(the envelope's unit on ``rig``, design-frame RPM per that unit): RPM and 1 on the CE110 and
+    on any rig read in converter volts (its design frame is the tacho's, as for the metrics)."""
+    if rig.is_ce110 or rig.y_unit == "V":
+        return "RPM", 1.0
+    return rig.y_unit, RPM_PER_VOLT / rig.design_scale()
+
+
+def envelope_in_rig_units(data: Any, rig: Rig) -> Any:
+    """An envelope object, its check or its table (``to_dict``, ``by_size``) in ``rig``'s output unit.
+
+    The CE110's (and a rig's in converter volts) are returned as they are (RPM). Elsewhere each
+    ``*_rpm`` key of the design frame
+    becomes ``*_y`` in ``rig.y_unit`` (``setpoint_max_rpm`` → ``setpoint_max_y``), as
+    :func:`servotune.kernel.rig.metrics_in_rig_units` does for the scenario metrics; ratios,
+    percentages, times and loads do not change.
+
+    Parameters
+    ----------
+    data : dict, list or value
+        What to convert (nested dicts and lists are walked).
+    rig : Rig
+        The rig.
+
+    Returns
+    -------
+    dict, list or value
+    """
+    if rig.is_ce110 or rig.y_unit == "V":
+        return data
+    _, to_frame = _frame_factor(rig)
+    if isinstance(data, list):
+        return [envelope_in_rig_units(v, rig) for v in data]
+    if not isinstance(data, dict):
+        return data
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if key.endswith("_rpm") and isinstance(value, (int, float)) and not isinstance(value, bool):
+            out[key[:-4] + "_y"] = value / to_frame
+        elif key.endswith("_rpm") and value is None:
+            out[key[:-4] + "_y"] = None
+        elif key in ("models", "corner_models") and isinstance(value, list):  # K back from the frame
+            out[key] = [{**m, "K": m["K"] * rig.design_scale()} if isinstance(m, dict) and "K" in m else m
+                        for m in value]
+        else:
+            out[key] = envelope_in_rig_units(value, rig)
+    if "setpoint_max_y" in out:
+        out["y_unit"] = rig.y_unit
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from servotune.design.envelope import envelope_in_rig_units
 from servotune.design.methods import DesignLoop, MethodOptions, Progress, design_controller_file
 from servotune.kernel.controller_file import controller_from_dict, controller_to_dict
 from servotune.kernel.model import FopdtModel
@@ -68,6 +69,9 @@ def design_on_rig(model: FopdtModel, rig: Rig, method: str, loop: DesignLoop | N
         data["design_frame"] = {"y_per_frame_volt": scale, "y_unit": rig.y_unit,
                                 "note": f"designed on the CE110 scenarios with 1 V (200 RPM) = {scale:g} {rig.y_unit}; "
                                         f"gains act on the output in {rig.y_unit}"}
+    for key in ("envelope", "envelope_check"):  # in the rig's unit, as the metrics
+        if key in data:
+            data[key] = envelope_in_rig_units(data[key], rig)
     data["rig"] = rig.to_dict()
     return data
 

@@ -45,17 +45,24 @@ from servotune.design.envelope import (
     box_corners,
     build_envelope,
     check_envelope,
+    envelope_in_rig_units,
 )
 from servotune.design.margins import margins_over
 from servotune.design.methods import DesignLoop, PidnnOptOptions, design_controller_file
+from servotune.design.on_rig import controller_in_frame, design_on_rig
+from servotune.design.reproduce import SIMULINK_FILTER_N
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
 from servotune.kernel.jsonfile import json_safe
-from servotune.kernel.model import FopdtModel
+from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
+from servotune.kernel.model_file import write_model_file
+from servotune.kernel.rig import Rig, metrics_in_rig_units
+from servotune.kernel.scenarios import DEFAULT_LOAD_V
 from servotune.plots.envelope import save_envelope_figure
 
 if TYPE_CHECKING:
     from servotune.design.search import SearchSettings
+    from servotune.sysid.identify import IdentificationResult
     from servotune.sysid.records import StepRecord
 
 __all__ = ["FILES", "PIPELINE_SCHEMA", "ROBUST_FILES", "SCENARIOS", "PipelineOptions", "PipelineResult",
@@ -134,8 +141,14 @@ class PipelineOptions:
         every set-point, step size and load a user will ask for), with the I neuron's
         back-calculation anti-windup; False: the paper's scenarios only, the paper's network.
     envelope_spec : mapping or None
-        The envelope (keyword arguments of ``Envelope``, e.g. from ``parse_envelope``); None or a
-        missing top: the whole range each design set holds with 10 % headroom.
+        The envelope (keyword arguments of ``Envelope``, e.g. from ``parse_envelope``, in the rig's
+        output unit: RPM on the CE110); None or a missing top: the whole range each design set
+        holds with 10 % headroom.
+    u_range : (float, float) or None
+        The actuator range in its unit (``--u-range``); None: ``u_min_v``/``u_max_v`` when they
+        are not the CE110's ±10 V, else the record's rig (``servotune.sysid.identify.record_rig``).
+    y_unit : str or None
+        The output's unit when the record does not state it (``--y-units``: V, rpm, rad/s, degC, %).
     """
 
     time_column: str | None = None
@@ -155,6 +168,8 @@ class PipelineOptions:
     search: SearchSettings | None = None
     envelope: bool = True
     envelope_spec: Mapping | None = None
+    u_range: tuple[float, float] | None = None
+    y_unit: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("sample_time_s", "u_min_v", "u_max_v", "converter_range_v"):
@@ -173,6 +188,21 @@ class PipelineOptions:
             object.__setattr__(self, "uncertainty", spreads)
         if self.nominal and self.trade_off:
             raise InputError("the trade-off designs robust controllers: it does not go with nominal")
+        if self.u_range is not None:
+            lo, hi = (float(v) for v in self.u_range)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise InputError(f"u_range must be MIN < MAX, finite, got {self.u_range!r}")
+            object.__setattr__(self, "u_range", (lo, hi))
+        if self.y_unit is not None and self.rpm_per_volt is not None and self.y_unit != "V":
+            raise InputError(f"rpm_per_volt converts the output to tacho volts; it cannot go with y_unit {self.y_unit}")
+
+    @property
+    def actuator_range(self) -> tuple[float, float] | None:
+        """The actuator range the options give: ``u_range``, else ``u_min_v``/``u_max_v`` unless they
+        are the CE110's default (then None: the record's rig decides)."""
+        if self.u_range is not None:
+            return self.u_range
+        return None if (self.u_min_v, self.u_max_v) == (-10.0, 10.0) else (self.u_min_v, self.u_max_v)
 
     @property
     def spreads(self) -> dict | None:
@@ -336,9 +366,59 @@ def move_in(staging: Path, out: Path, names: list[str]) -> None:
 
 
 
+@dataclass(frozen=True)
+class Identified:
+    """The pipeline's first step: the record, its fit and the rig it comes from.
+
+    Attributes
+    ----------
+    record : StepRecord
+        The record as read, in its own units.
+    result : IdentificationResult
+        The fit (K in ``rig.k_unit``).
+    rig : Rig
+        The rig (``servotune.kernel.rig``): the CE110 unless the record's units or range say otherwise.
+    ident : dict
+        The model-file object written to ``model.json``.
+    """
+
+    record: StepRecord
+    result: IdentificationResult
+    rig: Rig
+    ident: dict
+
+    @property
+    def model(self) -> FopdtModel:
+        """The identified model in the rig's units."""
+        return self.result.model
+
+    @property
+    def frame(self) -> FopdtModel:
+        """The model in the design frame (``Rig.to_design``: the CE110's own model)."""
+        return self.rig.to_design(self.result.model)
+
+
+@dataclass(frozen=True)
+class DesignPlan:
+    """What every design of a run shares: the loop, the robust model set and the envelopes
+    (all in the design frame)."""
+
+    loop: DesignLoop
+    model_set: tuple
+    env_nominal: Envelope | None
+    env_robust: Envelope | None
+
+
 def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineOptions,
                    progress: Progress = None) -> dict:
     """Run every step, writing straight into ``folder`` (:func:`run_pipeline` stages it).
+
+    The steps: :func:`identify_record`, :func:`plan_designs`, :func:`design_all`,
+    :func:`write_recommended`, :func:`simulate_all` with :func:`write_response_figures`, then the
+    judgements (:func:`paper_comparison`, :func:`robustness_check`, :func:`classical_methods`,
+    :func:`envelope_summary`, :func:`trade_off_designs`) and :func:`write_summary`. Everything is
+    computed in the design frame of the record's rig (``servotune.design.on_rig``) and reported in
+    the rig's units; on the CE110 the frame is the rig itself.
 
     Parameters
     ----------
@@ -360,28 +440,102 @@ def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineO
         if progress is not None:
             progress(text)
 
-    from servotune.design.export_mat import write_mat
-    from servotune.design.reproduce import SIMULINK_FILTER_N
-    from servotune.kernel.controller_file import controller_from_dict, write_controller_file
-    from servotune.kernel.jsonfile import write_atomic
-    from servotune.kernel.model_file import write_model_file
-    from servotune.kernel.pid import PidController
-    from servotune.kernel.scenarios import DEFAULT_LOAD_V
-    from servotune.plots.fit import plot_fit
-    from servotune.report import write_report
-    from servotune.sysid.identify import identify
-    from servotune.sysid.records import read_step_record
-
     t0 = time.perf_counter()
     timing: dict[str, float] = {}
-    record = read_step_record(
-        str(csv_path),
-        time=options.time_column,
-        input=options.input_column,
-        output=options.output_column,
-        rpm_per_volt=options.rpm_per_volt,
-    )
-    result = identify(record.t_s, record.u_v, record.y_v, converter_range_v=options.converter_range_v,
+    found = identify_record(csv_path, folder, options, say)
+    timing["identify_s"] = time.perf_counter() - t0
+    plan = plan_designs(found, options, say)
+    designs = design_all(found, plan, options, folder, timing, progress)
+    rec_key = write_recommended(folder, designs, options)
+    ctrls = frame_controllers(designs, found.rig, options)
+    t1 = time.perf_counter()
+    frame, rig, loop = found.frame, found.rig, plan.loop
+    runs = simulate_all(ctrls, frame, loop.u_min_v, loop.u_max_v, loop.load_v)
+    pid111_settles = {name: all(m["settling_ratio"] is not None for m in runs[name]["pid111"]["metrics"])
+                      for name in SCENARIOS}
+    figures = write_response_figures(folder, runs, found.model, options, pid111_settles, rig)
+    timing["simulate_and_plot_s"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    paper = paper_comparison(frame, ctrls["pidnn_opt"], options, rig)
+    timing["paper_comparison_s"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    robustness = robustness_check(ctrls, frame, loop.u_min_v, loop.u_max_v, loop.load_v)
+    classical = classical_methods(found.record, options.converter_range_v if rig.output_in_converter_volts else 0.0)
+    timing["robustness_and_classical_s"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    envelope = envelope_report(folder, ctrls, found, plan, options, say)
+    timing["envelope_check_s"] = time.perf_counter() - t1
+    trade_off = None
+    if options.trade_off:
+        t1 = time.perf_counter()
+        trade_off = trade_off_designs(frame, found.ident, ctrls, options, loop.load_v, progress, rig)
+        write_trade_off_figure(folder / "tradeoff.png", trade_off)
+        timing["trade_off_s"] = time.perf_counter() - t1
+    summary = {
+        "schema": PIPELINE_SCHEMA,
+        "source": found.ident["source"],
+        "identification": {k: v for k, v in found.ident.items() if k != "source"},
+        "settings": {"sample_time_s": options.sample_time_s, "u_min_v": loop.u_min_v, "u_max_v": loop.u_max_v,
+                     "load_v": loop.load_v, "robust": False, "nominal_only": bool(options.nominal),
+                     "uncertainty": None if options.nominal else uncertainty_label(options.spreads)},
+        "controllers": {key: {"label": CONTROLLERS[key][0], "file": f"{key}.json", "mat": f"{key}.mat",
+                              **data} for key, data in designs.items()},
+        "recommended": recommended_summary(robustness, rec_key, options),
+        "trade_off": trade_off,
+        "pid111": {"label": CONTROLLERS["pid111"][0], "Kp": 1.0, "Ki": 1.0, "Kd": 1.0, "form": "parallel",
+                   "derivative_filter_n": SIMULINK_FILTER_N,
+                   "metrics": {name: metrics_in_rig_units(runs[name]["pid111"]["metrics"], rig)
+                               for name in SCENARIOS},
+                   "settles": pid111_settles},
+        "figures": figures,
+        "paper": paper,
+        "robustness": robustness_in_rig_units(robustness, rig),
+        "classical_methods": classical,
+        "envelope": envelope,
+        "files": {"model": "model.json", "fit": "fit.png", "summary": "pipeline.json", "report": "report.md"},
+    }
+    if not rig.is_ce110:  # the CE110's summary stays as it was: its units are the paper's
+        summary["rig"], summary["units"] = rig.to_dict(), found.ident["units"]
+    timing["total_s"] = time.perf_counter() - t0
+    summary["timing"] = timing
+    return write_summary(folder, summary)
+
+
+def identify_record(csv_path: str | os.PathLike, folder: Path, options: PipelineOptions, say: Callable) -> Identified:
+    """Read the record, find its rig, identify the model; write ``model.json`` and ``fit.png``.
+
+    The record is read as ``servotune identify`` reads it: units rows and units in names,
+    ``u_range`` and ``y_unit`` of ``options``; the ±range clipping check applies to an output in
+    converter volts only.
+
+    Parameters
+    ----------
+    csv_path : str or path-like
+        The step record.
+    folder : Path
+        Where the files go.
+    options : PipelineOptions
+        Columns, units, range and the delay bound.
+    say : callable
+        Progress lines.
+
+    Returns
+    -------
+    Identified
+    """
+    from servotune.plots.fit import plot_fit
+    from servotune.sysid.identify import finish_rig, identify, record_rig, report_units, swapped_columns_warning
+    from servotune.sysid.records import read_step_record
+
+    u_range = options.actuator_range
+    keep = None if options.y_unit is None else options.y_unit != "V"
+    if keep is None and u_range is not None and (u_range[0] < -10.0 or u_range[1] > 10.0):
+        keep = True  # a drive beyond the CE110's ±10 V: the output is not its tacho either
+    record = read_step_record(str(csv_path), time=options.time_column, input=options.input_column,
+                              output=options.output_column, rpm_per_volt=options.rpm_per_volt, keep_units=keep)
+    rig, rig_notes = record_rig(record, u_range, options.y_unit)
+    range_v = options.converter_range_v if rig.output_in_converter_volts else 0.0
+    result = identify(record.t_s, record.u_v, record.y_v, converter_range_v=range_v,
                       dead_time_max_s=options.dead_time_max_s)
     model = result.model
     if model.gain < 0 and not options.allow_negative_gain:
@@ -390,56 +544,134 @@ def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineO
             "or input and output wired or logged with opposite signs); check the record, or give "
             "--allow-negative-gain to design inverted controllers"
         )
+    rig = finish_rig(rig, model.gain)
     ident = result.to_dict()
-    ident["warnings"] = list(record.notes) + list(result.warnings)
+    ident["warnings"] = list(record.notes) + rig_notes + list(result.warnings)
+    if {"input", "output"} & set(record.guessed):
+        swapped = swapped_columns_warning(record.t_s, record.u_v, record.y_v, result.fit_percent)
+        if swapped:
+            ident["warnings"].append(swapped)
+    if not rig.is_ce110:
+        ident["units"], ident["rig"] = report_units(rig), rig.to_dict()
     ident["source"] = {"file": record.source, "columns": record.columns, "rpm_per_volt": record.rpm_per_volt}
     write_model_file(folder / "model.json", ident)
-    plot_fit(record, result, folder / "fit.png")
-    timing["identify_s"] = time.perf_counter() - t0
-    say(f"identified K {model.gain:.4g}, T {model.time_constant_s:.4g} s, L {model.dead_time_s:.4g} s "
-              f"(fit {result.fit_percent:.1f} %)")
+    plot_fit(record, result, folder / "fit.png", rig.y_unit, rig.u_unit)
+    k_unit = "" if rig.is_ce110 else f" {rig.k_unit}"
+    say(f"identified K {model.gain:.4g}{k_unit}, T {model.time_constant_s:.4g} s, L {model.dead_time_s:.4g} s "
+        f"(fit {result.fit_percent:.1f} %)")
+    return Identified(record, result, rig, ident)
 
-    load_v = DEFAULT_LOAD_V if options.load_v is None else options.load_v
-    loop = DesignLoop(options.sample_time_s, options.u_min_v, options.u_max_v, load_v)
-    designs: dict[str, dict] = {}
+
+def plan_designs(found: Identified, options: PipelineOptions, say: Callable) -> DesignPlan:
+    """The loop, the robust model set and the envelopes every design of the run shares.
+
+    Parameters
+    ----------
+    found : Identified
+        The identification.
+    options : PipelineOptions
+        Ts, load, uncertainty and the envelope (``envelope_spec`` in the rig's output unit).
+    say : callable
+        Progress lines.
+
+    Returns
+    -------
+    DesignPlan
+        In the design frame.
+    """
     from servotune.design.optimise import robust_model_set
 
-    model_set = robust_model_set(model, ident.get("ci95") if options.spreads is None else None, options.spreads)
+    rig, frame = found.rig, found.frame
+    load_v = DEFAULT_LOAD_V if options.load_v is None else options.load_v
+    loop = DesignLoop(options.sample_time_s, rig.u_min, rig.u_max, load_v)
+    ci95 = _ci95_in_frame(found.ident.get("ci95"), rig) if options.spreads is None else None
+    model_set = tuple(robust_model_set(frame, ci95, options.spreads))
     env_nominal = env_robust = None
-    if options.envelope and model.gain > 0.0:
-        env_nominal = build_envelope(options.envelope_spec, [model], options.u_max_v)
-        env_robust = build_envelope(options.envelope_spec, model_set, options.u_max_v)
-        say(f"operating envelope: 0..{env_robust.setpoint_max_rpm:g} RPM robust "
-            f"({env_nominal.setpoint_max_rpm:g} RPM nominal), steps from {env_robust.step_min_rpm:g} RPM, "
-            f"loads {env_robust.load_min_v:g}..{env_robust.load_max_v:g} V")
-    for key, method in DESIGNED.items():
+    if options.envelope and frame.gain > 0.0:
+        env_nominal = build_envelope(options.envelope_spec, [frame], rig.u_max, rig, rig.u_min)
+        env_robust = build_envelope(options.envelope_spec, model_set, rig.u_max, rig, rig.u_min)
+        e, n = envelope_in_rig_units(env_robust.to_dict(), rig), envelope_in_rig_units(env_nominal.to_dict(), rig)
+        sfx, unit = _unit_keys(rig)
+        say(f"operating envelope: {e['setpoint_min' + sfx]:g}..{e['setpoint_max' + sfx]:g} {unit} robust "
+            f"({n['setpoint_max' + sfx]:g} {unit} nominal), steps from {e['step_min' + sfx]:g} {unit}, "
+            f"loads {e['load_min_v']:g}..{e['load_max_v']:g} {rig.u_unit}")
+    return DesignPlan(loop, model_set, env_nominal, env_robust)
+
+
+def design_all(found: Identified, plan: DesignPlan, options: PipelineOptions, folder: Path,
+               timing: dict, progress: Progress = None) -> dict[str, dict]:
+    """Design Kuhn, the PIDNN from it, the optimised PIDNN and (unless ``nominal``) the robust one;
+    write each controller file and its .mat, in the rig's units (``design_on_rig``).
+
+    Parameters
+    ----------
+    found : Identified
+        The identification.
+    plan : DesignPlan
+        The loop, model set and envelopes.
+    options : PipelineOptions
+        The search budget and ``nominal``.
+    folder : Path
+        Where the files go.
+    timing : dict
+        Receives ``design_<key>_s``.
+    progress : callable, optional
+        Progress lines.
+
+    Returns
+    -------
+    dict
+        key → controller-file object, in :data:`CONTROLLERS` order.
+    """
+    from servotune.design.export_mat import write_mat
+    from servotune.kernel.controller_file import controller_from_dict, write_controller_file
+
+    def design(key: str, method: str, design_options: Any, extra: Mapping = {}) -> None:
         t1 = time.perf_counter()
-        say(f"designing {method}")
-        data = design_controller_file(model, method, loop, _design_options(method, options, env_nominal),
-                                      progress=progress)
+        data = {**design_on_rig(found.model, found.rig, method, plan.loop, design_options, progress=progress),
+                **extra}
         write_mat(folder / f"{key}.mat", data)
         write_controller_file(folder / f"{key}.json", data)
         designs[key] = data
         timing[f"design_{key}_s"] = time.perf_counter() - t1
-    robust_keys = []
+
+    designs: dict[str, dict] = {}
+    for key, method in DESIGNED.items():
+        if progress is not None:
+            progress(f"designing {method}")
+        design(key, method, _design_options(method, options, plan.env_nominal))
     if not options.nominal:
-        t1 = time.perf_counter()
-        say(f"designing pidnn-opt robust over {uncertainty_label(options.spreads)}")
-        data = design_controller_file(model, "pidnn-opt", loop,
-                                      PidnnOptOptions(robust=True, model_set=tuple(model_set), settings=options.search,
-                                                      envelope=env_robust,
-                                                      tracking_gain=TRACKING_GAIN if env_robust else 0.0,
-                                                      # The nominal envelope design starts the robust
-                                                      # one: it already holds the envelope's steps.
-                                                      initial=controller_from_dict(designs["pidnn_opt"])
-                                                      if env_robust else None),
-                                      progress=progress)
-        data["uncertainty"] = uncertainty_label(options.spreads)
-        write_mat(folder / "pidnn_robust.mat", data)
-        write_controller_file(folder / "pidnn_robust.json", data)
-        designs["pidnn_robust"] = data
-        robust_keys = ["pidnn_robust"]
-        timing["design_pidnn_robust_s"] = time.perf_counter() - t1
+        if progress is not None:
+            progress(f"designing pidnn-opt robust over {uncertainty_label(options.spreads)}")
+        env = plan.env_robust
+        # The nominal envelope design starts the robust one: it already holds the envelope's steps.
+        initial = controller_in_frame(controller_from_dict(designs["pidnn_opt"]), found.rig) if env else None
+        design("pidnn_robust", "pidnn-opt",
+               PidnnOptOptions(robust=True, model_set=plan.model_set, settings=options.search, envelope=env,
+                               tracking_gain=TRACKING_GAIN if env else 0.0, initial=initial),
+               {"uncertainty": uncertainty_label(options.spreads)})
+    return designs
+
+
+def write_recommended(folder: Path, designs: Mapping[str, dict], options: PipelineOptions) -> str:
+    """Write ``recommended.json``: the robust design (``nominal``: the nominal one), saying why.
+
+    Parameters
+    ----------
+    folder : Path
+        Where it goes.
+    designs : mapping
+        :func:`design_all`'s files.
+    options : PipelineOptions
+        ``nominal`` and the uncertainty.
+
+    Returns
+    -------
+    str
+        The key of the recommended design.
+    """
+    from servotune.kernel.controller_file import write_controller_file
+
     rec_key = "pidnn_opt" if options.nominal else "pidnn_robust"
     recommended = dict(designs[rec_key])
     recommended["recommended"] = {
@@ -450,82 +682,159 @@ def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineO
                 "bounds; the nominal design is pidnn_opt.json"),
     }
     write_controller_file(folder / "recommended.json", recommended)
+    return rec_key
 
-    ctrls = {key: controller_from_dict(designs[key]) for key in (*DESIGNED, *robust_keys)}
-    # The paper's hand-picked PID, as the paper's Simulink set-up would run it (B's reproduction).
-    ctrls["pid111"] = PidController(1.0, 1.0, 1.0, options.sample_time_s, options.u_min_v, options.u_max_v,
+
+def frame_controllers(designs: Mapping[str, dict], rig: Rig, options: PipelineOptions) -> dict[str, Controller]:
+    """The designed controllers in the design frame, with the paper's PID (1,1,1) as its Simulink
+    set-up would run it (B's reproduction), on the frame's output like the others.
+
+    Parameters
+    ----------
+    designs : mapping
+        Controller-file objects in the rig's units.
+    rig : Rig
+        Their rig.
+    options : PipelineOptions
+        Ts.
+
+    Returns
+    -------
+    dict
+        key → controller.
+    """
+    from servotune.kernel.controller_file import controller_from_dict
+    from servotune.kernel.pid import PidController
+
+    ctrls = {key: controller_in_frame(controller_from_dict(data), rig) for key, data in designs.items()}
+    ctrls["pid111"] = PidController(1.0, 1.0, 1.0, options.sample_time_s, rig.u_min, rig.u_max,
                                     derivative_filter_n=SIMULINK_FILTER_N)
-    t1 = time.perf_counter()
-    runs = simulate_all(ctrls, model, options.u_min_v, options.u_max_v, load_v)
-    pid111_settles = {name: all(m["settling_ratio"] is not None for m in runs[name]["pid111"]["metrics"])
-                      for name in SCENARIOS}
-    figures = write_response_figures(folder, runs, model, options, pid111_settles)
-    timing["simulate_and_plot_s"] = time.perf_counter() - t1
+    return ctrls
 
-    t1 = time.perf_counter()
-    paper = paper_comparison(model, ctrls["pidnn_opt"], options)
-    timing["paper_comparison_s"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    robustness = robustness_check(ctrls, model, options.u_min_v, options.u_max_v, load_v)
-    classical = classical_methods(record, options.converter_range_v)
-    timing["robustness_and_classical_s"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    env_report = env_robust or build_envelope(None, model_set, options.u_max_v) if model.gain > 0.0 else None
-    envelope = None
-    if env_report is not None:
-        say("checking every controller over the operating envelope")
-        envelope = envelope_summary({k: ctrls[k] for k in ("kuhn", "pidnn_opt", *robust_keys)}, model, env_report,
-                                    options.spreads or {})
-        save_envelope_figure(folder / "envelope.png",
-                             {CONTROLLERS[k][0]: {**v, "key": _COLOR_KEYS.get(k, "")}
-                              for k, v in envelope["controllers"].items()},
-                             {"nominal": envelope["targets"]["nominal"]["overshoot_percent"],
-                              "corners": envelope["targets"]["corners"]["overshoot_percent"]})
-        envelope["figure"] = "envelope.png"
-    timing["envelope_check_s"] = time.perf_counter() - t1
-    trade_off = None
-    if options.trade_off:
-        t1 = time.perf_counter()
-        trade_off = trade_off_designs(model, ident, ctrls, options, load_v, progress)
-        write_trade_off_figure(folder / "tradeoff.png", trade_off)
-        timing["trade_off_s"] = time.perf_counter() - t1
+
+def recommended_summary(robustness: dict, rec_key: str, options: PipelineOptions) -> dict:
+    """The ``recommended`` object of ``pipeline.json``: the design and its figures on the default grid.
+
+    Parameters
+    ----------
+    robustness : dict
+        :func:`robustness_check`'s result.
+    rec_key : str
+        The recommended design's key.
+    options : PipelineOptions
+        ``nominal`` and the uncertainty.
+
+    Returns
+    -------
+    dict
+    """
     rec_check = robustness["controllers"][rec_key]
-    rec_summary = {"controller": rec_key, "file": "recommended.json", "source": f"{rec_key}.json",
-                   "uncertainty": None if options.nominal else uncertainty_label(options.spreads),
-                   "worst_overshoot_percent_default_grid": rec_check["worst"]["step"]["overshoot_percent"],
-                   "worst_settling_ratio_default_grid": rec_check["worst"]["step"]["settling_ratio"],
-                   "nominal_settling_ratio": rec_check["nominal"]["step"]["settling_ratio"],
-                   "nominal_design_nominal_settling_ratio":
-                       robustness["controllers"]["pidnn_opt"]["nominal"]["step"]["settling_ratio"]}
+    return {"controller": rec_key, "file": "recommended.json", "source": f"{rec_key}.json",
+            "uncertainty": None if options.nominal else uncertainty_label(options.spreads),
+            "worst_overshoot_percent_default_grid": rec_check["worst"]["step"]["overshoot_percent"],
+            "worst_settling_ratio_default_grid": rec_check["worst"]["step"]["settling_ratio"],
+            "nominal_settling_ratio": rec_check["nominal"]["step"]["settling_ratio"],
+            "nominal_design_nominal_settling_ratio":
+                robustness["controllers"]["pidnn_opt"]["nominal"]["step"]["settling_ratio"]}
 
-    summary = {
-        "schema": PIPELINE_SCHEMA,
-        "source": ident["source"],
-        "identification": {k: v for k, v in ident.items() if k != "source"},
-        "settings": {"sample_time_s": options.sample_time_s, "u_min_v": options.u_min_v, "u_max_v": options.u_max_v,
-                     "load_v": load_v, "robust": False, "nominal_only": bool(options.nominal),
-                     "uncertainty": None if options.nominal else uncertainty_label(options.spreads)},
-        "controllers": {key: {"label": CONTROLLERS[key][0], "file": f"{key}.json", "mat": f"{key}.mat",
-                              **designs[key]} for key in (*DESIGNED, *robust_keys)},
-        "recommended": rec_summary,
-        "trade_off": trade_off,
-        "pid111": {"label": CONTROLLERS["pid111"][0], "Kp": 1.0, "Ki": 1.0, "Kd": 1.0, "form": "parallel",
-                   "derivative_filter_n": SIMULINK_FILTER_N,
-                   "metrics": {name: runs[name]["pid111"]["metrics"] for name in SCENARIOS},
-                   "settles": pid111_settles},
-        "figures": figures,
-        "paper": paper,
-        "robustness": robustness,
-        "classical_methods": classical,
-        "envelope": envelope,
-        "files": {"model": "model.json", "fit": "fit.png", "summary": "pipeline.json", "report": "report.md"},
-    }
-    timing["total_s"] = time.perf_counter() - t0
-    summary["timing"] = timing
+
+def envelope_report(folder: Path, ctrls: Mapping[str, Controller], found: Identified, plan: DesignPlan,
+                    options: PipelineOptions, say: Callable) -> dict | None:
+    """Kuhn and the optimised PIDNNs over the envelope (the robust design's, or the default one),
+    in the rig's units, and ``envelope.png``; None for a reverse-acting model.
+
+    Parameters
+    ----------
+    folder : Path
+        Where the figure goes.
+    ctrls : mapping
+        The frame's controllers.
+    found : Identified
+        The identification.
+    plan : DesignPlan
+        The model set and envelopes.
+    options : PipelineOptions
+        The spreads of the corners' box.
+    say : callable
+        Progress lines.
+
+    Returns
+    -------
+    dict or None
+    """
+    rig, frame = found.rig, found.frame
+    if frame.gain <= 0.0:
+        return None
+    env = plan.env_robust or build_envelope(None, plan.model_set, rig.u_max, rig, rig.u_min)
+    say("checking every controller over the operating envelope")
+    keys = [k for k in ("kuhn", "pidnn_opt", "pidnn_robust") if k in ctrls]
+    envelope = envelope_in_rig_units(envelope_summary({k: ctrls[k] for k in keys}, frame, env,
+                                                      options.spreads or {}), rig)
+    save_envelope_figure(folder / "envelope.png",
+                         {CONTROLLERS[k][0]: {**v, "key": _COLOR_KEYS.get(k, "")}
+                          for k, v in envelope["controllers"].items()},
+                         {"nominal": envelope["targets"]["nominal"]["overshoot_percent"],
+                          "corners": envelope["targets"]["corners"]["overshoot_percent"]}, _unit_keys(rig)[1])
+    envelope["figure"] = "envelope.png"
+    return envelope
+
+
+def write_summary(folder: Path, summary: dict) -> dict:
+    """Write ``pipeline.json`` and ``report.md`` (``servotune.report``) from ``summary``.
+
+    Parameters
+    ----------
+    folder : Path
+        Where they go.
+    summary : dict
+        The ``servotune.pipeline/1`` object.
+
+    Returns
+    -------
+    dict
+        ``summary`` as written (NaN and infinities as null).
+    """
+    from servotune.kernel.jsonfile import write_atomic
+    from servotune.report import write_report
+
     summary = json_safe(summary)
     write_atomic(folder / "pipeline.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     write_report(folder / "report.md", summary)
     return summary
+
+
+def _unit_keys(rig: Rig) -> tuple[str, str]:
+    """(the key suffix, the unit) of an output quantity in the summary: ``_rpm``, RPM on the CE110."""
+    return ("_rpm", "RPM") if rig.is_ce110 or rig.y_unit == "V" else ("_y", rig.y_unit)
+
+
+def _ci95_in_frame(ci95: dict | None, rig: Rig) -> dict | None:
+    """The identified 95 % intervals with K's in the design frame."""
+    if not isinstance(ci95, dict) or rig.design_scale() == 1.0 or not ci95.get("K"):
+        return ci95
+    return {**ci95, "K": [v / rig.design_scale() for v in ci95["K"]]}
+
+
+def robustness_in_rig_units(robustness: dict, rig: Rig) -> dict:
+    """:func:`robustness_check`'s result with its models' K and its metrics in the rig's units.
+
+    Parameters
+    ----------
+    robustness : dict
+        In the design frame.
+    rig : Rig
+        The rig.
+
+    Returns
+    -------
+    dict
+    """
+    if rig.is_ce110:
+        return robustness
+    scale = rig.design_scale()
+    return {"models": [{**m, "K": m["K"] * scale} for m in robustness["models"]],
+            "controllers": {key: {which: {seg: metrics_in_rig_units([m], rig)[0] for seg, m in res[which].items()}
+                                  for which in res} for key, res in robustness["controllers"].items()}}
 
 
 def _design_options(method: str, options: PipelineOptions, envelope: Envelope | None = None) -> Any:
@@ -613,8 +922,8 @@ def simulate_all(ctrls: Mapping[str, Controller], model: FopdtModel, u_min_v: fl
 
 
 def write_response_figures(folder: Path, runs: dict, model: FopdtModel, options: PipelineOptions,
-                           pid111_settles: dict) -> dict:
-    """Overview and zoomed response figure per scenario.
+                           pid111_settles: dict, rig: Rig | None = None) -> dict:
+    """Overview and zoomed response figure per scenario (the output in the rig's unit).
 
     Parameters
     ----------
@@ -628,6 +937,8 @@ def write_response_figures(folder: Path, runs: dict, model: FopdtModel, options:
         Ts and the actuator range (for the titles and the command axes).
     pid111_settles : dict
         scenario → whether PID(1,1,1) settles there (it is drawn only then).
+    rig : Rig, optional
+        The rig (default the CE110): its actuator range, and its output unit per frame volt.
 
     Returns
     -------
@@ -637,6 +948,12 @@ def write_response_figures(folder: Path, runs: dict, model: FopdtModel, options:
     from servotune.plots.response import Trace, response_figure
     from servotune.plots.style import save_figure
 
+    rig = Rig() if rig is None else rig
+    axes: dict[str, Any] = {"u_min_v": rig.u_min, "u_max_v": rig.u_max}
+    if rig.y_unit != "V":  # the frame's output drawn in the rig's unit
+        per = rig.design_scale() / RPM_PER_VOLT
+        axes.update(rpm_per_volt=rig.design_scale(), y_label=f"{rig.y_quantity} [{rig.y_unit}]",
+                    u_label=f"u [{rig.u_unit}]")
     out: dict[str, Any] = {}
     for name in SCENARIOS:
         keys = [k for k in ("kuhn", "pid111", "pidnn_init", "pidnn_opt") if k != "pid111" or pid111_settles[name]]
@@ -649,17 +966,20 @@ def write_response_figures(folder: Path, runs: dict, model: FopdtModel, options:
             traces.append(Trace(label, res.t_s, res.r_v, res.y_v, res.u_v, colour,
                                 (0, (4, 3)) if key == "pidnn_init" else "-"))
         segments = runs[name]["kuhn"]["segments"]  # band and limit depend on the scenario and model only
+        if rig.y_unit != "V":
+            segments = [dataclasses.replace(m, **{f: getattr(m, f) * per for f in ("from_rpm", "to_rpm", "band_rpm")
+                                                  if getattr(m, f, None) is not None}) for m in segments]
+        k_unit = "" if rig.is_ce110 else f" {rig.k_unit}"
         title = (
-            f"scenario {name} on the identified model K {model.gain:.3g}, T {model.time_constant_s:.3g} s, "
+            f"scenario {name} on the identified model K {model.gain:.3g}{k_unit}, T {model.time_constant_s:.3g} s, "
             f"L {1000 * model.dead_time_s:.3g} ms (Ts {1000 * options.sample_time_s:g} ms, "
-            f"u in [{options.u_min_v:g}, {options.u_max_v:g}] V)"
+            f"u in [{rig.u_min:g}, {rig.u_max:g}] {rig.u_unit})"
         )
         entry: dict[str, Any] = {"traces": [CONTROLLERS[k][0] for k in keys]}
         for kind, zoom in (("overview", OVERVIEW_S), ("zoom", ZOOM_S)):
             filename = f"response_{name}.png" if kind == "overview" else f"response_{name}_zoom.png"
             fig = response_figure(traces, segments, title=title + ("" if kind == "overview"
-                                  else f" — first {ZOOM_S:g} s after each event"),
-                                  u_min_v=options.u_min_v, u_max_v=options.u_max_v, zoom_s=zoom)
+                                  else f" — first {ZOOM_S:g} s after each event"), zoom_s=zoom, **axes)
             save_figure(fig, folder / filename)
             entry[kind] = filename
         out[name] = entry
@@ -728,7 +1048,7 @@ def classical_methods(record: StepRecord, range_v: float) -> dict:
     return out
 
 
-def paper_comparison(model: FopdtModel, pidnn: Controller, options: PipelineOptions) -> dict:
+def paper_comparison(model: FopdtModel, pidnn: Controller, options: PipelineOptions, rig: Rig | None = None) -> dict:
     """The paper's Tables 1–2 against ours on the identified model (``servotune.design.reproduce``).
 
     Parameters
@@ -739,13 +1059,22 @@ def paper_comparison(model: FopdtModel, pidnn: Controller, options: PipelineOpti
         The PIDNN shown as the paper's neural PID.
     options : PipelineOptions
         Ts and the actuator range of this run.
+    rig : Rig, optional
+        The record's rig (default the CE110).
 
     Returns
     -------
     dict
-        The tables, or {"skipped": reason} when this run's set-up is not the paper's (Ts 10 ms, ±10 V).
+        The tables, or {"skipped": reason} when this run's set-up is not the paper's (the CE110's
+        tacho, Ts 10 ms, ±10 V).
     """
     from servotune.design.reproduce import SAMPLE_TIME_S, U_MAX_V, U_MIN_V, reproduce_tables
+
+    if rig is not None and rig.y_unit != "V":
+        return {"skipped": f"the paper's rig is the CE110, its speed in tacho volts; this record's output is in "
+                           f"{rig.y_unit}, its input in [{rig.u_min:g}, {rig.u_max:g}] {rig.u_unit}"}
+    if rig is not None:
+        options = dataclasses.replace(options, u_min_v=rig.u_min, u_max_v=rig.u_max)
 
     if (abs(options.sample_time_s - SAMPLE_TIME_S) > 1e-12 or options.u_min_v != U_MIN_V or options.u_max_v != U_MAX_V):
         return {
@@ -757,7 +1086,7 @@ def paper_comparison(model: FopdtModel, pidnn: Controller, options: PipelineOpti
 
 
 def trade_off_designs(model: FopdtModel, ident: dict, ctrls: Mapping[str, Controller], options: PipelineOptions,
-                      load_v: float, progress: Progress = None) -> list[dict]:
+                      load_v: float, progress: Progress = None, rig: Rig | None = None) -> list[dict]:
     """Per margin (0 = the nominal design, then TRADE_OFF_MARGINS): the nominal and the worst-case
     step settling ratio and worst overshoot on the default grid (``servotune.design.optimise.verify``).
 
@@ -775,6 +1104,8 @@ def trade_off_designs(model: FopdtModel, ident: dict, ctrls: Mapping[str, Contro
         Load step of the ``load`` scenario [V].
     progress : callable, optional
         Called with one line of text per design.
+    rig : Rig, optional
+        The rig (default the CE110): ``model`` is in its design frame, and its actuator range is used.
 
     Returns
     -------
@@ -783,6 +1114,10 @@ def trade_off_designs(model: FopdtModel, ident: dict, ctrls: Mapping[str, Contro
     """
     from servotune.design.optimise import robust_model_set, verify
     from servotune.kernel.controller_file import controller_from_dict
+
+    rig = Rig() if rig is None else rig
+    lo, hi = rig.u_min, rig.u_max
+    ident = {**ident, "ci95": _ci95_in_frame(ident.get("ci95"), rig)}
 
     grid = robust_model_set(model)
     rows = []
@@ -801,13 +1136,13 @@ def trade_off_designs(model: FopdtModel, ident: dict, ctrls: Mapping[str, Contro
             data = design_controller_file(
                 model,
                 "pidnn-opt",
-                DesignLoop(options.sample_time_s, options.u_min_v, options.u_max_v, load_v),
+                DesignLoop(options.sample_time_s, lo, hi, load_v),
                 PidnnOptOptions(
                     robust=True, model_set=tuple(robust_model_set(model, ci, spreads)), settings=options.search
                 ),
             )
             ctrl = controller_from_dict(data)
-        check = verify(ctrl, grid, grid.index(model), options.u_min_v, options.u_max_v, load_v)
+        check = verify(ctrl, grid, grid.index(model), lo, hi, load_v)
         rows.append({"margin": label, "nominal_ratio": check.nominal()["step"]["settling_ratio"],
                      "worst_ratio": check.worst()["step"]["settling_ratio"],
                      "worst_overshoot_percent": check.worst()["step"]["overshoot_percent"]})

@@ -35,6 +35,32 @@ def _f(x, digits: int = 3, unit: str = "") -> str:
     return f"{x:.{digits}g}{unit}"
 
 
+def units(summary: dict) -> dict:
+    """How the summary states an output quantity (its rig; the CE110 when it has none).
+
+    Parameters
+    ----------
+    summary : dict
+        The ``servotune.pipeline/1`` object.
+
+    Returns
+    -------
+    dict
+        ``sfx`` (the key suffix: ``_rpm``, or ``_y`` in the rig's unit), ``y`` (its unit: RPM
+        at the tacho's 200 RPM/V, or the rig's), ``per_rpm`` (that unit per design-frame RPM, for
+        the figures the design layer keeps in its frame), ``step`` (the scenario step, "200 RPM"
+        on the CE110), ``K``, ``u`` and ``offset`` (the units of K, of the command and of the
+        model's output offset).
+    """
+    rig = summary.get("rig") or {}
+    unit = (rig.get("sensor") or {}).get("unit", "V")
+    base = {"K": rig.get("K_unit", "V/V"), "u": (rig.get("actuator") or {}).get("unit", "V"), "offset": unit}
+    if unit == "V":
+        return {**base, "sfx": "_rpm", "y": "RPM", "per_rpm": 1.0, "step": "200 RPM"}
+    step = float(rig.get("step", 1.0))
+    return {**base, "sfx": "_y", "y": unit, "per_rpm": step / 200.0, "step": f"{step:g} {unit}"}
+
+
 def _table(header: list[str], rows: list[list[str]], align: str | None = None) -> list[str]:
     align = align or "l" + "r" * (len(header) - 1)
     sep = ["---:" if a == "r" else "---" for a in align]
@@ -95,9 +121,11 @@ def target_check(summary: dict) -> list[dict]:
                 ratio = m["settling_ratio"]
                 out.append({"segment": where, "target": f"settling ratio ≤ {TARGET_SETTLING_RATIO:g}",
                             "value": ratio, "met": ratio is not None and ratio <= TARGET_SETTLING_RATIO})
-            sse = m["steady_state_error_rpm"]
-            out.append({"segment": where, "target": f"|steady-state error| < {TARGET_SSE_RPM:g} RPM",
-                        "value": sse, "met": sse is not None and abs(sse) < TARGET_SSE_RPM})
+            # 0.5 RPM of the CE110's tacho, the same share of the scenario step on another rig
+            u = units(summary)
+            sse, allowed = m["steady_state_error" + u["sfx"]], TARGET_SSE_RPM * u["per_rpm"]
+            out.append({"segment": where, "target": f"|steady-state error| < {allowed:g} {u['y']}",
+                        "value": sse, "met": sse is not None and abs(sse) < allowed})
     return out
 
 
@@ -150,7 +178,7 @@ def _recommended(summary: dict) -> list[str]:
             else ", `--nominal`: the identified model only"
         )
         + "). On the K ±20 %, T ±20 %, L ±30 % grid around the "
-        f"identified model its 200 RPM step overshoots at most **{_f(rec['worst_overshoot_percent_default_grid'])} %** "
+        f"identified model its {units(summary)['step']} step overshoots at most **{_f(rec['worst_overshoot_percent_default_grid'])} %** "
         f"(target ≤ {TARGET_ROBUST_OVERSHOOT_PERCENT:g} %) with worst settling ratio "
         f"{_f(rec['worst_settling_ratio_default_grid'])}; on the identified model its ratio is "
         f"**{_f(rec['nominal_settling_ratio'])}**, against {_f(rec['nominal_design_nominal_settling_ratio'])} for "
@@ -172,9 +200,10 @@ def _identification(summary: dict) -> list[str]:
     ident = summary["identification"]
     src = summary["source"]
     std, ci = ident.get("std", {}), ident.get("ci95", {})
+    u = units(summary)
     rows = []
-    for key, name, unit, scale in (("K", "gain K", "V/V", 1.0), ("T", "time constant T", "s", 1.0),
-                                   ("L", "dead time L", "ms", 1000.0), ("offset", "output offset", "V", 1.0)):
+    for key, name, unit, scale in (("K", "gain K", u["K"], 1.0), ("T", "time constant T", "s", 1.0),
+                                   ("L", "dead time L", "ms", 1000.0), ("offset", "output offset", u["offset"], 1.0)):
         interval = ci.get(key)
         rows.append([name, _f(ident[key] * scale, 4), "—" if interval is None else
                      f"[{interval[0] * scale:.4g}, {interval[1] * scale:.4g}]",
@@ -185,13 +214,16 @@ def _identification(summary: dict) -> list[str]:
              f"{', '.join(f'{k} = `{v}`' for k, v in src.get('columns', {}).items())}"
              + (f"; output in RPM, {src['rpm_per_volt']:g} RPM/V" if src.get("rpm_per_volt") else "")
              + f"), method `{ident['method']}`:", "",
-             "    G(s) = K·e^(−L·s) / (1 + T·s)        (motor volts → tacho volts; 1 V = 200 RPM)", ""]
+             "    G(s) = K·e^(−L·s) / (1 + T·s)        "
+             + ("(motor volts → tacho volts; 1 V = 200 RPM)" if u["sfx"] == "_rpm" else
+                f"(input [{u['u']}] → output [{u['y']}]; K in {u['K']})"), ""]
     lines += _table(["parameter", "value", "95 % interval", "std", "unit"], rows, "lrrrl")
     lines += [
         "",
         f"Fit **{ident['fit_percent']:.2f} %** (100·(1 − ‖y − ŷ‖/‖y − ȳ‖)); residual RMS "
-        f"{_f(res.get('rms_v'), 3)} V ({_f(None if res.get('rms_v') is None else res['rms_v'] * 200, 3)} RPM), "
-        f"lag-1 autocorrelation {_f(res.get('autocorrelation_lag1'), 2)}. Intervals: {ident.get('uncertainty', '?')}.",
+        + (f"{_f(res.get('rms_v'), 3)} V ({_f(None if res.get('rms_v') is None else res['rms_v'] * 200, 3)} RPM), "
+           if u["sfx"] == "_rpm" else f"{_f(res.get('rms_v'), 3)} {u['y']}, ")
+        + f"lag-1 autocorrelation {_f(res.get('autocorrelation_lag1'), 2)}. Intervals: {ident.get('uncertainty', '?')}.",
         "",
     ]
     classical = summary.get("classical_methods") or {}
@@ -255,16 +287,18 @@ def _envelope(summary: dict) -> list[str]:
     if not env:
         return []
     e, tn, tc = env["envelope"], env["targets"]["nominal"], env["targets"]["corners"]
+    u = units(summary)
+    sfx, y = u["sfx"], u["y"]
     lines = [
         "## 4b. Over the operating envelope",
         "",
-        f"Every step of the envelope — set-points {e['setpoint_min_rpm']:g}…{e['setpoint_max_rpm']:g} RPM (the "
-        "speed every plant of the robust set holds with 10 % actuator headroom under the largest load), steps "
-        f"{e['step_min_rpm']:g}…{e['step_max_rpm']:g} RPM up and down, from rest, in motion and at the top — "
+        f"Every step of the envelope — set-points {e['setpoint_min' + sfx]:g}…{e['setpoint_max' + sfx]:g} {y} (the "
+        + ("speed" if sfx == "_rpm" else "output, from the model's zero-input output,") + " every plant of the robust set holds with 10 % actuator headroom under the largest load), steps "
+        f"{e['step_min' + sfx]:g}…{e['step_max' + sfx]:g} {y} up and down, from rest, in motion and at the top — "
         "from the steady state before it (`servotune.design.envelope`). Targets on the identified model: overshoot "
         f"≤ {tn['overshoot_percent']:g} %, settled into ±2 % by max({tn['limit_ratio']:g} × the held-input limit, "
         f"{tn['settle_floor_s']:g} s), steady-state error ≤ {tn['sse_fraction']:.1%} of the set-point + "
-        f"{tn['sse_rpm']:g} RPM; on the 8 corners of the box: {tc['overshoot_percent']:g} %, "
+        f"{tn['sse' + sfx]:g} {y}; on the 8 corners of the box: {tc['overshoot_percent']:g} %, "
         f"max({tc['limit_ratio']:g} ×, {tc['settle_floor_s']:g} s), the same error. "
         "Each figure is the worst over the steps of that size; “settling/allowed” and “sse/allowed” ≤ 1 meet it.",
         "",
@@ -282,10 +316,10 @@ def _envelope(summary: dict) -> list[str]:
     rows = []
     for key, res in env["controllers"].items():
         for r in res["nominal"]:
-            rows.append([_label(summary, key), f"{r['step_rpm']:g}", _f(r["overshoot_percent"]),
+            rows.append([_label(summary, key), f"{r['step' + sfx]:g}", _f(r["overshoot_percent"]),
                          _f(r.get("worst_settling_s")), _f(r.get("settle_by_s")), _f(r["sse_over_allowed"]),
                          "yes" if r["ok"] else "no"])
-    lines += _table(["controller", "step RPM", "overshoot %", "settling s", "allowed s", "sse/allowed", "met"],
+    lines += _table(["controller", f"step {y}", "overshoot %", "settling s", "allowed s", "sse/allowed", "met"],
                     rows, "lrrrrrl")
     lines += ["", "Small-signal loop (every neuron linear; python-control, `servotune.design.margins`): gain "
                   "margin, phase margin, sensitivity peak Ms and complementary peak Mt, on the identified model and "
@@ -316,8 +350,10 @@ def _controllers(summary: dict) -> list[str]:
     s = summary["settings"]
     c = summary["controllers"]
     k = c["kuhn"]
+    u = units(summary)
     lines = ["## 2. Controllers", "",
-             f"All at Ts = {s['sample_time_s'] * 1000:g} ms with u in [{s['u_min_v']:g}, {s['u_max_v']:g}] V.", "",
+             f"All at Ts = {s['sample_time_s'] * 1000:g} ms with u in [{s['u_min_v']:g}, {s['u_max_v']:g}] {u['u']}"
+             + ("." if u["sfx"] == "_rpm" else f"; the gains act on the output in {u['y']}."), "",
              f"**{k['label']}** — {k.get('rule', 'Kuhn T-sum')}, {k['form']} form "
              "u = Kp·e + Ki·∫e + Kd·de/dt:", ""]
     lines += _table(["", "Kp", "Ki [1/s]", "Kd [s]", "files"],
@@ -328,7 +364,8 @@ def _controllers(summary: dict) -> list[str]:
     for key in [k for k in ("pidnn_init", "pidnn_opt", "pidnn_robust") if k in c]:
         d = c[key]
         lines += ["", f"**{d['label']}** — [{d['file']}]({d['file']}), [{d['mat']}]({d['mat']}); "
-                      f"inputs scaled by 1/{d['y_scale_v']:g} V, output by {d['u_scale_v']:g} V; every hidden "
+                      f"inputs scaled by 1/{d['y_scale_v']:g} {'V' if u['sfx'] == '_rpm' else u['y']}, output by "
+                      f"{d['u_scale_v']:g} {u['u']}; every hidden "
                       "neuron saturates at ±1:", ""]
         lines += _weights_table(d)
         if key == "pidnn_init":
@@ -357,7 +394,8 @@ def _controllers(summary: dict) -> list[str]:
                     load = name == "load"
                     rows.append([name, "—" if load else _f(w.get("overshoot_percent")),
                                  "—" if load else _f(w.get("settling_ratio")),
-                                 _f(w.get("abs_steady_state_error_rpm"), 2),
+                                 _f(None if w.get("abs_steady_state_error_rpm") is None else
+                                    w["abs_steady_state_error_rpm"] * u["per_rpm"], 2),
                                  _f(w.get("recovery_time_s")) if load else "—",
                                  "—" if load else str(w.get("unsettled_models", 0))])
                 models = opt.get("model_set", [])
@@ -368,12 +406,14 @@ def _controllers(summary: dict) -> list[str]:
                 )
                 lines += ["", "Worst case over the model set (exact re-simulation; "
                               + ", ".join(f"{k} {lo:.4g}…{hi:.4g}" for k, (lo, hi) in spread.items()) + "):", ""]
-                lines += _table(["segment", "worst overshoot %", "worst settling ratio", "worst |sse| RPM",
+                lines += _table(["segment", "worst overshoot %", "worst settling ratio", f"worst |sse| {u['y']}",
                                  "worst recovery s", "models not settled"], rows)
     return lines + [""]
 
 
 def _metrics(summary: dict) -> list[str]:
+    u = units(summary)
+    sfx = u["sfx"]
     lines = ["## 3. Simulated quality against the physical limit", "",
              "From rest, on the identified model, ±2 % band of the step (load: of the set-point). "
              "*limit* is the settling time of the time-optimal bounded-input response sampled at Ts "
@@ -394,10 +434,10 @@ def _metrics(summary: dict) -> list[str]:
                 rows.append([f"{scenario}/{m['name']}", _label(summary, key),
                              "—" if load else _f(m["overshoot_percent"]), _f(settle),
                              _f(m["bound_settling_time_s"]), _f(m["settling_ratio"]),
-                             f"{m['steady_state_error_rpm']:.3f}", _f(m["peak_abs_u_v"]),
-                             _f(m.get("peak_deviation_rpm")) if load else "—"])
+                             f"{m['steady_state_error' + sfx]:.3f}", _f(m["peak_abs_u_v"]),
+                             _f(m.get("peak_deviation" + sfx)) if load else "—"])
     lines += _table(["segment", "controller", "overshoot %", "settling s", "limit s", "ratio",
-                     "sse RPM", "peak abs u V", "load peak dev RPM"], rows, "llrrrrrrr")
+                     f"sse {u['y']}", f"peak abs u {u['u']}", f"load peak dev {u['y']}"], rows, "llrrrrrrr")
     checks = target_check(summary)
     met = sum(c["met"] for c in checks)
     kind = ("robust design, worst case over the model set" if summary["settings"].get("robust")
@@ -413,8 +453,11 @@ def _metrics(summary: dict) -> list[str]:
     lines += [""]
     for scenario, fig in summary["figures"].items():
         lines += [f"### Scenario `{scenario}`", "",
-                  f"Controllers: {', '.join(fig['traces'])}. Top: speed [RPM] with the set-point, the ±2 % band "
-                  "and the sampled physical limit; bottom: the motor voltage with the actuator limits.", "",
+                  f"Controllers: {', '.join(fig['traces'])}. Top: "
+                  + ("speed [RPM]" if sfx == "_rpm" else f"the output [{u['y']}]") + " with the set-point, the ±2 % "
+                  "band and the sampled physical limit; bottom: "
+                  + ("the motor voltage" if sfx == "_rpm" else f"the command [{u['u']}]") + " with the actuator limits.",
+                  "",
                   f"![{scenario}: first {2.5:g} s after each event]({fig['overview']})", "",
                   f"![{scenario}: zoom on the first samples]({fig['zoom']})", ""]
     return lines
@@ -467,6 +510,11 @@ def _files(summary: dict) -> list[str]:
     return lines + [f"- [{name}]({name}) — {what}" for name, what in items] + [""]
 
 
+def _k_unit(summary: dict) -> str:
+    """`` rpm/V`` after K on another rig; nothing on the CE110 (its V/V as the paper writes it)."""
+    return f" {summary['rig']['K_unit']}" if summary.get("rig") else ""
+
+
 def render_report(summary: dict) -> str:
     """The report as Markdown (links and images relative to the report's folder)."""
     ident = summary["identification"]
@@ -475,8 +523,8 @@ def render_report(summary: dict) -> str:
     lines = [
         f"# servotune pipeline — `{summary['source']['file']}`",
         "",
-        f"Identified **K = {ident['K']:.4g}, T = {ident['T']:.4g} s, L = {ident['L'] * 1000:.3g} ms** "
-        f"(fit {ident['fit_percent']:.1f} %). On the 0 → 200 RPM step the Kuhn PID settles in "
+        f"Identified **K = {ident['K']:.4g}{_k_unit(summary)}, T = {ident['T']:.4g} s, L = {ident['L'] * 1000:.3g} ms** "
+        f"(fit {ident['fit_percent']:.1f} %). On the 0 → {units(summary)['step']} step the Kuhn PID settles in "
         f"**{_f(step['kuhn']['settling_time_s'])} s** ({_f(step['kuhn']['settling_ratio'])}× the physical "
         f"limit of {_f(step['kuhn']['bound_settling_time_s'])} s, "
         f"overshoot {_f(step['kuhn']['overshoot_percent'])} %), "
@@ -516,12 +564,12 @@ def short_summary(summary: dict) -> str:
     """A few lines for the terminal: the model and the step settling against the limit."""
     ident = summary["identification"]
     lines = [
-        f"model K {ident['K']:.4g}, T {ident['T']:.4g} s, L {ident['L'] * 1000:.3g} ms "
+        f"model K {ident['K']:.4g}{_k_unit(summary)}, T {ident['T']:.4g} s, L {ident['L'] * 1000:.3g} ms "
         f"(fit {ident['fit_percent']:.1f} %)"
     ]
     for key in ("kuhn", "pidnn_opt"):
         m = _metrics_of(summary, key)["step"][0]
-        lines.append(f"{_label(summary, key)}: 200 RPM step settles in {_f(m['settling_time_s'])} s "
+        lines.append(f"{_label(summary, key)}: {units(summary)['step']} step settles in {_f(m['settling_time_s'])} s "
                      f"= {_f(m['settling_ratio'])}× the limit {_f(m['bound_settling_time_s'])} s, "
                      f"overshoot {_f(m['overshoot_percent'])} %")
     rec = summary.get("recommended")

@@ -63,8 +63,9 @@ def register(subparsers) -> None:
                    help="simc: closed-loop time constant τc [s] (default L, Skogestad 2003's tight control)")
     add_loop_options(p)
     p.add_argument("--envelope", metavar="MIN:MAX[,step=A:B][,load=A:B]", default=None,
-                   help="pidnn-opt: also hold this operating envelope [RPM, RPM, V] (MAX may be auto: the "
-                        "whole range the design set holds with 10 %% headroom), with the I neuron's "
+                   help="pidnn-opt: also hold this operating envelope [output, output, input units: RPM, RPM, V "
+                        "on the CE110; the model file's rig's units elsewhere] (MAX may be auto: the whole "
+                        "range the design set holds with 10 %% headroom), with the I neuron's "
                         "back-calculation anti-windup")
     add_rig_options(p, y_units=False)
     p.add_argument("--anti-windup", choices=ANTI_WINDUP, default=None,
@@ -129,19 +130,22 @@ def _check_rule_flags(args) -> None:
             raise InputError(f"{option} must be a positive number of seconds, got {value:g}")
 
 
-def _options(args, model_data: dict, model=None):
-    """The method's options dataclass from the command line."""
+def _options(args, model_data: dict, model=None, rig=None):
+    """The method's options dataclass from the command line (its models and envelope in ``rig``'s
+    design frame, where ``design_on_rig`` designs)."""
     from servotune.design.methods import METHODS as REGISTRY
     from servotune.kernel.errors import InputError
+    from servotune.kernel.rig import CE110
 
+    rig = CE110 if rig is None else rig
     spec = REGISTRY[args.method]
-    ci95 = model_data.get("ci95")
+    ci95 = _ci95_in_frame(model_data.get("ci95"), rig)
     if args.robust and args.robust_set == "ci95" and not (isinstance(ci95, dict) and ci95):
         raise InputError(f"--robust-set ci95: {args.model} has no 95 % intervals ('ci95'); identify the model with "
                          "'servotune identify' (which writes them), or use --robust-set grid")
     given = {"controller": args.controller, "lambda_s": args.lambda_s, "tau_c_s": args.tau_c_s,
              "paper_table1": args.paper_table1, "robust": args.robust,
-             "ci95": model_data.get("ci95") if args.robust_set == "ci95" else None}
+             "ci95": ci95 if args.robust_set == "ci95" else None}
     if args.anti_windup == "back-calculation" and args.method == "pidnn-opt":
         from servotune.design.envelope import TRACKING_GAIN
 
@@ -150,10 +154,19 @@ def _options(args, model_data: dict, model=None):
         from servotune.design.envelope import TRACKING_GAIN, build_envelope, parse_envelope
         from servotune.design.windows import robust_model_set
 
-        models = robust_model_set(model, given["ci95"]) if args.robust else [model]
-        given["envelope"] = build_envelope(parse_envelope(args.envelope), models, args.u_max)
+        frame = rig.to_design(model)
+        models = robust_model_set(frame, given["ci95"]) if args.robust else [frame]
+        unit = "RPM" if rig.is_ce110 else rig.y_unit
+        given["envelope"] = build_envelope(parse_envelope(args.envelope, unit), models, rig.u_max, rig, rig.u_min)
         given["tracking_gain"] = TRACKING_GAIN
     return spec.options_type(**{k: v for k, v in given.items() if k in spec.option_names()})
+
+
+def _ci95_in_frame(ci95, rig):
+    """The model file's 95 % intervals with K's in the design frame (``Rig.to_design``)."""
+    if not isinstance(ci95, dict) or rig.design_scale() == 1.0 or not isinstance(ci95.get("K"), list):
+        return ci95
+    return {**ci95, "K": [v / rig.design_scale() if isinstance(v, (int, float)) else v for v in ci95["K"]]}
 
 
 def run(args) -> int:
@@ -179,21 +192,17 @@ def run(args) -> int:
     from servotune.design.methods import METHODS as REGISTRY
     from servotune.design.methods import DesignLoop
     from servotune.design.on_rig import design_on_rig
-    from servotune.kernel.errors import InputError
     from servotune.kernel.model_file import model_rig
 
     rig = model_rig(model_data)
     if args.u_range is None and (args.u_min, args.u_max) != (-10.0, 10.0):
         args.u_range = [args.u_min, args.u_max]  # --u-min/--u-max given: they set the range
     rig = rig_from_args(rig, args)
-    if args.envelope is not None and rig.y_unit != "V":
-        raise InputError(f"--envelope is in RPM at the CE110's tacho scale; {args.model} is a rig in "
-                         f"{rig.y_unit}: design it for the paper's scenarios (no --envelope)")
     data = design_on_rig(model, rig, args.method,
                          DesignLoop(args.ts, rig.u_min, rig.u_max, args.load,
                                     (args.anti_windup if REGISTRY[args.method].kind == "pid" else None)
                                     or "conditional"),
-                         _options(args, model_data, model), args.form, progress)
+                         _options(args, model_data, model, rig), args.form, progress)
     if model_data.get("structure") == "p2d":
         data["model_structure"] = {"structure": "p2d", "p2d": {k: model_data["p2d"][k] for k in ("K", "T1", "T2", "L")},
                                    "designed_on": "FOPDT equivalent by the half rule: T = T1 + T2/2, "

@@ -3,15 +3,21 @@
 Contract::
 
     servotune pipeline CSV [--out DIR] [--force] [--time C] [--input C] [--output C]
-                       [--rpm-per-volt N] [--max-delay S] [--range-v V] [--ts S] [--u-min V]
-                       [--u-max V] [--load V] [--nominal | --uncertainty K,T,L|ci95] [--trade-off]
-                       [--json]
+                       [--rpm-per-volt N] [--u-range MIN MAX] [--y-units UNIT] [--max-delay S]
+                       [--range-v V] [--ts S] [--u-min V] [--u-max V] [--load V]
+                       [--nominal | --uncertainty K,T,L|ci95] [--trade-off]
+                       [--envelope MIN:MAX[,step=A:B][,load=A:B] | --no-envelope] [--json]
 
 Identifies an FOPDT model, designs the Kuhn T-sum PID, the PIDNN initialised from it, the
 PIDNN with optimised weights and (unless ``--nominal``) the robust PIDNN, simulates the paper's
 three scenarios and writes every file and a report into ONE folder: ``servotune.pipeline.run_pipeline``,
 which lists the files (``FILES``). ``--uncertainty`` sets the robust design's model set (default K ±20 %,
 T ±20 %, L ±30 %; ``ci95``: the identified 95 % intervals); ``--trade-off`` adds ``tradeoff.png``.
+
+The record is read as ``servotune identify`` reads it: a record from another rig (units in the
+names or a units row, ``--u-range``, ``--y-units``; ``servotune.kernel.rig``) is designed in its
+own units, and every table, axis and JSON field of the report says which (the envelope's
+set-points and steps in the output's unit, counted from the model's zero-input output).
 
 Nothing is written unless every step succeeded. An existing non-empty ``DIR`` is refused unless
 ``--force`` (which replaces only the pipeline's own files and leaves any other file alone).
@@ -27,6 +33,7 @@ from pathlib import Path
 from servotune.arg_types import real
 from servotune.commands.identify import MAX_DELAY_RANGE_S, RANGE_V_RANGE, RPM_PER_VOLT_RANGE
 from servotune.commands.loop_options import add_loop_options, check_loop_options
+from servotune.commands.rig_options import add_rig_options
 from servotune.pipeline import FILES, ROBUST_FILES  # noqa: F401  (the files a run writes; kept for scripts)
 
 
@@ -45,6 +52,7 @@ def register(subparsers) -> None:
     p.add_argument("--rpm-per-volt", metavar="N", type=real(*RPM_PER_VOLT_RANGE, lo_open=True, unit="RPM/V"),
                    default=None,
                    help="the output is in RPM: divide by N to get tacho volts (CE110: 200)")
+    add_rig_options(p)
     p.add_argument("--max-delay", metavar="S", type=real(*MAX_DELAY_RANGE_S, lo_open=True, unit="s"), default=None,
                    help="upper search bound for the delay L [s] (default 30%% of the record)")
     p.add_argument("--range-v", metavar="V", type=real(*RANGE_V_RANGE, lo_open=True, unit="V"), default=10.0,
@@ -66,9 +74,10 @@ def register(subparsers) -> None:
     p.add_argument("--allow-negative-gain", action="store_true",
                    help="accept an identified K < 0 (reverse-acting plant): the controllers are inverted")
     p.add_argument("--envelope", metavar="MIN:MAX[,step=A:B][,load=A:B]", default=None,
-                   help="the operating envelope the optimised PIDNNs must hold [RPM, RPM, V]; MAX may be auto "
-                        "(default: 0:auto, steps from 10 RPM, loads 0..0.3 V: the whole range each design set "
-                        "holds with 10 %% actuator headroom)")
+                   help="the operating envelope the optimised PIDNNs must hold [RPM, RPM, V on the CE110; "
+                        "the output's and input's units on another rig]; MAX may be auto (default: 0:auto, "
+                        "steps from 10 RPM, loads 0..0.3 V: the whole range each design set holds with 10 %% "
+                        "actuator headroom)")
     p.add_argument("--no-envelope", action="store_true",
                    help="design for the paper's three scenarios only, with the paper's network (no anti-windup)")
     p.add_argument("--json", action="store_true", help="print pipeline.json on stdout")
@@ -94,6 +103,13 @@ def _check_args(args) -> Path:
         raise InputError("--nominal designs for the identified model only: drop --robust/--uncertainty/--robust-set")
     if args.nominal and args.trade_off:
         raise InputError("--trade-off designs robust controllers: drop --nominal")
+    if args.u_range is not None and not args.u_range[0] < args.u_range[1]:
+        raise InputError(f"--u-range: MIN ({args.u_range[0]:g}) must be below MAX ({args.u_range[1]:g})")
+    if args.u_range is not None and (args.u_min, args.u_max) != (-10.0, 10.0):
+        raise InputError("give the actuator range once: --u-range MIN MAX, or --u-min/--u-max")
+    if args.rpm_per_volt is not None and args.y_units not in (None, "V"):
+        raise InputError(f"--rpm-per-volt converts the output to tacho volts; it cannot go with "
+                         f"--y-units {args.y_units}")
     args.spreads = _parse_uncertainty(args)
     out = Path(args.out) if args.out else Path(f"{Path(args.csv).stem}-pipeline")
     check_output_folder(out, args.force)
@@ -129,7 +145,8 @@ def _options(args):
         u_min_v=args.u_min, u_max_v=args.u_max, load_v=args.load, nominal=args.nominal,
         uncertainty=None if args.spreads is None else tuple(args.spreads[k] for k in "KTL"),
         trade_off=args.trade_off, allow_negative_gain=args.allow_negative_gain,
-        envelope=not args.no_envelope, envelope_spec=_envelope_spec(args))
+        envelope=not args.no_envelope, envelope_spec=_envelope_spec(args),
+        u_range=None if args.u_range is None else tuple(args.u_range), y_unit=args.y_units)
 
 
 def _envelope_spec(args) -> dict | None:
@@ -140,7 +157,7 @@ def _envelope_spec(args) -> dict | None:
         return None
     if args.no_envelope:
         raise InputError("give --envelope or --no-envelope, not both")
-    return parse_envelope(args.envelope)
+    return parse_envelope(args.envelope, args.y_units or "RPM")
 
 
 def run(args) -> int:

@@ -9,8 +9,8 @@ import numpy as np
 from servotune.plots.style import COLORS, FIGSIZE, pyplot, save_figure
 
 
-def plot_fit(record, result, path: str | os.PathLike) -> None:
-    """Write a PNG: input, measured and modelled output, residuals (all in volts).
+def plot_fit(record, result, path: str | os.PathLike, y_unit: str = "V", u_unit: str = "V") -> None:
+    """Write a PNG: input, measured and modelled output, residuals (in the record's units).
 
     Parameters
     ----------
@@ -20,6 +20,8 @@ def plot_fit(record, result, path: str | os.PathLike) -> None:
         The identified model (its ``fitted_v`` is drawn).
     path : path-like
         PNG file, written atomically.
+    y_unit, u_unit : str
+        The output's and the input's unit (the CE110's volts by default).
     """
     plt = pyplot()
     fig, (ax_y, ax_e, ax_u) = plt.subplots(3, 1, figsize=FIGSIZE, sharex=True,
@@ -31,14 +33,14 @@ def plot_fit(record, result, path: str | os.PathLike) -> None:
     ax_y.plot(t, fitted, color=COLORS["model"],
               label=f"model K={m.gain:.4g}, T={m.time_constant_s:.4g} s, L={1000 * m.dead_time_s:.3g} ms "
                     f"(fit {result.fit_percent:.1f} %)")
-    ax_y.set_ylabel("output [V]")
+    ax_y.set_ylabel(f"output [{y_unit}]")
     ax_y.set_title(f"{record.source}: {result.method} identification")
     ax_y.legend(loc="best")
     ax_e.plot(t, record.y_v - fitted, color=COLORS["data"], lw=0.6)
     ax_e.axhline(0.0, color=COLORS["model"], lw=0.8)
-    ax_e.set_ylabel("residual [V]")
+    ax_e.set_ylabel(f"residual [{y_unit}]")
     ax_u.step(t, record.u_v, where="post", color=COLORS["u"])
-    ax_u.set_ylabel("input [V]")
+    ax_u.set_ylabel(f"input [{u_unit}]")
     ax_u.set_xlabel("time [s]")
     if result.warnings:
         fig.text(0.01, 0.005, "warnings: " + "; ".join(w[:90] for w in result.warnings), fontsize=7,

@@ -30,7 +30,7 @@ class Trace:
 
 def response_figure(traces: Sequence[Trace], segments: Sequence = (), title: str = "",
                     u_min_v: float = -10.0, u_max_v: float = 10.0, rpm_per_volt: float = 200.0,
-                    zoom_s: float | None = None):
+                    zoom_s: float | None = None, y_label: str = "speed [RPM]", u_label: str = "u [V]"):
     """A figure with the speed (top) and the control signal (bottom) of every trace.
 
     Parameters
@@ -43,6 +43,9 @@ def response_figure(traces: Sequence[Trace], segments: Sequence = (), title: str
     zoom_s : float, optional
         Show only this long after each segment start in extra columns (for the fast responses
         the 5 s panels flatten); None for the whole record.
+    y_label, u_label : str
+        Axis labels of the output (drawn times ``rpm_per_volt``: on another rig, its unit per
+        design-frame volt) and of the command.
     """
     plt = pyplot()
     if not traces:
@@ -79,8 +82,8 @@ def response_figure(traces: Sequence[Trace], segments: Sequence = (), title: str
             pad = 0.1 * max(np.ptp(vals), 1.0)
             ax_y.set_ylim(vals.min() - pad, vals.max() + pad)
             ax_y.set_title(segments[col].name)
-        ax_y.set_ylabel("speed [RPM]" if col == 0 else "")
-        ax_u.set_ylabel("u [V]" if col == 0 else "")
+        ax_y.set_ylabel(y_label if col == 0 else "")
+        ax_u.set_ylabel(u_label if col == 0 else "")
         ax_u.set_xlabel("t [s]")
     axes[0, 0].legend(loc="lower right")
     axes[1, 0].plot([], [], color=COLORS["limit"], ls=":", label="actuator limits")
