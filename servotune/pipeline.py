@@ -449,56 +449,105 @@ def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineO
     rec_key = write_recommended(folder, designs, options)
     ctrls = frame_controllers(designs, found.rig, options)
     t1 = time.perf_counter()
-    frame, rig, loop = found.frame, found.rig, plan.loop
-    runs = simulate_all(ctrls, frame, loop.u_min_v, loop.u_max_v, loop.load_v)
-    pid111_settles = {name: all(m["settling_ratio"] is not None for m in runs[name]["pid111"]["metrics"])
-                      for name in SCENARIOS}
-    figures = write_response_figures(folder, runs, found.model, options, pid111_settles, rig)
+    runs = simulate_all(ctrls, found.frame, plan.loop.u_min_v, plan.loop.u_max_v, plan.loop.load_v)
+    figures = write_response_figures(folder, runs, found.model, options, _pid111_settles(runs), found.rig)
     timing["simulate_and_plot_s"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    paper = paper_comparison(frame, ctrls["pidnn_opt"], options, rig)
-    timing["paper_comparison_s"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    robustness = robustness_check(ctrls, frame, loop.u_min_v, loop.u_max_v, loop.load_v)
-    classical = classical_methods(found.record, options.converter_range_v if rig.output_in_converter_volts else 0.0)
-    timing["robustness_and_classical_s"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    envelope = envelope_report(folder, ctrls, found, plan, options, say)
-    timing["envelope_check_s"] = time.perf_counter() - t1
-    trade_off = None
-    if options.trade_off:
-        t1 = time.perf_counter()
-        trade_off = trade_off_designs(frame, found.ident, ctrls, options, loop.load_v, progress, rig)
-        write_trade_off_figure(folder / "tradeoff.png", trade_off)
-        timing["trade_off_s"] = time.perf_counter() - t1
+    judged = judge_designs(folder, ctrls, found, plan, options, timing, progress)
     summary = {
         "schema": PIPELINE_SCHEMA,
         "source": found.ident["source"],
         "identification": {k: v for k, v in found.ident.items() if k != "source"},
-        "settings": {"sample_time_s": options.sample_time_s, "u_min_v": loop.u_min_v, "u_max_v": loop.u_max_v,
-                     "load_v": loop.load_v, "robust": False, "nominal_only": bool(options.nominal),
+        "settings": {"sample_time_s": options.sample_time_s, "u_min_v": plan.loop.u_min_v,
+                     "u_max_v": plan.loop.u_max_v, "load_v": plan.loop.load_v, "robust": False,
+                     "nominal_only": bool(options.nominal),
                      "uncertainty": None if options.nominal else uncertainty_label(options.spreads)},
         "controllers": {key: {"label": CONTROLLERS[key][0], "file": f"{key}.json", "mat": f"{key}.mat",
                               **data} for key, data in designs.items()},
-        "recommended": recommended_summary(robustness, rec_key, options),
-        "trade_off": trade_off,
-        "pid111": {"label": CONTROLLERS["pid111"][0], "Kp": 1.0, "Ki": 1.0, "Kd": 1.0, "form": "parallel",
-                   "derivative_filter_n": SIMULINK_FILTER_N,
-                   "metrics": {name: metrics_in_rig_units(runs[name]["pid111"]["metrics"], rig)
-                               for name in SCENARIOS},
-                   "settles": pid111_settles},
+        "recommended": recommended_summary(judged["robustness"], rec_key, options),
+        "trade_off": judged["trade_off"],
+        "pid111": _pid111_summary(runs, found.rig),
         "figures": figures,
-        "paper": paper,
-        "robustness": robustness_in_rig_units(robustness, rig),
-        "classical_methods": classical,
-        "envelope": envelope,
+        "paper": judged["paper"],
+        "robustness": robustness_in_rig_units(judged["robustness"], found.rig),
+        "classical_methods": judged["classical_methods"],
+        "envelope": judged["envelope"],
         "files": {"model": "model.json", "fit": "fit.png", "summary": "pipeline.json", "report": "report.md"},
     }
-    if not rig.is_ce110:  # the CE110's summary stays as it was: its units are the paper's
-        summary["rig"], summary["units"] = rig.to_dict(), found.ident["units"]
+    if not found.rig.is_ce110:  # the CE110's summary stays as it was: its units are the paper's
+        summary["rig"], summary["units"] = found.rig.to_dict(), found.ident["units"]
     timing["total_s"] = time.perf_counter() - t0
     summary["timing"] = timing
     return write_summary(folder, summary)
+
+
+def _pid111_settles(runs: dict) -> dict[str, bool]:
+    """scenario → whether the paper's PID (1,1,1) settles there (it is drawn only then)."""
+    return {name: all(m["settling_ratio"] is not None for m in runs[name]["pid111"]["metrics"]) for name in SCENARIOS}
+
+
+def _pid111_summary(runs: dict, rig: Rig) -> dict:
+    """The ``pid111`` object of ``pipeline.json``: the paper's PID (1,1,1), its metrics in the rig's units."""
+    return {"label": CONTROLLERS["pid111"][0], "Kp": 1.0, "Ki": 1.0, "Kd": 1.0, "form": "parallel",
+            "derivative_filter_n": SIMULINK_FILTER_N,
+            "metrics": {name: metrics_in_rig_units(runs[name]["pid111"]["metrics"], rig) for name in SCENARIOS},
+            "settles": _pid111_settles(runs)}
+
+
+def judge_designs(folder: Path, ctrls: Mapping[str, Controller], found: Identified, plan: DesignPlan,
+                  options: PipelineOptions, timing: dict, progress: Progress = None) -> dict:
+    """Everything the report judges the designs by, each step timed into ``timing``.
+
+    The paper's tables (:func:`paper_comparison`), the default model-error grid
+    (:func:`robustness_check`), the classical identification methods (:func:`classical_methods`),
+    the operating envelope (:func:`envelope_report`) and, with ``trade_off``, the margin
+    trade-off (:func:`trade_off_designs`, ``tradeoff.png``).
+
+    Parameters
+    ----------
+    folder : Path
+        Where the figures go.
+    ctrls : mapping
+        The design frame's controllers (:func:`frame_controllers`).
+    found : Identified
+        The identification.
+    plan : DesignPlan
+        The loop, model set and envelopes.
+    options : PipelineOptions
+        The run's options.
+    timing : dict
+        Receives each step's seconds.
+    progress : callable, optional
+        Progress lines.
+
+    Returns
+    -------
+    dict
+        ``paper``, ``robustness`` (in the design frame), ``classical_methods``, ``envelope`` and
+        ``trade_off``.
+    """
+    def say(text: str) -> None:
+        if progress is not None:
+            progress(text)
+
+    rig, frame, loop = found.rig, found.frame, plan.loop
+    out: dict[str, Any] = {"trade_off": None}
+    t1 = time.perf_counter()
+    out["paper"] = paper_comparison(frame, ctrls["pidnn_opt"], options, rig)
+    timing["paper_comparison_s"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    out["robustness"] = robustness_check(ctrls, frame, loop.u_min_v, loop.u_max_v, loop.load_v)
+    out["classical_methods"] = classical_methods(found.record, options.converter_range_v
+                                                 if rig.output_in_converter_volts else 0.0)
+    timing["robustness_and_classical_s"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    out["envelope"] = envelope_report(folder, ctrls, found, plan, options, say)
+    timing["envelope_check_s"] = time.perf_counter() - t1
+    if options.trade_off:
+        t1 = time.perf_counter()
+        out["trade_off"] = trade_off_designs(frame, found.ident, ctrls, options, loop.load_v, progress, rig)
+        write_trade_off_figure(folder / "tradeoff.png", out["trade_off"])
+        timing["trade_off_s"] = time.perf_counter() - t1
+    return out
 
 
 def identify_record(csv_path: str | os.PathLike, folder: Path, options: PipelineOptions, say: Callable) -> Identified:

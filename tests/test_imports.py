@@ -47,7 +47,7 @@ EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
     "servotune.pipeline": (APP, frozenset({
         "servotune.design.export_mat", "servotune.design.metrics", "servotune.design.optimise",
         "servotune.design.reproduce", "servotune.kernel.controller_file", "servotune.kernel.errors",
-        "servotune.kernel.jsonfile", "servotune.kernel.model_file", "servotune.kernel.pid",
+        "servotune.kernel.jsonfile", "servotune.kernel.pid",
         "servotune.kernel.scenarios", "servotune.kernel.simulate", "servotune.outputs", "servotune.plots.fit",
         "servotune.plots.response", "servotune.plots.style", "servotune.report", "servotune.sysid.identify",
         "servotune.sysid.records"})),

@@ -31,6 +31,7 @@ from servotune.commands.loop_options import add_loop_options, check_loop_options
 from servotune.commands.rig_options import add_rig_options, rig_from_args
 from servotune.design.methods import METHOD_NAMES as METHODS  # the --method choices, registry order
 from servotune.kernel.pid import ANTI_WINDUP
+from servotune.kernel.rig import CE110
 
 
 def register(subparsers) -> None:
@@ -135,7 +136,6 @@ def _options(args, model_data: dict, model=None, rig=None):
     design frame, where ``design_on_rig`` designs)."""
     from servotune.design.methods import METHODS as REGISTRY
     from servotune.kernel.errors import InputError
-    from servotune.kernel.rig import CE110
 
     rig = CE110 if rig is None else rig
     spec = REGISTRY[args.method]

@@ -138,3 +138,159 @@ def test_an_empty_u_range_is_one_error_line(tmp_path, capsys):
     (tmp_path / "m.json").write_text("{}")
     code, out, err = _cli(capsys, "design", tmp_path / "m.json", "--u-range", "5", "5")
     assert code == 2 and err.startswith("error: ") and err.count("\n") == 1
+
+
+# --- design --envelope and the pipeline on the other rigs (issue 22) ------------------------------
+
+SMALL_SEARCH = {"stages": ("presearch",), "candidates": 300, "starts": 1}
+
+
+@pytest.fixture
+def small_search(monkeypatch):
+    """Every PIDNN optimisation with a pre-search of 300 candidates: these tests judge the units
+    of what is written, not the design's quality (bench/ and tests/design judge that)."""
+    import servotune.design.optimise as optimise
+    from servotune.design.search import SearchSettings
+
+    real = optimise.optimise_pidnn
+
+    def small(*args, **kwargs):
+        return real(*args, **{**kwargs, "settings": SearchSettings(**SMALL_SEARCH)})
+
+    monkeypatch.setattr(optimise, "optimise_pidnn", small)
+
+
+def _identified(rig, capsys, name="me.json"):
+    _, case, root = rig
+    lo, hi = case.u_range
+    code, out, err = _cli(capsys, "identify", root / "step.csv", "--u-range", lo, hi, "-o", root / name, "--json")
+    assert code == 0 and err == "", err
+    return json.loads(out)
+
+
+def test_design_envelope_is_in_the_rig_units_from_its_actuator_range(rig, capsys, small_search):
+    name, case, root = rig
+    model = _identified(rig, capsys)
+    lo, hi = case.u_range
+    code, out, err = _cli(capsys, "design", root / "me.json", "--method", "pidnn-opt", "--envelope", "0:auto",
+                          *case.design_args, "-o", root / "ce.json")
+    assert code == 0, err
+    assert "warning" not in err, err
+    data = json.loads((root / "ce.json").read_text())
+    env = data["envelope"]
+    assert env["y_unit"] == case.y_unit and "setpoint_max_rpm" not in env
+    # The default top: what the plant holds with 10 % of the actuator's top free under the 0.3 load,
+    # in the output's unit, from the rig's range (0–24 V: 21.6 V, not the CE110's 9 V); the bottom
+    # of the range is the output at zero command, not a negative speed.
+    reach = model["K"] * (0.9 * hi - 0.3)
+    assert 0.97 * reach <= env["setpoint_max_y"] <= reach
+    assert env["setpoint_min_y"] == 0.0 and env["step_max_y"] == env["setpoint_max_y"]
+    check = data["envelope_check"]
+    assert check["envelope"] == env and check["models"][0]["K"] == pytest.approx(model["K"], rel=1e-12)
+    sizes = [row["step_y"] for row in check["by_size"]]
+    assert sizes == sorted(sizes) and sizes[0] == pytest.approx(env["step_min_y"])
+    assert sizes[-1] == pytest.approx(env["setpoint_max_y"])
+    steps = check["failures"]
+    assert all(min(s["from_y"], s["to_y"]) >= 0.0 for s in steps)  # down steps end at the bottom
+    # The same design simulates in the same units, with no warning.
+    code, out, err = _cli(capsys, "simulate", root / "me.json", root / "ce.json", "--json")
+    assert code == 0 and err == "", err
+    assert json.loads(out)["segments"][0]["y_unit"] == case.y_unit
+
+
+def test_design_envelope_given_in_the_rig_units_is_kept_and_checked(rig, capsys, small_search):
+    name, case, root = rig
+    model = _identified(rig, capsys, "mg.json")
+    half = round(0.5 * model["K"] * (0.9 * case.u_range[1] - 0.3), 1)
+    code, out, err = _cli(capsys, "design", root / "mg.json", "--method", "pidnn-opt", *case.design_args,
+                          "--envelope", f"0:{half!r},step={half / 8!r}:{half / 2!r}", "-o", root / "cg.json")
+    assert code == 0, err
+    env = json.loads((root / "cg.json").read_text())["envelope"]
+    assert (env["setpoint_max_y"], env["step_min_y"], env["step_max_y"]) == pytest.approx((half, half / 8, half / 2))
+    # Above the reach: one error line, in the rig's unit.
+    too_high = 2 * model["K"] * case.u_range[1]
+    code, out, err = _cli(capsys, "design", root / "mg.json", "--method", "pidnn-opt", *case.design_args,
+                          "--envelope", f"0:{too_high:g}", "-o", root / "cx.json")
+    assert code == 2 and err.startswith("error: --envelope: ") and err.count("\n") == 1, err
+    assert f"{too_high:g} {case.y_unit} is above" in err and not (root / "cx.json").exists()
+
+
+def _pipeline(rig, capsys, out_name, *extra):
+    name, case, root = rig
+    lo, hi = case.u_range
+    code, out, err = _cli(capsys, "pipeline", root / "step.csv", "--u-range", lo, hi, "--out", root / out_name,
+                          "--nominal", *case.design_args, *extra, "--json")
+    assert code == 0, err
+    return json.loads(out), err, root / out_name
+
+
+def _assert_in_rig_units(summary, report, case):
+    y, k_unit = case.y_unit, f"{case.y_unit}/{case.u_unit}"
+    assert summary["units"]["K"] == k_unit and summary["rig"]["sensor"]["unit"] == y
+    assert (summary["settings"]["u_min_v"], summary["settings"]["u_max_v"]) == case.u_range
+    assert summary["identification"]["K"] == pytest.approx(case.plant.gain, rel=0.02)
+    for key, data in summary["controllers"].items():
+        assert data["rig"]["sensor"]["unit"] == y, key
+        for segments in data["metrics"].values():
+            assert all("steady_state_error_y" in m and "steady_state_error_rpm" not in m for m in segments), key
+    assert all("steady_state_error_y" in m for segs in summary["pid111"]["metrics"].values() for m in segs)
+    assert summary["robustness"]["models"][13]["K"] == pytest.approx(summary["identification"]["K"])
+    assert "skipped" in summary["paper"]  # the paper's tables are the CE110's
+    # The report: every unit the rig's, no CE110 RPM or tacho volt anywhere but the paper's skip note.
+    assert f"| gain K | {summary['identification']['K']:.4g} |" in report and f"| {k_unit} |" in report
+    assert f"| sse {y} | peak abs u {case.u_unit} | load peak dev {y} |" in report
+    assert f"u in [{case.u_range[0]:g}, {case.u_range[1]:g}] {case.u_unit}" in report
+    assert "RPM" not in report and "V/V" not in report
+
+
+# The pipelines' envelopes, in each rig's output unit: inside what the robust set reaches, with few
+# step sizes (the check's held-input limits of every step on every corner cost most of a run).
+PIPELINE_ENVELOPES = {"drive-24V-rpm": (2000.0, 500.0), "thermal-degC-percent": (30.0, 5.0),
+                      "encoder-rad-s": (150.0, 30.0)}
+
+
+def _pipeline_in_rig_units(rig, capsys, out_name):
+    name, case, root = rig
+    env_top, env_step = PIPELINE_ENVELOPES[name]
+    summary, err, folder = _pipeline(rig, capsys, out_name, "--envelope", f"0:{env_top:g},step={env_step:g}:{env_top:g}")
+    report = (folder / "report.md").read_text()
+    _assert_in_rig_units(summary, report, case)
+    # No spurious warning: nothing about the ±10 V converter, a tacho, or a guessed column.
+    assert summary["identification"]["warnings"] == [] and "identification:" not in err
+    assert "±10 V" not in err and "tacho" not in err
+    model = json.loads((folder / "model.json").read_text())
+    assert model["rig"]["K_unit"] == f"{case.y_unit}/{case.u_unit}" and model["units"]["y"] == case.y_unit
+    # The pipeline's model file is the identify command's: the same K and rig.
+    ident = _identified(rig, capsys, "mp.json")
+    assert model["K"] == pytest.approx(ident["K"], rel=1e-9) and model["rig"] == ident["rig"]
+    # Its controller files run through simulate in the same units, with the same figures, no warning.
+    code, out, err = _cli(capsys, "simulate", folder / "model.json", folder / "pidnn_opt.json", "--json")
+    assert code == 0 and err == "", err
+    step = json.loads(out)["segments"][0]
+    reported = summary["controllers"]["pidnn_opt"]["metrics"]["step"][0]
+    assert step["steady_state_error_y"] == pytest.approx(reported["steady_state_error_y"], abs=1e-9)
+    assert step["overshoot_percent"] == pytest.approx(reported["overshoot_percent"], rel=1e-9, abs=1e-12)
+    # The envelope: the optimised PIDNN designed for it and every controller checked on it, in the
+    # output's unit, from the bottom of the actuator's range.
+    env = summary["envelope"]["envelope"]
+    assert env["y_unit"] == case.y_unit and env["setpoint_min_y"] == 0.0
+    assert (env["setpoint_max_y"], env["step_min_y"], env["step_max_y"]) == pytest.approx((env_top, env_step, env_top))
+    assert f"set-points 0…{env_top:g} {case.y_unit}" in report
+    assert f"| controller | step {case.y_unit} | overshoot % |" in report
+    for res in summary["envelope"]["controllers"].values():
+        assert [r["step_y"] for r in res["nominal"]][-1] == pytest.approx(env["setpoint_max_y"])
+    corners = summary["envelope"]["corner_models"]
+    assert min(m["K"] for m in corners) == pytest.approx(0.8 * summary["identification"]["K"])
+    designed = json.loads((folder / "pidnn_opt.json").read_text())["envelope"]
+    assert designed == env  # the one the PIDNN was designed for
+
+
+def test_pipeline_on_the_drive_in_rpm(rig, capsys, small_search):
+    if rig[0] != "drive-24V-rpm":
+        pytest.skip("the other rigs' pipelines are the slow test below")
+    _pipeline_in_rig_units(rig, capsys, "pipe-drive")
+
+
+@pytest.mark.slow
+def test_pipeline_on_every_rig(rig, capsys, small_search):
+    _pipeline_in_rig_units(rig, capsys, "pipe")
