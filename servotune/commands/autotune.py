@@ -99,6 +99,20 @@ def _check_out(out: Path) -> None:
         raise InputError(f"{out}: {out.parent} is not a folder")
 
 
+def _check_model_rig(args, ts: float) -> None:
+    """The model file's rig (``servotune.kernel.rig``) must be one autotune drives: a ±U V drive
+    of at least ``--u-limit``, its speed in tacho volts; another rig is one error line, not a
+    plant in rpm or degC simulated as if it were tacho volts."""
+    from servotune.kernel.errors import InputError
+    from servotune.kernel.model_file import load_model_file, model_rig
+
+    rig = model_rig(load_model_file(args.model, ts, args.allow_negative_gain)[1])
+    if rig.y_unit != "V" or rig.u_min != -rig.u_max or abs(args.u_limit) > rig.u_max:
+        raise InputError(f"{args.model}: autotune drives ±{abs(args.u_limit):g} V with the speed in tacho volts (the "
+                         f"CE110); this model's rig has its output in {rig.y_unit} and its input in [{rig.u_min:g}, "
+                         f"{rig.u_max:g}] {rig.u_unit}: tune it with identify, design, simulate and run")
+
+
 def run(args) -> int:
     from servotune.autotune import AutotuneSettings
     from servotune.commands.loop_options import check_range
@@ -115,6 +129,7 @@ def run(args) -> int:
         noise = 0.5 if args.noise is None else args.noise
         check_range("--noise", noise, 0.0, 2000.0)
         truth, _ = load_plant(args.model, ts, args.allow_negative_gain)  # a physical motor runs as itself
+        _check_model_rig(args, ts)
 
         def factory(i: int):
             from servotune.runtime.backends import SimBackend

@@ -294,3 +294,13 @@ def test_pipeline_on_the_drive_in_rpm(rig, capsys, small_search):
 @pytest.mark.slow
 def test_pipeline_on_every_rig(rig, capsys, small_search):
     _pipeline_in_rig_units(rig, capsys, "pipe")
+
+
+def test_autotune_reads_the_rig_from_the_model_and_refuses_one_it_cannot_drive(rig, capsys, tmp_path):
+    name, case, root = rig
+    _identified(rig, capsys, "ma.json")
+    code, out, err = _cli(capsys, "autotune", "--backend", "sim", "--model", root / "ma.json", "--setpoint", "200",
+                          "-o", tmp_path / "tune")
+    assert code == 2 and err.startswith("error: ") and err.count("\n") == 1, err
+    assert f"output in {case.y_unit}" in err and f"[{case.u_range[0]:g}, {case.u_range[1]:g}] {case.u_unit}" in err
+    assert not (tmp_path / "tune").exists()
