@@ -178,7 +178,8 @@ def _recommended(summary: dict) -> list[str]:
             else ", `--nominal`: the identified model only"
         )
         + "). On the K ±20 %, T ±20 %, L ±30 % grid around the "
-        f"identified model its {units(summary)['step']} step overshoots at most **{_f(rec['worst_overshoot_percent_default_grid'])} %** "
+        f"identified model its {units(summary)['step']} step overshoots at most "
+        f"**{_f(rec['worst_overshoot_percent_default_grid'])} %** "
         f"(target ≤ {TARGET_ROBUST_OVERSHOOT_PERCENT:g} %) with worst settling ratio "
         f"{_f(rec['worst_settling_ratio_default_grid'])}; on the identified model its ratio is "
         f"**{_f(rec['nominal_settling_ratio'])}**, against {_f(rec['nominal_design_nominal_settling_ratio'])} for "
@@ -223,7 +224,8 @@ def _identification(summary: dict) -> list[str]:
         f"Fit **{ident['fit_percent']:.2f} %** (100·(1 − ‖y − ŷ‖/‖y − ȳ‖)); residual RMS "
         + (f"{_f(res.get('rms_v'), 3)} V ({_f(None if res.get('rms_v') is None else res['rms_v'] * 200, 3)} RPM), "
            if u["sfx"] == "_rpm" else f"{_f(res.get('rms_v'), 3)} {u['y']}, ")
-        + f"lag-1 autocorrelation {_f(res.get('autocorrelation_lag1'), 2)}. Intervals: {ident.get('uncertainty', '?')}.",
+        + f"lag-1 autocorrelation {_f(res.get('autocorrelation_lag1'), 2)}. "
+        f"Intervals: {ident.get('uncertainty', '?')}.",
         "",
     ]
     classical = summary.get("classical_methods") or {}
@@ -293,7 +295,8 @@ def _envelope(summary: dict) -> list[str]:
         "## 4b. Over the operating envelope",
         "",
         f"Every step of the envelope — set-points {e['setpoint_min' + sfx]:g}…{e['setpoint_max' + sfx]:g} {y} (the "
-        + ("speed" if sfx == "_rpm" else "output, from the model's zero-input output,") + " every plant of the robust set holds with 10 % actuator headroom under the largest load), steps "
+        + ("speed" if sfx == "_rpm" else "output, from the model's zero-input output,")
+        + " every plant of the robust set holds with 10 % actuator headroom under the largest load), steps "
         f"{e['step_min' + sfx]:g}…{e['step_max' + sfx]:g} {y} up and down, from rest, in motion and at the top — "
         "from the steady state before it (`servotune.design.envelope`). Targets on the identified model: overshoot "
         f"≤ {tn['overshoot_percent']:g} %, settled into ±2 % by max({tn['limit_ratio']:g} × the held-input limit, "
@@ -456,7 +459,8 @@ def _metrics(summary: dict) -> list[str]:
                   f"Controllers: {', '.join(fig['traces'])}. Top: "
                   + ("speed [RPM]" if sfx == "_rpm" else f"the output [{u['y']}]") + " with the set-point, the ±2 % "
                   "band and the sampled physical limit; bottom: "
-                  + ("the motor voltage" if sfx == "_rpm" else f"the command [{u['u']}]") + " with the actuator limits.",
+                  + ("the motor voltage" if sfx == "_rpm" else f"the command [{u['u']}]")
+                  + " with the actuator limits.",
                   "",
                   f"![{scenario}: first {2.5:g} s after each event]({fig['overview']})", "",
                   f"![{scenario}: zoom on the first samples]({fig['zoom']})", ""]
@@ -523,7 +527,8 @@ def render_report(summary: dict) -> str:
     lines = [
         f"# servotune pipeline — `{summary['source']['file']}`",
         "",
-        f"Identified **K = {ident['K']:.4g}{_k_unit(summary)}, T = {ident['T']:.4g} s, L = {ident['L'] * 1000:.3g} ms** "
+        f"Identified **K = {ident['K']:.4g}{_k_unit(summary)}, T = {ident['T']:.4g} s, "
+        f"L = {ident['L'] * 1000:.3g} ms** "
         f"(fit {ident['fit_percent']:.1f} %). On the 0 → {units(summary)['step']} step the Kuhn PID settles in "
         f"**{_f(step['kuhn']['settling_time_s'])} s** ({_f(step['kuhn']['settling_ratio'])}× the physical "
         f"limit of {_f(step['kuhn']['bound_settling_time_s'])} s, "

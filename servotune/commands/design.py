@@ -272,4 +272,13 @@ def summary(data: dict) -> str:
                          f"{_fmt(m['settling_time_s']):>9} {_fmt(m['bound_settling_time_s']):>8} "
                          f"{_fmt(m['settling_ratio']):>6} {m['steady_state_error' + suffix]:>8.3f} "
                          f"{_fmt(m.get('peak_deviation' + suffix)):>12} {_fmt(m.get('recovery_time_s')):>9}")
+    check = data.get("envelope_check")
+    if check:  # the envelope in the rig's unit (servotune.design.envelope.envelope_in_rig_units)
+        env, worst = check["envelope"], check["worst"]
+        sfx, unit = ("_y", env["y_unit"]) if "y_unit" in env else ("_rpm", "RPM")
+        lines.append(f"envelope {env['setpoint_min' + sfx]:g}..{env['setpoint_max' + sfx]:g} {unit}, steps "
+                     f"{env['step_min' + sfx]:g}..{env['step_max' + sfx]:g} {unit}, loads {env['load_min_v']:g}.."
+                     f"{env['load_max_v']:g} {u_unit}: {worst['steps'] - worst['misses']} of {worst['steps']} steps "
+                     f"met on the model (worst overshoot {_fmt(worst['overshoot_percent'])} %, settling/allowed "
+                     f"{_fmt(worst['settle_over_allowed'])}, sse/allowed {_fmt(worst['sse_over_allowed'])})")
     return "\n".join(lines)

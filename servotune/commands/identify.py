@@ -122,7 +122,7 @@ def run(args) -> int:
     if args.plot:
         from servotune.plots.fit import plot_fit
 
-        plot_fit(record, result, args.plot)
+        plot_fit(record, result, args.plot, rig.y_unit, rig.u_unit)
     return _emit(args, report, _summary)
 
 

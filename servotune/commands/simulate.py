@@ -184,7 +184,8 @@ def run(args) -> int:
             u_min_v=ctrl.u_min_v,
             u_max_v=ctrl.u_max_v,
             zoom_s=args.zoom,
-            **({} if rig.y_unit == "V" else {"rpm_per_volt": scale}),
+            **({} if rig.y_unit == "V" else {"rpm_per_volt": scale, "y_label": f"{rig.y_quantity} [{rig.y_unit}]",
+                                              "u_label": f"u [{rig.u_unit}]"}),
         )
     if args.json:
         from servotune.kernel.jsonfile import json_safe  # the same NaN/inf → null rule as the files

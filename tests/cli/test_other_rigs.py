@@ -179,6 +179,7 @@ def test_design_envelope_is_in_the_rig_units_from_its_actuator_range(rig, capsys
     data = json.loads((root / "ce.json").read_text())
     env = data["envelope"]
     assert env["y_unit"] == case.y_unit and "setpoint_max_rpm" not in env
+    assert f"envelope 0..{env['setpoint_max_y']:g} {case.y_unit}, steps {env['step_min_y']:g}.." in out
     # The default top: what the plant holds with 10 % of the actuator's top free under the 0.3 load,
     # in the output's unit, from the rig's range (0–24 V: 21.6 V, not the CE110's 9 V); the bottom
     # of the range is the output at zero command, not a negative speed.
@@ -252,7 +253,8 @@ PIPELINE_ENVELOPES = {"drive-24V-rpm": (2000.0, 500.0), "thermal-degC-percent": 
 def _pipeline_in_rig_units(rig, capsys, out_name):
     name, case, root = rig
     env_top, env_step = PIPELINE_ENVELOPES[name]
-    summary, err, folder = _pipeline(rig, capsys, out_name, "--envelope", f"0:{env_top:g},step={env_step:g}:{env_top:g}")
+    envelope = f"0:{env_top:g},step={env_step:g}:{env_top:g}"
+    summary, err, folder = _pipeline(rig, capsys, out_name, "--envelope", envelope)
     report = (folder / "report.md").read_text()
     _assert_in_rig_units(summary, report, case)
     # No spurious warning: nothing about the ±10 V converter, a tacho, or a guessed column.
