@@ -408,6 +408,11 @@ class DesignPlan:
     env_nominal: Envelope | None
     env_robust: Envelope | None
 
+    @property
+    def load_v(self) -> float:
+        """The ``load`` scenario's step [input units]."""
+        return DEFAULT_LOAD_V if self.loop.load_v is None else float(self.loop.load_v)
+
 
 def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineOptions,
                    progress: Progress = None) -> dict:
@@ -449,7 +454,7 @@ def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineO
     rec_key = write_recommended(folder, designs, options)
     ctrls = frame_controllers(designs, found.rig, options)
     t1 = time.perf_counter()
-    runs = simulate_all(ctrls, found.frame, plan.loop.u_min_v, plan.loop.u_max_v, plan.loop.load_v)
+    runs = simulate_all(ctrls, found.frame, plan.loop.u_min_v, plan.loop.u_max_v, plan.load_v)
     figures = write_response_figures(folder, runs, found.model, options, _pid111_settles(runs), found.rig)
     timing["simulate_and_plot_s"] = time.perf_counter() - t1
     judged = judge_designs(folder, ctrls, found, plan, options, timing, progress)
@@ -458,7 +463,7 @@ def build_pipeline(csv_path: str | os.PathLike, folder: Path, options: PipelineO
         "source": found.ident["source"],
         "identification": {k: v for k, v in found.ident.items() if k != "source"},
         "settings": {"sample_time_s": options.sample_time_s, "u_min_v": plan.loop.u_min_v,
-                     "u_max_v": plan.loop.u_max_v, "load_v": plan.loop.load_v, "robust": False,
+                     "u_max_v": plan.loop.u_max_v, "load_v": plan.load_v, "robust": False,
                      "nominal_only": bool(options.nominal),
                      "uncertainty": None if options.nominal else uncertainty_label(options.spreads)},
         "controllers": {key: {"label": CONTROLLERS[key][0], "file": f"{key}.json", "mat": f"{key}.mat",
@@ -535,7 +540,7 @@ def judge_designs(folder: Path, ctrls: Mapping[str, Controller], found: Identifi
     out["paper"] = paper_comparison(frame, ctrls["pidnn_opt"], options, rig)
     timing["paper_comparison_s"] = time.perf_counter() - t1
     t1 = time.perf_counter()
-    out["robustness"] = robustness_check(ctrls, frame, loop.u_min_v, loop.u_max_v, loop.load_v)
+    out["robustness"] = robustness_check(ctrls, frame, loop.u_min_v, loop.u_max_v, plan.load_v)
     out["classical_methods"] = classical_methods(found.record, options.converter_range_v
                                                  if rig.output_in_converter_volts else 0.0)
     timing["robustness_and_classical_s"] = time.perf_counter() - t1
@@ -544,7 +549,7 @@ def judge_designs(folder: Path, ctrls: Mapping[str, Controller], found: Identifi
     timing["envelope_check_s"] = time.perf_counter() - t1
     if options.trade_off:
         t1 = time.perf_counter()
-        out["trade_off"] = trade_off_designs(frame, found.ident, ctrls, options, loop.load_v, progress, rig)
+        out["trade_off"] = trade_off_designs(frame, found.ident, ctrls, options, plan.load_v, progress, rig)
         write_trade_off_figure(folder / "tradeoff.png", out["trade_off"])
         timing["trade_off_s"] = time.perf_counter() - t1
     return out
