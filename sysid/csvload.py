@@ -273,6 +273,31 @@ def parse_step_csv(text: str, source: str = "<csv>", time: str | None = None, in
                    output: str | None = None, rpm_per_volt: float | None = None,
                    keep_units: bool | None = None) -> StepRecord:
     """Parse CSV ``text``; same contract as ``read_step_csv`` (``source`` names it in errors)."""
+    cells, numbers, sep, decimal = _csv_cells(text, source)
+    header, units, first = _header_and_units(cells, decimal)
+    n_cols = cells.shape[1]
+    if n_cols < 3:
+        raise InputError(f"{source}: found {n_cols} column{'s' if n_cols != 1 else ''} "
+                         f"(separator {_sep_name(sep)}); need time, input and output")
+    data = cells[first:]
+    rows = numbers[first:]
+
+    chosen, column_notes = resolve_columns(
+        source, header, n_cols, {"time": time, "input": input, "output": output},
+        values=lambda i: np.array([_to_float(c, decimal) for c in data[:, i]], dtype=float))
+    label = {role: (header[idx] if header and header[idx] else str(idx)) for role, idx in chosen.items()}
+    values = {role: _column(data[:, idx], decimal, source, label[role], rows) for role, idx in chosen.items()}
+    found, unit_notes = _role_units(source, header, units, chosen, label)
+    t, u, u_unit, y, y_unit = _in_units(values, found, label, unit_notes)
+    guessed = tuple(role for role in chosen if any(f"{role} = column" in n for n in column_notes))
+    return checked_step_record(source, t, u, y, label, rpm_per_volt, False,
+                               list(column_notes) + list(unit_notes),
+                               where=lambda k: f"line {rows[k]}", what="column ", y_unit=y_unit, u_unit=u_unit,
+                               keep_units=keep_units, guessed=guessed)
+
+
+def _csv_cells(text: str, source: str):
+    """(cells, line numbers, separator, decimal mark) of CSV ``text``: every cell as text."""
     import pandas as pd  # heavy; only identification loads CSV
 
     if "\x00" in text:
@@ -297,13 +322,16 @@ def parse_step_csv(text: str, source: str = "<csv>", time: str | None = None, in
     cells = table.to_numpy(dtype=object)
     if cells.ndim != 2 or cells.shape[0] == 0:
         raise InputError(f"{source}: empty file (no data rows)")
-    n_cols = cells.shape[1]
+    return cells, numbers, sep, decimal
 
+
+def _header_and_units(cells, decimal: str) -> tuple[list | None, list, int]:
+    """(header names or None, the units row or blanks, the first data row) of the cells."""
     def numeric_row(row) -> bool:
         return all(_to_float(c, decimal) is not None for c in row if str(c).strip() != "")
 
     header = None
-    units = [""] * n_cols
+    units = [""] * cells.shape[1]
     first = 0
     if not numeric_row(cells[0]):
         header = [str(c).strip().strip('"').strip() for c in cells[0]]
@@ -312,32 +340,26 @@ def parse_step_csv(text: str, source: str = "<csv>", time: str | None = None, in
                 and any(str(c).strip() != "" for c in cells[1]):
             units = [str(c).strip() for c in cells[1]]
             first = 2
-    if n_cols < 3:
-        raise InputError(f"{source}: found {n_cols} column{'s' if n_cols != 1 else ''} "
-                         f"(separator {_sep_name(sep)}); need time, input and output")
-    data = cells[first:]
-    rows = numbers[first:]
+    return header, units, first
 
-    chosen, column_notes = resolve_columns(
-        source, header, n_cols, {"time": time, "input": input, "output": output},
-        values=lambda i: np.array([_to_float(c, decimal) for c in data[:, i]], dtype=float))
-    label = {role: (header[idx] if header and header[idx] else str(idx)) for role, idx in chosen.items()}
 
-    values = {}
-    for role, idx in chosen.items():
-        column = np.empty(len(data))
-        for k, cell in enumerate(data[:, idx]):
-            v = _to_float(cell, decimal)
-            if v is None:
-                shown = "" if cell is None or (isinstance(cell, float) and math.isnan(cell)) else str(cell).strip()
-                what = "empty cell" if shown == "" else f"non-numeric value {shown[:40]!r}"
-                raise InputError(f"{source}: line {rows[k]}, column {label[role]!r}: {what}")
-            if not math.isfinite(v):
-                raise InputError(f"{source}: line {rows[k]}, column {label[role]!r}: {v} is not a finite number")
-            column[k] = v
-        values[role] = column
+def _column(cells, decimal: str, source: str, label: str, rows: list) -> np.ndarray:
+    """One column's numbers; an empty, non-numeric or non-finite cell is refused naming its line."""
+    column = np.empty(len(cells))
+    for k, cell in enumerate(cells):
+        v = _to_float(cell, decimal)
+        if v is None:
+            shown = "" if cell is None or (isinstance(cell, float) and math.isnan(cell)) else str(cell).strip()
+            what = "empty cell" if shown == "" else f"non-numeric value {shown[:40]!r}"
+            raise InputError(f"{source}: line {rows[k]}, column {label!r}: {what}")
+        if not math.isfinite(v):
+            raise InputError(f"{source}: line {rows[k]}, column {label!r}: {v} is not a finite number")
+        column[k] = v
+    return column
 
-    found, unit_notes = _role_units(source, header, units, chosen, label)
+
+def _in_units(values: dict, found: dict, label: dict, unit_notes: list):
+    """(t [s], u, u_unit, y, y_unit or None) with the stated units applied; notes added to ``unit_notes``."""
     t = values["time"] * (found["time"].factor if found["time"] else 1.0)
     if found["time"] is not None and found["time"].factor != 1.0:
         unit_notes.append(f"time column {label['time']!r} is in {found['time'].symbol}: converted to s")
@@ -355,11 +377,7 @@ def parse_step_csv(text: str, source: str = "<csv>", time: str | None = None, in
             unit_notes.append(f"output column {label['output']!r} is in {out.symbol}: converted to V")
     elif out is not None:
         y_unit = out.symbol
-    guessed = tuple(role for role in chosen if any(f"{role} = column" in n for n in column_notes))
-    return checked_step_record(source, t, u, y, label, rpm_per_volt, False,
-                               list(column_notes) + list(unit_notes),
-                               where=lambda k: f"line {rows[k]}", what="column ", y_unit=y_unit, u_unit=u_unit,
-                               keep_units=keep_units, guessed=guessed)
+    return t, u, u_unit, y, y_unit
 
 
 def checked_step_record(source: str, t, u, y, label: dict, rpm_per_volt, in_rpm: bool, notes: list,
@@ -419,31 +437,8 @@ def checked_step_record(source: str, t, u, y, label: dict, rpm_per_volt, in_rpm:
             raise InputError(f"--rpm-per-volt must be a positive number, got {factor!r}")
     out_unit = "V"
     if y_unit in ("rpm", "rad/s", "rps"):
-        to_rpm = {"rpm": 1.0, "rad/s": 60.0 / (2.0 * math.pi), "rps": 60.0}[y_unit]
-        y_rpm = y * to_rpm
-        beyond = (factor is None and keep_units is None
-                  and (float(np.max(np.abs(y_rpm))) / RPM_PER_VOLT > CE110_ADC_RANGE_V
-                       or float(np.max(np.abs(u))) > CE110_ADC_RANGE_V))
-        if keep_units or beyond:
-            out_unit = "rpm" if y_unit == "rps" else y_unit
-            y = y_rpm if y_unit == "rps" else y
-            if beyond:
-                notes.append(f"output {what}{label['output']!r} is in {y_unit}, and "
-                             + (f"reaches {np.max(np.abs(y_rpm)):.4g} RPM, beyond the {CE110_ADC_RANGE_V:g} V a "
-                                f"CE110 tacho gives at {RPM_PER_VOLT:g} RPM/V"
-                                if float(np.max(np.abs(y_rpm))) / RPM_PER_VOLT > CE110_ADC_RANGE_V else
-                                f"the input reaches {np.max(np.abs(u)):.4g} V, beyond the CE110's ±10 V")
-                             + f": not a CE110, kept in {out_unit} (K in {out_unit}/{u_unit}; give "
-                             "--rpm-per-volt to convert to tacho volts instead)")
-        else:
-            if factor is None:
-                factor = RPM_PER_VOLT
-                notes.append(f"output {what}{label['output']!r} is in "
-                             + ("RPM" if y_unit == "rpm" else f"{y_unit}: converted to RPM (× {to_rpm:.6g}), then")
-                             + f"{': converted' if y_unit == 'rpm' else ''} with the CE110 tacho's "
-                             f"{RPM_PER_VOLT:g} RPM/V (give --rpm-per-volt to use another factor, or --y-units "
-                             f"{y_unit} to keep it)")
-            y = y_rpm / float(factor)
+        y, out_unit, factor = _speed_output(y, u, y_unit, u_unit, factor, keep_units, f"{what}{label['output']!r}",
+                                            notes)
     elif y_unit in ("degC", "%"):
         out_unit = y_unit
         if factor is not None:
@@ -460,6 +455,36 @@ def checked_step_record(source: str, t, u, y, label: dict, rpm_per_volt, in_rpm:
                       y_v=np.asarray(y, dtype=float), source=source, columns=label,
                       rpm_per_volt=float(factor) if factor is not None and out_unit == "V" else None,
                       notes=tuple(notes), y_unit=out_unit, u_unit=u_unit, guessed=tuple(guessed))
+
+
+def _speed_output(y, u, y_unit: str, u_unit: str, factor, keep_units: bool | None, name: str,
+                  notes: list) -> tuple[np.ndarray, str, float | None]:
+    """(y, its unit, the RPM/V factor used) of a speed output: kept in its unit when ``keep_units``
+    or when it cannot be a CE110's tacho, else converted to tacho volts; a note says which."""
+    to_rpm = {"rpm": 1.0, "rad/s": 60.0 / (2.0 * math.pi), "rps": 60.0}[y_unit]
+    y_rpm = y * to_rpm
+    beyond = (factor is None and keep_units is None
+              and (float(np.max(np.abs(y_rpm))) / RPM_PER_VOLT > CE110_ADC_RANGE_V
+                   or float(np.max(np.abs(u))) > CE110_ADC_RANGE_V))
+    if keep_units or beyond:
+        out_unit = "rpm" if y_unit == "rps" else y_unit
+        if beyond:
+            notes.append(f"output {name} is in {y_unit}, and "
+                         + (f"reaches {np.max(np.abs(y_rpm)):.4g} RPM, beyond the {CE110_ADC_RANGE_V:g} V a "
+                            f"CE110 tacho gives at {RPM_PER_VOLT:g} RPM/V"
+                            if float(np.max(np.abs(y_rpm))) / RPM_PER_VOLT > CE110_ADC_RANGE_V else
+                            f"the input reaches {np.max(np.abs(u)):.4g} V, beyond the CE110's ±10 V")
+                         + f": not a CE110, kept in {out_unit} (K in {out_unit}/{u_unit}; give "
+                         "--rpm-per-volt to convert to tacho volts instead)")
+        return (y_rpm if y_unit == "rps" else y), out_unit, factor
+    if factor is None:
+        factor = RPM_PER_VOLT
+        notes.append(f"output {name} is in "
+                     + ("RPM" if y_unit == "rpm" else f"{y_unit}: converted to RPM (× {to_rpm:.6g}), then")
+                     + f"{': converted' if y_unit == 'rpm' else ''} with the CE110 tacho's "
+                     f"{RPM_PER_VOLT:g} RPM/V (give --rpm-per-volt to use another factor, or --y-units "
+                     f"{y_unit} to keep it)")
+    return y_rpm / float(factor), "V", factor
 
 
 def _sep_name(sep: str) -> str:

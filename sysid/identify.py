@@ -280,6 +280,47 @@ def identify(t_s, u_v, y_v, method: str = "lsq", converter_range_v: float = 10.0
     InputError
         Unknown method, unusable data, or a fit that gives no valid model.
     """
+    t, u, y = _checked_record(t_s, u_v, y_v, method, dead_time_max_s, initial_state)
+    t, u, y, period, periodic_note = _one_period(t, u, y)
+    # Floating-point exceptions on extreme data end as non-finite numbers, which are refused
+    # below with a clear message, rather than as warnings printed over the CLI's output.
+    with np.errstate(all="ignore"):
+        if method == "lsq":
+            p, fitted, std, ci, notes, how, extra = _lsq(t, u, y, dead_time_max_s, initial_state)
+        else:
+            p, fitted, std, ci, notes, how, extra = _classical(method, t, u, y, seed)
+        fp = fit_percent(y, fitted)
+        residuals = residual_stats(y - fitted)
+    if not np.all(np.isfinite(p)) or p[0] == 0.0 or p[1] <= 0.0 or p[2] < 0.0 or not np.all(np.isfinite(fitted)):
+        raise InputError(f"{method}: the data give no valid FOPDT model (K = {p[0]:.4g}, T = {p[1]:.4g} s, "
+                         f"L = {p[2]:.4g} s); the output does not respond to the input like a lag")
+    model = FopdtModel(float(p[0]), float(p[1]), float(p[2]))
+    warnings = list(notes) + ([periodic_note] if periodic_note else [])
+    if period is not None:
+        extra = {**extra, "periodic": {"period_samples": int(period), "period_s": float(t[-1] - t[0] + (t[1] - t[0])),
+                                       "fitted_samples": int(t.size)}}
+    warnings += _record_warnings(t, u, y, model, fp, std, residuals, converter_range_v)
+    extra = {**extra, "sample_time_s": float(np.median(np.diff(t)))}
+    ripple = residual_ripple(t, u, y - fitted)  # the white-noise σ with a periodic ripple taken out
+    if ripple is not None:
+        extra["noise"] = ripple
+    # A second lag leaves slow, correlated residuals; white ones need no P2D fit to rule it out.
+    if (check_second_lag and method == "lsq" and extra.get("initial_state") == "settled"
+            and (residuals["autocorrelation_lag1"] > SECOND_LAG_LAG1
+                 or residuals["low_frequency_variance_ratio"] > SECOND_LAG_LOW_FREQUENCY)):
+        w = _second_lag(t, u, y, model, residuals, extra, dead_time_max_s)
+        if w:
+            warnings.append(w)
+    return IdentificationResult(
+        model=model, offset_v=float(p[3]), std=std, ci95=ci, fit_percent=fp, method=method,
+        n_samples=int(t.size), warnings=tuple(warnings), residuals=residuals,
+        uncertainty=how, extra=extra, fitted_v=fitted,
+    )
+
+
+def _checked_record(t_s, u_v, y_v, method: str, dead_time_max_s: float | None,
+                    initial_state: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The record as float arrays, and the options, refused (``InputError``) when unusable."""
     if method not in METHODS:
         raise InputError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     t = np.asarray(t_s, float)
@@ -299,9 +340,13 @@ def identify(t_s, u_v, y_v, method: str = "lsq", converter_range_v: float = 10.0
         raise InputError("the output is constant")
     if dead_time_max_s is not None and not (math.isfinite(dead_time_max_s) and dead_time_max_s > 0):
         raise InputError(f"the delay bound must be a positive number of seconds, got {dead_time_max_s!r}")
-
     if initial_state not in ("auto", "settled", "free"):
         raise InputError(f"unknown initial state {initial_state!r}; choose auto, settled or free")
+    return t, u, y
+
+
+def _one_period(t: np.ndarray, u: np.ndarray, y: np.ndarray):
+    """(t, u, y, period, note): the first period of a record whose input repeats (period None otherwise)."""
     period = input_period(u)
     periodic_note = None
     if period is not None:
@@ -315,50 +360,22 @@ def identify(t_s, u_v, y_v, method: str = "lsq", converter_range_v: float = 10.0
     biggest = max(float(np.max(np.abs(t))), float(np.max(np.abs(u))), float(np.max(np.abs(y))))
     if biggest > 1e150:
         raise InputError(f"values up to {biggest:.3g} are beyond any time, voltage or speed; check the columns")
-    # Floating-point exceptions on extreme data end as non-finite numbers, which are refused
-    # below with a clear message, rather than as warnings printed over the CLI's output.
-    with np.errstate(all="ignore"):
-        if method == "lsq":
-            p, fitted, std, ci, notes, how, extra = _lsq(t, u, y, dead_time_max_s, initial_state)
-        else:
-            p, fitted, std, ci, notes, how, extra = _classical(method, t, u, y, seed)
-        fp = fit_percent(y, fitted)
-        residuals = residual_stats(y - fitted)
-    if not np.all(np.isfinite(p)) or p[0] == 0.0 or p[1] <= 0.0 or p[2] < 0.0 or not np.all(np.isfinite(fitted)):
-        raise InputError(f"{method}: the data give no valid FOPDT model (K = {p[0]:.4g}, T = {p[1]:.4g} s, "
-                         f"L = {p[2]:.4g} s); the output does not respond to the input like a lag")
-    model = FopdtModel(float(p[0]), float(p[1]), float(p[2]))
-    warnings = list(notes) + ([periodic_note] if periodic_note else [])
-    if period is not None:
-        extra = {**extra, "periodic": {"period_samples": int(period), "period_s": float(t[-1] - t[0] + (t[1] - t[0])),
-                                       "fitted_samples": int(t.size)}}
-    for w in (diagnostics.clipped_output(y, converter_range_v),
-              diagnostics.flat_plateau(t, y),
-              diagnostics.negative_gain(model),
-              diagnostics.unsettled_record(t, u, model),
-              diagnostics.poor_fit(fp),
-              dead_band_start(t, u, y),
-              diagnostics.unidentifiable(std),
-              diagnostics.correlated_residuals(residuals["low_frequency_variance_ratio"],
-                                               residuals["rms_v"], float(np.std(y)))):
-        if w:
-            warnings.append(w)
-    extra = {**extra, "sample_time_s": float(np.median(np.diff(t)))}
-    ripple = residual_ripple(t, u, y - fitted)  # the white-noise σ with a periodic ripple taken out
-    if ripple is not None:
-        extra["noise"] = ripple
-    # A second lag leaves slow, correlated residuals; white ones need no P2D fit to rule it out.
-    if (check_second_lag and method == "lsq" and extra.get("initial_state") == "settled"
-            and (residuals["autocorrelation_lag1"] > SECOND_LAG_LAG1
-                 or residuals["low_frequency_variance_ratio"] > SECOND_LAG_LOW_FREQUENCY)):
-        w = _second_lag(t, u, y, model, residuals, extra, dead_time_max_s)
-        if w:
-            warnings.append(w)
-    return IdentificationResult(
-        model=model, offset_v=float(p[3]), std=std, ci95=ci, fit_percent=fp, method=method,
-        n_samples=int(t.size), warnings=tuple(warnings), residuals=residuals,
-        uncertainty=how, extra=extra, fitted_v=fitted,
-    )
+    return t, u, y, period, periodic_note
+
+
+def _record_warnings(t, u, y, model: FopdtModel, fp: float, std: dict, residuals: dict,
+                     converter_range_v: float) -> list[str]:
+    """The diagnostics of the record and the fit (``servotune.sysid.diagnostics``), those that apply."""
+    found = (diagnostics.clipped_output(y, converter_range_v),
+             diagnostics.flat_plateau(t, y),
+             diagnostics.negative_gain(model),
+             diagnostics.unsettled_record(t, u, model),
+             diagnostics.poor_fit(fp),
+             dead_band_start(t, u, y),
+             diagnostics.unidentifiable(std),
+             diagnostics.correlated_residuals(residuals["low_frequency_variance_ratio"],
+                                              residuals["rms_v"], float(np.std(y))))
+    return [w for w in found if w]
 
 
 # A swapped-columns check only when one assignment fits this much better (percentage points).

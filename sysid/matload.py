@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -44,9 +45,29 @@ def read_mat_table(path: str | os.PathLike) -> Table:
     InputError
         Unreadable file, or no numeric data in it.
     """
+    path = Path(path)
+    data, notes = _load_mat(path)
+    found = _Found()
+    for key, value in data.items():
+        if key.startswith("__"):
+            continue
+        _walk(found, key, key, value)
+    if found.opaque:
+        notes.append(f"{', '.join(repr(n) for n in found.opaque)}: MATLAB object(s) (timeseries, Dataset …) that "
+                     f"cannot be read from a .mat file outside MATLAB: skipped; {_OBJECT_ADVICE}")
+    if not found.columns:
+        what = (f"only MATLAB objects ({', '.join(found.opaque)}), which cannot be read outside MATLAB; "
+                f"{_OBJECT_ADVICE}" if found.opaque else "no numeric vectors")
+        raise InputError(f"{path}: {what}")
+    merge_equal_time_columns(found.names, found.detect, found.columns, found.units)
+    return Table(str(path), tuple(found.names), tuple(found.detect), tuple(found.columns), tuple(found.units),
+                 tuple(notes))
+
+
+def _load_mat(path: Path) -> tuple[dict, list]:
+    """The .mat file's variables (structs as dicts) and scipy's warnings as notes."""
     import scipy.io
 
-    path = Path(path)
     try:
         # scipy warns (duplicate names, odd headers) through ``warnings``: kept as notes, not printed.
         with warnings.catch_warnings(record=True) as caught:
@@ -57,83 +78,87 @@ def read_mat_table(path: str | os.PathLike) -> Table:
                          "as version 7: save('file.mat', ..., '-v7')") from None
     except (ValueError, TypeError, OSError, EOFError) as exc:
         raise InputError(f"{path}: cannot read as a MATLAB .mat file ({exc})") from None
-    names, detect, columns, units, opaque = [], [], [], [], []
-    notes = [f"reading the .mat: {w.message}" for w in caught]
+    return data, [f"reading the .mat: {w.message}" for w in caught]
 
-    def add(name: str, label: str, value) -> None:
-        arr = np.asarray(value)
-        if arr.dtype.kind not in "fiub" or arr.size < 2:
-            return
-        arr = arr.astype(float)
-        if arr.ndim == 1 or (arr.ndim == 2 and 1 in arr.shape):
-            names.append(name)
-            detect.append(label)
-            columns.append(arr.reshape(-1))
-            units.append("")
-        elif arr.ndim == 2 and min(arr.shape) <= MAX_MATRIX_COLUMNS:
-            if arr.shape[0] < arr.shape[1]:
-                arr = arr.T  # signals along the rows of a short matrix: one signal per row
-            for j in range(arr.shape[1]):
-                names.append(f"{name}(:,{j + 1})")
-                detect.append(f"{label} {j + 1}")
-                columns.append(arr[:, j].copy())
-                units.append("")
 
-    def walk(name: str, label: str, value) -> None:
-        if _is_opaque(value):
-            opaque.append(name)
-            return
-        if isinstance(value, dict):
-            keys = {k.lower(): k for k in value}
-            signals = value.get(keys.get("signals", ""), None)
-            group = ([signals] if isinstance(signals, dict)
-                     else list(signals) if isinstance(signals, (list, tuple)) else [])
-            if ("time" in keys and group and all(isinstance(g, dict) and "values" in {k.lower() for k in g}
-                                                 for g in group)):
-                # Simulink To Workspace, "Structure With Time" (a struct array for several ports).
-                add(f"{name}.{keys['time']}", "time", value[keys["time"]])
-                for i, sig in enumerate(group):
-                    sig_keys = {k.lower(): k for k in sig}
-                    text = sig.get(sig_keys.get("label", ""), "")
-                    where = f"{name}.{keys['signals']}" + (f"({i + 1})" if len(group) > 1 else "")
-                    add(f"{where}.{sig_keys['values']}", text if isinstance(text, str) and text.strip()
-                        else (label if len(group) == 1 else f"{label} {i + 1}"), sig[sig_keys["values"]])
-                return
-            if "time" in keys and "data" in keys:
-                # timeseries-like: Time and Data (and perhaps Name).
-                text = value.get(keys.get("name", ""), "")
-                add(f"{name}.{keys['time']}", "time", value[keys["time"]])
-                add(f"{name}.{keys['data']}", text if isinstance(text, str) and text.strip() else label,
-                    value[keys["data"]])
-                return
-            for key, field in value.items():
-                walk(f"{name}.{key}", key, field)
-            return
-        if isinstance(value, (list, tuple)) or (isinstance(value, np.ndarray) and value.dtype == object):
-            items = (list(value) if isinstance(value, (list, tuple))
-                     else list(np.asarray(value, dtype=object).reshape(-1)))
-            if any(_is_opaque(v) for v in items):
-                opaque.append(name)
-                return
-            if items and all(isinstance(v, dict) for v in items):
-                for i, item in enumerate(items):  # a struct array: one struct per element
-                    walk(name if len(items) == 1 else f"{name}({i + 1})", label, item)
-            return  # cell arrays of other content are not signals
-        add(name, label, value)
+@dataclass
+class _Found:
+    """The signals found so far: their names, detection labels, values and units; the objects skipped."""
 
-    for key, value in data.items():
-        if key.startswith("__"):
-            continue
-        walk(key, key, value)
-    if opaque:
-        notes.append(f"{', '.join(repr(n) for n in opaque)}: MATLAB object(s) (timeseries, Dataset …) that "
-                     f"cannot be read from a .mat file outside MATLAB: skipped; {_OBJECT_ADVICE}")
-    if not columns:
-        what = (f"only MATLAB objects ({', '.join(opaque)}), which cannot be read outside MATLAB; {_OBJECT_ADVICE}"
-                if opaque else "no numeric vectors")
-        raise InputError(f"{path}: {what}")
-    merge_equal_time_columns(names, detect, columns, units)
-    return Table(str(path), tuple(names), tuple(detect), tuple(columns), tuple(units), tuple(notes))
+    names: list = field(default_factory=list)
+    detect: list = field(default_factory=list)
+    columns: list = field(default_factory=list)
+    units: list = field(default_factory=list)
+    opaque: list = field(default_factory=list)
+
+
+def _add(found: _Found, name: str, label: str, value) -> None:
+    """A numeric vector as one signal, a short matrix as one signal per column; anything else ignored."""
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "fiub" or arr.size < 2:
+        return
+    arr = arr.astype(float)
+    if arr.ndim == 1 or (arr.ndim == 2 and 1 in arr.shape):
+        found.names.append(name)
+        found.detect.append(label)
+        found.columns.append(arr.reshape(-1))
+        found.units.append("")
+    elif arr.ndim == 2 and min(arr.shape) <= MAX_MATRIX_COLUMNS:
+        if arr.shape[0] < arr.shape[1]:
+            arr = arr.T  # signals along the rows of a short matrix: one signal per row
+        for j in range(arr.shape[1]):
+            found.names.append(f"{name}(:,{j + 1})")
+            found.detect.append(f"{label} {j + 1}")
+            found.columns.append(arr[:, j].copy())
+            found.units.append("")
+
+
+def _walk(found: _Found, name: str, label: str, value) -> None:
+    """Every signal in ``value``: through structs, struct arrays, Simulink and timeseries-like structs."""
+    if _is_opaque(value):
+        found.opaque.append(name)
+        return
+    if isinstance(value, dict):
+        _walk_struct(found, name, label, value)
+        return
+    if isinstance(value, (list, tuple)) or (isinstance(value, np.ndarray) and value.dtype == object):
+        items = (list(value) if isinstance(value, (list, tuple))
+                 else list(np.asarray(value, dtype=object).reshape(-1)))
+        if any(_is_opaque(v) for v in items):
+            found.opaque.append(name)
+            return
+        if items and all(isinstance(v, dict) for v in items):
+            for i, item in enumerate(items):  # a struct array: one struct per element
+                _walk(found, name if len(items) == 1 else f"{name}({i + 1})", label, item)
+        return  # cell arrays of other content are not signals
+    _add(found, name, label, value)
+
+
+def _walk_struct(found: _Found, name: str, label: str, value: dict) -> None:
+    keys = {k.lower(): k for k in value}
+    signals = value.get(keys.get("signals", ""), None)
+    group = ([signals] if isinstance(signals, dict)
+             else list(signals) if isinstance(signals, (list, tuple)) else [])
+    if ("time" in keys and group and all(isinstance(g, dict) and "values" in {k.lower() for k in g}
+                                         for g in group)):
+        # Simulink To Workspace, "Structure With Time" (a struct array for several ports).
+        _add(found, f"{name}.{keys['time']}", "time", value[keys["time"]])
+        for i, sig in enumerate(group):
+            sig_keys = {k.lower(): k for k in sig}
+            text = sig.get(sig_keys.get("label", ""), "")
+            where = f"{name}.{keys['signals']}" + (f"({i + 1})" if len(group) > 1 else "")
+            _add(found, f"{where}.{sig_keys['values']}", text if isinstance(text, str) and text.strip()
+                 else (label if len(group) == 1 else f"{label} {i + 1}"), sig[sig_keys["values"]])
+        return
+    if "time" in keys and "data" in keys:
+        # timeseries-like: Time and Data (and perhaps Name).
+        text = value.get(keys.get("name", ""), "")
+        _add(found, f"{name}.{keys['time']}", "time", value[keys["time"]])
+        _add(found, f"{name}.{keys['data']}", text if isinstance(text, str) and text.strip() else label,
+             value[keys["data"]])
+        return
+    for key, item in value.items():
+        _walk(found, f"{name}.{key}", key, item)
 
 
 def _is_opaque(value) -> bool:
