@@ -181,25 +181,9 @@ def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
         Arrays of different lengths, fewer than 10 samples, non-finite values, or a time base
         that is not uniform at the controller's sample time.
     """
-    t, r, u, y = (np.asarray(a, dtype=float) for a in (t_s, r_v, u_v, y_v))
-    if not (t.ndim == 1 and t.shape == r.shape == u.shape == y.shape):
-        raise ValueError("time, set-point, command and speed must be 1-D and of one length")
-    if t.size < 10:
-        raise ValueError(f"{t.size} samples; need at least 10")
-    if not all(np.all(np.isfinite(a)) for a in (t, r, u, y)):
-        raise ValueError("the log has non-finite values (a sensor fault?); cut the run before them")
-    if not math.isfinite(offset_v):
-        raise ValueError(f"the model's offset must be finite, got {offset_v!r}")
+    t, r, u, y = _checked_log(t_s, r_v, u_v, y_v, offset_v, float(controller.sample_time_s))
     ts = float(controller.sample_time_s)
-    dt = np.diff(t)
-    if np.max(np.abs(dt - ts)) > 0.01 * ts:
-        raise ValueError(f"the log's time step ({np.median(dt):.6g} s, from {dt.min():.6g} to {dt.max():.6g}) is "
-                         f"not the controller's Ts = {ts:g} s; validate needs one sample per control cycle")
-    lo, hi = controller.u_min_v, controller.u_max_v
-    if u_limit_v is not None:
-        if not u_limit_v > 0:
-            raise ValueError(f"the output clamp must be > 0 V, got {u_limit_v}")
-        lo, hi = max(lo, -u_limit_v), min(hi, u_limit_v)
+    lo, hi = _actuator_range(controller, u_limit_v)
     plant = _PlantSpec.of(model, p2d)
     sigma = noise_sigma(y)
     start = initial_condition(r, u, y, sigma)
@@ -224,9 +208,7 @@ def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
     dy, dr = y - y0, replay - y0
     gain_ratio = float(dy @ dr / (dr @ dr)) if dr @ dr > 0 else float("nan")
     shift = _best_shift(y, replay)
-    span = max(hi - lo, 1e-12)
-    saturated = float(np.mean((u <= lo + 1e-3 * span) | (u >= hi - 1e-3 * span)))
-    sat_predicted = float(np.mean((u_pred <= lo + 1e-3 * span) | (u_pred >= hi - 1e-3 * span)))
+    saturated, sat_predicted = _saturated_fraction(u, lo, hi), _saturated_fraction(u_pred, lo, hi)
     clamp = _flat_extreme(u, u_pred)
     diag = diagnose_replay(t, u, y, plant, u_hold, sigma, y0)
     units = _Units(y_per_v, y_unit, u_unit)
@@ -236,6 +218,40 @@ def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
                                  units, replay_ok=not diag["significant"])
     return ValidationResult(t, r, u, y, u_pred, y_pred, replay, fits, steps, gain_ratio, shift * ts,
                             saturated, tuple(warnings), causes=tuple(causes), diagnosis=diag, initial=start)
+
+
+def _checked_log(t_s, r_v, u_v, y_v, offset_v: float, ts: float):
+    """(t, r, u, y) as float arrays, refused (``ValueError``) unless one uniform sample per control cycle."""
+    t, r, u, y = (np.asarray(a, dtype=float) for a in (t_s, r_v, u_v, y_v))
+    if not (t.ndim == 1 and t.shape == r.shape == u.shape == y.shape):
+        raise ValueError("time, set-point, command and speed must be 1-D and of one length")
+    if t.size < 10:
+        raise ValueError(f"{t.size} samples; need at least 10")
+    if not all(np.all(np.isfinite(a)) for a in (t, r, u, y)):
+        raise ValueError("the log has non-finite values (a sensor fault?); cut the run before them")
+    if not math.isfinite(offset_v):
+        raise ValueError(f"the model's offset must be finite, got {offset_v!r}")
+    dt = np.diff(t)
+    if np.max(np.abs(dt - ts)) > 0.01 * ts:
+        raise ValueError(f"the log's time step ({np.median(dt):.6g} s, from {dt.min():.6g} to {dt.max():.6g}) is "
+                         f"not the controller's Ts = {ts:g} s; validate needs one sample per control cycle")
+    return t, r, u, y
+
+
+def _actuator_range(controller: Any, u_limit_v: float | None) -> tuple[float, float]:
+    """The controller's actuator range, narrowed by the run's output clamp ±``u_limit_v``."""
+    lo, hi = controller.u_min_v, controller.u_max_v
+    if u_limit_v is not None:
+        if not u_limit_v > 0:
+            raise ValueError(f"the output clamp must be > 0 V, got {u_limit_v}")
+        lo, hi = max(lo, -u_limit_v), min(hi, u_limit_v)
+    return lo, hi
+
+
+def _saturated_fraction(u: np.ndarray, lo: float, hi: float) -> float:
+    """The share of samples at either actuator limit (within 0.1 % of the range)."""
+    span = max(hi - lo, 1e-12)
+    return float(np.mean((u <= lo + 1e-3 * span) | (u >= hi - 1e-3 * span)))
 
 
 # --- plants as they are: FOPDT or P2D, sampled exactly ------------------------------------------
@@ -462,8 +478,6 @@ def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSp
         candidate ``value`` (the fitted change) and ``explained`` (share of the squared misfit
         removed); ``best`` and ``clear`` when one change stands out.
     """
-    from scipy.optimize import minimize_scalar
-
     ts = float(np.median(np.diff(t)))
     y0 = float(y[0]) if y0 is None else float(y0)
     span = float(np.ptp(y)) or 1.0
@@ -476,6 +490,39 @@ def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSp
     n = y.size
     rms0 = math.sqrt(base / n)
     e0 = y - replay_response(plant, ts, u, u_hold, y0)
+    ripple = _ripple(e0, y, ts, sigma, span)
+    sigma = ripple["sigma"]
+    out: dict = {"misfit_rms": rms0, "noise_sigma": sigma,
+                 "significant": bool((rms0 > MISFIT_NOISE_FACTOR * sigma and rms0 > MISFIT_FLOOR * span)
+                                     or ripple["seen"])}
+    if not out["significant"] and rms0 <= MISFIT_FLOOR * span:
+        return out
+    cand = _candidates(plant, ts, u, y, u_hold, y0, sse)
+    e_r = e0 - ripple["fit"]
+    cand["ripple"] = (ripple["frequency_hz"], float(e_r @ e_r))
+    out["ripple_amplitude"] = ripple["amplitude"]
+    # Shares of the misfit beyond the noise (n·σ²): a change that leaves only noise explains all of it.
+    floor = n * sigma * sigma
+    excess = max(base - floor, 1e-12 * base, 1e-300)
+    out["candidates"] = {name: {"value": value, "explained": (base - c) / excess} for name, (value, c) in cand.items()}
+    # A change too small to matter is not named, however well it fits (an identification's own error).
+    u_span = float(np.max(np.abs(u))) or 1.0
+    material = {name: _material(name, value, plant, ts, u_span) for name, (value, _) in cand.items()}
+    significant_drop = SIGNIFICANT_DROP * sigma * sigma
+    material["ripple"] = bool(ripple["seen"] or (base - cand["ripple"][1] > significant_drop
+                                                 and ripple["amplitude"] > RIPPLE_SE_FACTOR * ripple["se"]
+                                                 and ripple["amplitude"] > 0.5 * MISFIT_FLOOR * span))
+    if not out["significant"]:
+        out["significant"] = any(material[c] and base - cand[c][1] > max(significant_drop, 0.5 * excess)
+                                 for c in cand)
+    if not out["significant"]:
+        del out["candidates"]
+        return out
+    return _best_candidate(out, cand, material, base, floor, excess, significant_drop)
+
+
+def _ripple(e0: np.ndarray, y: np.ndarray, ts: float, sigma: float, span: float) -> dict:
+    """The sinusoid in the replay's misfit ``e0``, the noise σ with it removed, and whether it is seen."""
     ripple_f, ripple_amp, ripple_fit = periodic_component(e0, ts)
     # A ripple's second differences pass for noise: σ is read again with the sinusoid removed.
     sigma_wo = noise_sigma(y - ripple_fit)
@@ -484,62 +531,55 @@ def diagnose_replay(t: np.ndarray, u: np.ndarray, y: np.ndarray, plant: _PlantSp
     centred = e0 - e0.mean()
     ripple_share = 1.0 - float((centred - ripple_fit) @ (centred - ripple_fit)) / max(float(centred @ centred), 1e-300)
     # A sinusoid is told from white noise far below 3 σ of RMS: its amplitude's standard error is σ·√(2/n).
-    se = sigma * math.sqrt(2.0 / n)
-    ripple_seen = bool((ripple_share >= RIPPLE_SHARE and ripple_amp > RIPPLE_SE_FACTOR * se
-                        or ripple_share >= 0.5 * RIPPLE_SHARE and ripple_amp > 2 * RIPPLE_SE_FACTOR * se)
-                       and ripple_amp > 0.5 * MISFIT_FLOOR * span)
-    out: dict = {"misfit_rms": rms0, "noise_sigma": sigma,
-                 "significant": bool((rms0 > MISFIT_NOISE_FACTOR * sigma and rms0 > MISFIT_FLOOR * span)
-                                     or ripple_seen)}
-    if not out["significant"] and rms0 <= MISFIT_FLOOR * span:
-        return out
+    se = sigma * math.sqrt(2.0 / y.size)
+    seen = bool((ripple_share >= RIPPLE_SHARE and ripple_amp > RIPPLE_SE_FACTOR * se
+                 or ripple_share >= 0.5 * RIPPLE_SHARE and ripple_amp > 2 * RIPPLE_SE_FACTOR * se)
+                and ripple_amp > 0.5 * MISFIT_FLOOR * span)
+    return {"frequency_hz": ripple_f, "amplitude": ripple_amp, "fit": ripple_fit, "sigma": sigma, "se": se,
+            "seen": seen}
 
-    def fit1(fun, lo: float, hi: float, log: bool = False) -> tuple[float, float]:
-        grid = np.geomspace(lo, hi, 25) if log else np.linspace(lo, hi, 25)
-        costs = [fun(g) for g in grid]
-        i = int(np.argmin(costs))
-        a, b = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
-        if a == b:
-            return float(grid[i]), float(costs[i])
-        res = minimize_scalar(fun, bounds=(a, b), method="bounded", options={"xatol": 1e-6 * max(abs(b), 1e-9)})
-        return (float(res.x), float(res.fun)) if res.fun <= costs[i] else (float(grid[i]), float(costs[i]))
 
+def _fit1(fun, lo: float, hi: float, log: bool = False) -> tuple[float, float]:
+    """(argument, cost) of the least ``fun`` on [lo, hi]: a 25-point grid, then a bounded search."""
+    from scipy.optimize import minimize_scalar
+
+    grid = np.geomspace(lo, hi, 25) if log else np.linspace(lo, hi, 25)
+    costs = [fun(g) for g in grid]
+    i = int(np.argmin(costs))
+    a, b = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    if a == b:
+        return float(grid[i]), float(costs[i])
+    res = minimize_scalar(fun, bounds=(a, b), method="bounded", options={"xatol": 1e-6 * max(abs(b), 1e-9)})
+    return (float(res.x), float(res.fun)) if res.fun <= costs[i] else (float(grid[i]), float(costs[i]))
+
+
+def _candidates(plant: _PlantSpec, ts: float, u: np.ndarray, y: np.ndarray, u_hold: float, y0: float,
+                sse) -> dict:
+    """name → (the fitted change, the squared misfit left) for each one-change model but the ripple."""
     v = replay_response(plant, ts, u, u_hold, 0.0)  # deviation response, linear in K
     g = float((y - y0) @ v / (v @ v)) if v @ v > 0 else 1.0
     e = y - y0 - g * v
     cand = {"gain": (g, float(e @ e))}
-    cand["delay"] = fit1(lambda dl: sse(replace(plant, dead_time_s=max(plant.dead_time_s + dl, 0.0))),
-                         -plant.dead_time_s, max(0.5 * plant.lag1_s, 20 * ts))
+    cand["delay"] = _fit1(lambda dl: sse(replace(plant, dead_time_s=max(plant.dead_time_s + dl, 0.0))),
+                          -plant.dead_time_s, max(0.5 * plant.lag1_s, 20 * ts))
+
     def scaled_lag(factor: float) -> float:
         t1 = plant.lag1_s * factor
         return sse(replace(plant, lag1_s=max(t1, plant.lag2_s), lag2_s=min(plant.lag2_s, t1)))
-    cand["time_constant"] = fit1(scaled_lag, 0.33, 3.0, log=True)
+    cand["time_constant"] = _fit1(scaled_lag, 0.33, 3.0, log=True)
     if plant.lag2_s == 0.0:
         def lag(t2: float) -> float:
             t1, t2b = max(plant.lag1_s, t2), min(plant.lag1_s, t2)
             return sse(replace(plant, lag1_s=t1, lag2_s=t2b))
-        cand["second_lag"] = fit1(lag, ts / 4, plant.lag1_s, log=True)
+        cand["second_lag"] = _fit1(lag, ts / 4, plant.lag1_s, log=True)
     u_span = float(np.max(np.abs(u))) or 1.0
-    cand["dead_band"] = fit1(lambda b: sse(plant, b), 0.0, 0.5 * u_span)
-    e_r = e0 - ripple_fit
-    cand["ripple"] = (ripple_f, float(e_r @ e_r))
-    out["ripple_amplitude"] = ripple_amp
-    # Shares of the misfit beyond the noise (n·σ²): a change that leaves only noise explains all of it.
-    floor = n * sigma * sigma
-    excess = max(base - floor, 1e-12 * base, 1e-300)
-    out["candidates"] = {name: {"value": value, "explained": (base - c) / excess} for name, (value, c) in cand.items()}
-    # A change too small to matter is not named, however well it fits (an identification's own error).
-    material = {name: _material(name, value, plant, ts, u_span) for name, (value, _) in cand.items()}
-    significant_drop = SIGNIFICANT_DROP * sigma * sigma
-    material["ripple"] = bool(ripple_seen or (base - cand["ripple"][1] > significant_drop
-                                              and ripple_amp > RIPPLE_SE_FACTOR * se
-                                              and ripple_amp > 0.5 * MISFIT_FLOOR * span))
-    if not out["significant"]:
-        out["significant"] = any(material[c] and base - cand[c][1] > max(significant_drop, 0.5 * excess)
-                                 for c in cand)
-    if not out["significant"]:
-        del out["candidates"]
-        return out
+    cand["dead_band"] = _fit1(lambda b: sse(plant, b), 0.0, 0.5 * u_span)
+    return cand
+
+
+def _best_candidate(out: dict, cand: dict, material: dict, base: float, floor: float, excess: float,
+                    significant_drop: float) -> dict:
+    """``out`` with the best material change (``best``) and whether it stands out (``clear``)."""
     order = sorted(cand, key=lambda k: cand[k][1])
     best = next((c for c in order if material[c]), None)
     if best is None:

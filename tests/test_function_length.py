@@ -30,8 +30,6 @@ EXCEPTIONS = {
     ("sysid/columns.py", "resolve_columns"): LONG_DOC,
     # Grown past the limit by the work merged in parallel in 0.2.0 (issues 20-22); they join the refactor.
     ("servotune/commands/run.py", "handle"): MERGED,
-    ("design/validation.py", "validate_run"): MERGED,
-    ("design/validation.py", "diagnose_replay"): MERGED,
 }
 
 
