@@ -347,13 +347,7 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
         Arrays of different lengths, instants off the controller's grid of Ts, a set-point that
         stays at 0 (rest), or neither ``u_v`` nor ``start`` given.
     """
-    t = np.asarray(t_s, dtype=float)
-    r = np.asarray(r_v, dtype=float)
-    y = np.asarray(y_v, dtype=float)
-    if not (t.ndim == 1 and t.shape == r.shape == y.shape) or t.size < 10:
-        raise ValueError("t, r and y must be 1-D arrays of one length (at least 10 samples)")
-    if not np.all(np.isfinite(t)) or not np.all(np.isfinite(r)) or not np.all(np.isfinite(y)):
-        raise ValueError("t, r and y must be finite")
+    t, r, y = _checked_closed_loop_log(t_s, r_v, y_v)
     ts = float(controller.sample_time_s)
     grid = sample_grid(t, ts)
     if not np.any(r != 0.0):
@@ -362,20 +356,7 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
     if start is None:
         if u_v is None:
             raise ValueError("give the logged input u_v (for the start) or a start model")
-        from servotune.sysid.fit import fit_fopdt
-
-        # The direct fit is biased in closed loop but close: a start for the refinement, which
-        # then needs no global search over L. The log starts from rest, so the initial state is
-        # "free" (u[0] != 0 with y[0] at rest).
-        t_d, u_d, y_d = t, np.asarray(u_v, dtype=float), y
-        if grid is not None:  # the direct fit needs a uniform record: the command held, y interpolated
-            full = np.arange(grid[-1] + 1)
-            t_d = t[0] + full * ts
-            u_d = u_d[np.searchsorted(grid, full, side="right") - 1]
-            y_d = np.interp(full, grid, y)
-        direct = fit_fopdt(t_d, u_d, y_d, initial_state="free")
-        start = FopdtModel(abs(direct.gain) if direct.gain != 0 else 1.0, direct.time_constant_s,
-                           direct.dead_time_s)
+        start = _direct_start(t, np.asarray(u_v, dtype=float), y, grid, ts)
     if input_offset not in ("auto", "on", "off"):
         raise ValueError(f"input_offset must be auto, on or off, got {input_offset!r}")
     span = float(t[-1] - t[0])
@@ -388,13 +369,34 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
         raise ValueError("u must have the length of t, r and y")
     use_u = use_input and u_meas is not None
 
-    # Each signal weighted by the inverse of its residual's RMS at the start, so that y [V] and
-    # u [V, with the controller's noise gain in it] count by their information, not their units.
+    signals, data, w_y, w_u = _weighted(controller, r, y, u_meas if use_u else None, theta, grid)
+    theta, res, iterations, statistic = _refine_with_offset(signals, data, theta, lower, upper, ts, max_iter,
+                                                            input_offset)
+    model = _model(theta)
+    n = y.size
+    residual_y = res[:n] / w_y
+    jac = _jacobian(signals, theta, lower[:theta.size], upper[:theta.size], ts)
+    cov, gauss = _covariances(controller, model, r, jac, res, (w_y, w_u), noise_draws, seed, _offset(theta), grid)
+    offset_std = None
+    if theta.size > 3 and np.isfinite(cov[3, 3]) and cov[3, 3] >= 0:
+        offset_std = float(math.sqrt(cov[3, 3]))
+    return ClosedLoopFit(model, cov[:3, :3], gauss[:3, :3], y - residual_y, residual_y, start, iterations,
+                         noise_draws, use_u, _offset(theta), offset_std, statistic)
+
+
+def _weighted(controller: Any, r: np.ndarray, y: np.ndarray, u_meas: np.ndarray | None, theta: np.ndarray,
+              grid: np.ndarray | None):
+    """(signals(θ), data, w_y, w_u): the weighted simulated and measured signals of the fit.
+
+    Each signal weighted by the inverse of its residual's RMS at the start, so that y [V] and
+    u [V, with the controller's noise gain in it] count by their information, not their units;
+    ``u_meas`` None: the output alone (``w_u`` None).
+    """
     y0, u0 = _loop(controller, _model(theta), r, None, grid=grid)
     w_y = 1.0 / max(float(np.sqrt(np.mean((y - y0) ** 2))), 1e-12)
     w_u: float | None = None
     data = w_y * y
-    if use_u and u_meas is not None:
+    if u_meas is not None:
         w_u = 1.0 / max(float(np.sqrt(np.mean((u_meas - u0) ** 2))), 1e-12)
         data = np.concatenate([w_y * y, w_u * u_meas])
 
@@ -402,6 +404,45 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
         ys, us = _loop(controller, _model(th), r, None, _offset(th), grid)
         return w_y * ys if w_u is None else np.concatenate([w_y * ys, w_u * us])
 
+    return signals, data, w_y, w_u
+
+
+def _checked_closed_loop_log(t_s, r_v, y_v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, r, y) as float arrays; ``ValueError`` unless 1-D, of one length (≥ 10) and finite."""
+    t = np.asarray(t_s, dtype=float)
+    r = np.asarray(r_v, dtype=float)
+    y = np.asarray(y_v, dtype=float)
+    if not (t.ndim == 1 and t.shape == r.shape == y.shape) or t.size < 10:
+        raise ValueError("t, r and y must be 1-D arrays of one length (at least 10 samples)")
+    if not np.all(np.isfinite(t)) or not np.all(np.isfinite(r)) or not np.all(np.isfinite(y)):
+        raise ValueError("t, r and y must be finite")
+    return t, r, y
+
+
+def _direct_start(t: np.ndarray, u: np.ndarray, y: np.ndarray, grid: np.ndarray | None, ts: float) -> FopdtModel:
+    """The refinement's start: the direct fit on (u, y).
+
+    The direct fit is biased in closed loop but close: a start for the refinement, which then
+    needs no global search over L. The log starts from rest, so the initial state is "free"
+    (u[0] != 0 with y[0] at rest).
+    """
+    from servotune.sysid.fit import fit_fopdt
+
+    t_d, u_d, y_d = t, u, y
+    if grid is not None:  # the direct fit needs a uniform record: the command held, y interpolated
+        full = np.arange(grid[-1] + 1)
+        t_d = t[0] + full * ts
+        u_d = u_d[np.searchsorted(grid, full, side="right") - 1]
+        y_d = np.interp(full, grid, y)
+    direct = fit_fopdt(t_d, u_d, y_d, initial_state="free")
+    return FopdtModel(abs(direct.gain) if direct.gain != 0 else 1.0, direct.time_constant_s, direct.dead_time_s)
+
+
+def _refine_with_offset(signals, data: np.ndarray, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                        ts: float, max_iter: int,
+                        input_offset: str) -> tuple[np.ndarray, np.ndarray, int, float | None]:
+    """(θ, residual, iterations, the offset's statistic) of the three-parameter fit, the one with an
+    input offset, or the offset's kept on overwhelming evidence only (``auto``)."""
     statistic = None
     if input_offset != "on":
         theta, res, cost, iterations = _refine(signals, data, theta, lower[:3], upper[:3], ts, max_iter)
@@ -414,16 +455,7 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
             statistic = float(data.size * math.log(cost / cost4)) if cost4 > 0 else math.inf
             if statistic > INPUT_OFFSET_EVIDENCE:
                 theta, res, cost, iterations = theta4, res4, cost4, iterations + it4
-    model = _model(theta)
-    n = y.size
-    residual_y = res[:n] / w_y
-    jac = _jacobian(signals, theta, lower[:theta.size], upper[:theta.size], ts)
-    cov, gauss = _covariances(controller, model, r, jac, res, (w_y, w_u), noise_draws, seed, _offset(theta), grid)
-    offset_std = None
-    if theta.size > 3 and np.isfinite(cov[3, 3]) and cov[3, 3] >= 0:
-        offset_std = float(math.sqrt(cov[3, 3]))
-    return ClosedLoopFit(model, cov[:3, :3], gauss[:3, :3], y - residual_y, residual_y, start, iterations,
-                         noise_draws, use_u, _offset(theta), offset_std, statistic)
+    return theta, res, iterations, statistic
 
 
 def _refine(signals, data: np.ndarray, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, ts: float,

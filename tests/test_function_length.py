@@ -25,7 +25,6 @@ EXCEPTIONS = {
     ("servotune/autotune.py", "autotune"): DEFERRED,
     ("runtime/learning.py", "step"): DEFERRED,
     ("runtime/controllers.py", "step"): DEFERRED,
-    ("sysid/closed_loop.py", "fit_closed_loop"): DEFERRED,
     ("servotune/kernel/simulate.py", "simulate_closed_loop"): LONG_DOC,
     ("sysid/columns.py", "resolve_columns"): LONG_DOC,
     # Grown past the limit by the work merged in parallel in 0.2.0 (issues 20-22); they join the refactor.
