@@ -66,17 +66,24 @@ def _controller(g: np.ndarray) -> PidController:
 
 
 def _linear_argument(params: np.ndarray, models, nominal) -> None:
-    slow = min((m for m in models), key=lambda m: (m.gain, -m.time_constant_s, -m.dead_time_s))
+    """On the grid model where the point's 200 RPM step has its worst ratio: the 10 and 200 RPM
+    steps settle alike (nothing saturates), and the envelope allows small steps there 0.6 s."""
     ctrl = _controller(params)
-    small, paper = simulate_steps(ctrl, slow, [(0.0, 10.0), (0.0, 200.0)])
-    bound = held_input_limit_s(slow, 0.0, 200.0, TS, -10.0, 10.0)
-    print(f"\nlinear regime on the slow corner ({_relative(slow, nominal)}), recommended point:")
+    rows = []
+    for m in models:
+        small, paper = simulate_steps(ctrl, m, [(0.0, 10.0), (0.0, 200.0)])
+        bound = held_input_limit_s(m, 0.0, 200.0, TS, -10.0, 10.0)
+        rows.append((paper.settling_time_s / bound, m, small, paper, bound))
+    ratio, m, small, paper, bound = max(rows, key=lambda r: r[0])
+    print(f"\nlinear regime on the grid model of the worst 200 RPM ratio ({_relative(m, nominal)}), "
+          "envelope-feasible point:")
     print(f"  0 -> 10 RPM settles in {small.settling_time_s:.2f} s with {small.overshoot_percent:.2f} % overshoot, "
           f"0 -> 200 RPM in {paper.settling_time_s:.2f} s with {paper.overshoot_percent:.2f} % "
-          "(equal: nothing saturates, the same response scaled)")
-    print(f"  0 -> 200 RPM held-input limit {bound:.2f} s: ratio {paper.settling_time_s / bound:.2f}; "
-          f"the envelope allows small steps max(5 x limit, 0.6 s) = {max(5 * bound, 0.6):.2f} s "
-          f"= ratio {max(5 * bound, 0.6) / bound:.2f}")
+          "(alike: nothing saturates, the same response scaled)")
+    allowed = max(5.0 * held_input_limit_s(m, 0.0, 10.0, TS, -10.0, 10.0), 0.6)
+    print(f"  0 -> 200 RPM held-input limit {bound:.2f} s: ratio {ratio:.2f}; the envelope allows this "
+          f"model's small steps {allowed:.2f} s, i.e. ratio {allowed / bound:.2f} on the same response, "
+          "where the 27-grid check asks 5.0")
 
 
 def main(argv=None) -> int:

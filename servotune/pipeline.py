@@ -48,7 +48,7 @@ from servotune.design.envelope import (
     envelope_in_rig_units,
 )
 from servotune.design.margins import margins_over
-from servotune.design.methods import DesignLoop, PidnnOptOptions, design_controller_file
+from servotune.design.methods import DesignLoop, PidnnOptOptions, PidOptOptions, design_controller_file
 from servotune.design.on_rig import controller_in_frame, design_on_rig
 from servotune.design.reproduce import SIMULINK_FILTER_N
 from servotune.kernel.contract import Controller
@@ -82,6 +82,7 @@ CONTROLLERS = {
     "pidnn_init": ("PIDNN initialised from Kuhn", "pidnn-init"),
     "pidnn_opt": ("PIDNN optimised", "pidnn"),
     "pidnn_robust": ("PIDNN optimised, robust", "pidnn"),
+    "pid_robust": ("2-DOF PID optimised, robust over the envelope", "pid111"),
 }
 DESIGNED = {"kuhn": "kuhn", "pidnn_init": "pidnn", "pidnn_opt": "pidnn-opt"}  # key → design method
 
@@ -96,7 +97,7 @@ def _file_names() -> list[str]:
                                        "report.md"]
 
 
-ROBUST_FILES = ("pidnn_robust.json", "pidnn_robust.mat")
+ROBUST_FILES = ("pidnn_robust.json", "pidnn_robust.mat", "pid_robust.json", "pid_robust.mat")
 FILES = tuple(_file_names())  # every file a run can write; --force replaces exactly these
 # The trade-off designs: label → relative spreads of K, T, L (None: the identified 95 % intervals).
 TRADE_OFF_MARGINS = {"ci95": None, "±5 %": 0.05, "±10 %": 0.10, "±20 %": 0.20}
@@ -149,6 +150,10 @@ class PipelineOptions:
         are not the CE110's ±10 V, else the record's rig (``servotune.sysid.identify.record_rig``).
     y_unit : str or None
         The output's unit when the record does not state it (``--y-units``: V, rpm, rad/s, degC, %).
+    robust_pidnn : bool
+        With the envelope, also design the robust PIDNN over it (``pidnn_robust.json``; slow, and
+        it holds fewer of the corners' steps than the recommended 2-DOF PID, ``pid_robust.json``);
+        without the envelope the robust PIDNN is always designed and recommended.
     """
 
     time_column: str | None = None
@@ -170,6 +175,7 @@ class PipelineOptions:
     envelope_spec: Mapping | None = None
     u_range: tuple[float, float] | None = None
     y_unit: str | None = None
+    robust_pidnn: bool = False
 
     def __post_init__(self) -> None:
         for name in ("sample_time_s", "u_min_v", "u_max_v", "converter_range_v"):
@@ -694,10 +700,15 @@ def design_all(found: Identified, plan: DesignPlan, options: PipelineOptions, fo
         if progress is not None:
             progress(f"designing {method}")
         design(key, method, _design_options(method, options, plan.env_nominal))
-    if not options.nominal:
+    env = plan.env_robust
+    if not options.nominal and env is not None:
+        if progress is not None:
+            progress(f"designing pid-opt robust over {uncertainty_label(options.spreads)} and the envelope")
+        design("pid_robust", "pid-opt", PidOptOptions(robust=True, model_set=plan.model_set, envelope=env),
+               {"uncertainty": uncertainty_label(options.spreads)})
+    if not options.nominal and (env is None or options.robust_pidnn):
         if progress is not None:
             progress(f"designing pidnn-opt robust over {uncertainty_label(options.spreads)}")
-        env = plan.env_robust
         # The nominal envelope design starts the robust one: it already holds the envelope's steps.
         initial = controller_in_frame(controller_from_dict(designs["pidnn_opt"]), found.rig) if env else None
         design("pidnn_robust", "pidnn-opt",
@@ -726,15 +737,17 @@ def write_recommended(folder: Path, designs: Mapping[str, dict], options: Pipeli
     """
     from servotune.kernel.controller_file import write_controller_file
 
-    rec_key = "pidnn_opt" if options.nominal else "pidnn_robust"
+    rec_key = "pidnn_opt" if options.nominal else ("pid_robust" if "pid_robust" in designs else "pidnn_robust")
     recommended = dict(designs[rec_key])
-    recommended["recommended"] = {
-        "source": f"{rec_key}.json",
-        "why": ("--nominal: optimised for the identified model alone" if options.nominal else
-                f"optimised for the worst case over {uncertainty_label(options.spreads)} around the identified "
-                "model: a rig whose load or temperature differs from the identification day stays inside its "
-                "bounds; the nominal design is pidnn_opt.json"),
-    }
+    why = ("--nominal: optimised for the identified model alone" if options.nominal else
+           f"optimised for the worst case over {uncertainty_label(options.spreads)} around the identified "
+           "model: a rig whose load or temperature differs from the identification day stays inside its "
+           "bounds; the nominal design is pidnn_opt.json")
+    if rec_key == "pid_robust":
+        why += ("; the 2-DOF PID with back-calculation and a set-point filter, because it holds every step "
+                "of the operating envelope on the box's corners, where the robust PIDNN does not "
+                "(docs: the operating envelope; the robust PIDNN with --robust-pidnn)")
+    recommended["recommended"] = {"source": f"{rec_key}.json", "why": why}
     write_controller_file(folder / "recommended.json", recommended)
     return rec_key
 
@@ -821,7 +834,7 @@ def envelope_report(folder: Path, ctrls: Mapping[str, Controller], found: Identi
         return None
     env = plan.env_robust or build_envelope(None, plan.model_set, rig.u_max, rig, rig.u_min)
     say("checking every controller over the operating envelope")
-    keys = [k for k in ("kuhn", "pidnn_opt", "pidnn_robust") if k in ctrls]
+    keys = [k for k in ("kuhn", "pidnn_opt", "pidnn_robust", "pid_robust") if k in ctrls]
     envelope = envelope_in_rig_units(envelope_summary({k: ctrls[k] for k in keys}, frame, env,
                                                       options.spreads or {}), rig)
     save_envelope_figure(folder / "envelope.png",
@@ -899,7 +912,7 @@ def _design_options(method: str, options: PipelineOptions, envelope: Envelope | 
     return None  # the method's defaults
 
 
-_COLOR_KEYS = {"kuhn": "kuhn", "pidnn_opt": "pidnn", "pidnn_robust": "pid111"}
+_COLOR_KEYS = {"kuhn": "kuhn", "pidnn_opt": "pidnn", "pidnn_robust": "pid111", "pid_robust": "pidnn-init"}
 
 
 def envelope_summary(ctrls: Mapping[str, Controller], model: FopdtModel, env: Envelope, spreads: Mapping) -> dict:
@@ -1064,7 +1077,7 @@ def robustness_check(ctrls: Mapping[str, Controller], model: FopdtModel, u_min_v
 
     grid = robust_model_set(model)
     out: dict[str, Any] = {"models": [m.to_dict() for m in grid], "controllers": {}}
-    for key in [k for k in ("kuhn", "pidnn_opt", "pidnn_robust") if k in ctrls]:
+    for key in [k for k in ("kuhn", "pidnn_opt", "pidnn_robust", "pid_robust") if k in ctrls]:
         check = verify(ctrls[key], grid, grid.index(model), u_min_v, u_max_v, load_v)
         out["controllers"][key] = {"nominal": check.nominal(), "worst": check.worst()}
     return out
@@ -1179,7 +1192,7 @@ def trade_off_designs(model: FopdtModel, ident: dict, ctrls: Mapping[str, Contro
     for label, spread in margins:
         if spread == "nominal":
             ctrl = ctrls["pidnn_opt"]
-        elif (not options.nominal and spread is not None and options.spreads is not None
+        elif ("pidnn_robust" in ctrls and spread is not None and options.spreads is not None
               and all(math.isclose(options.spreads[k], f * spread) for k, f in (("K", 1.0), ("T", 1.0), ("L", 1.5)))):
             ctrl = ctrls["pidnn_robust"]  # the recommended design is this margin already
         else:

@@ -22,7 +22,7 @@ TARGET_RECOVERY_S = 0.3
 TARGET_ROBUST_OVERSHOOT_PERCENT = 5.0
 TARGET_ROBUST_SETTLING_RATIO = 4.0
 
-_ORDER = ("kuhn", "pid111", "pidnn_init", "pidnn_opt", "pidnn_robust")
+_ORDER = ("kuhn", "pid111", "pidnn_init", "pidnn_opt", "pidnn_robust", "pid_robust")
 _CASE_LABELS = {"step": "200 RPM", "accelerate": "accelerate", "decelerate": "decelerate"}
 
 
@@ -364,6 +364,15 @@ def _controllers(summary: dict) -> list[str]:
                       f"[{k['file']}]({k['file']}), [{k['mat']}]({k['mat']})"],
                      ["PID (1,1,1)", "1", "1", "1", "the paper's hand-picked PID; parallel, derivative "
                       f"filter N = {summary['pid111']['derivative_filter_n']:g} (Simulink's default)"]])
+    if "pid_robust" in c:
+        d = c["pid_robust"]
+        lines += ["", f"**{d['label']}** — [{d['file']}]({d['file']}), [{d['mat']}]({d['mat']}); "
+                      "u = Kp·(b·r_f − y) + Ki·∫(r_f − y) + Kd·d(c·r_f − y)/dt with back-calculation at Kt, "
+                      "r_f the set-point through (1 + a·Tf·s)/(1 + Tf·s):", ""]
+        lines += _table(["Kp", "Ki [1/s]", "Kd [s]", "b", "c", "Kt [1/s]", "Tf [s]", "a"],
+                        [[f"{d[k]:.5g}" for k in ("Kp", "Ki", "Kd", "setpoint_weight_p", "setpoint_weight_d",
+                                                  "tracking_gain_per_s")]
+                         + [f"{d.get('setpoint_filter_s', 0.0):.4g}", f"{d.get('setpoint_lead', 1.0):.4g}"]])
     for key in [k for k in ("pidnn_init", "pidnn_opt", "pidnn_robust") if k in c]:
         d = c[key]
         lines += ["", f"**{d['label']}** — [{d['file']}]({d['file']}), [{d['mat']}]({d['mat']}); "

@@ -34,7 +34,7 @@ RUNS = {
     "follow_check": (["--quick"], "fault-free runs", 1200, True),
     "envelope": (["--nominal", "--random-steps", "2"], "pipeline time: baseline", 1800, True),
     "envelope_level": (["--levels", "5", "--candidates", "300", "--starts", "1", "--generations", "3"],
-                       "linear regime on the slow corner", 600, True),
+                       "linear regime on the grid model", 600, True),
 }
 
 

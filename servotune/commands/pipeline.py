@@ -6,7 +6,7 @@ Contract::
                        [--rpm-per-volt N] [--u-range MIN MAX] [--y-units UNIT] [--max-delay S]
                        [--range-v V] [--ts S] [--u-min V] [--u-max V] [--load V]
                        [--nominal | --uncertainty K,T,L|ci95] [--trade-off]
-                       [--envelope MIN:MAX[,step=A:B][,load=A:B] | --no-envelope] [--json]
+                       [--envelope MIN:MAX[,step=A:B][,load=A:B] | --no-envelope] [--robust-pidnn] [--json]
 
 Identifies an FOPDT model, designs the Kuhn T-sum PID, the PIDNN initialised from it, the
 PIDNN with optimised weights and (unless ``--nominal``) the robust PIDNN, simulates the paper's
@@ -80,6 +80,9 @@ def register(subparsers) -> None:
                         "actuator headroom)")
     p.add_argument("--no-envelope", action="store_true",
                    help="design for the paper's three scenarios only, with the paper's network (no anti-windup)")
+    p.add_argument("--robust-pidnn", action="store_true",
+                   help="with the envelope, also design the robust PIDNN over it (pidnn_robust.json; slow); the "
+                        "recommended robust design over the envelope is the 2-DOF PID (pid_robust.json)")
     p.add_argument("--json", action="store_true", help="print pipeline.json on stdout")
     p.set_defaults(func=run)
 
@@ -103,6 +106,9 @@ def _check_args(args) -> Path:
         raise InputError("--nominal designs for the identified model only: drop --robust/--uncertainty/--robust-set")
     if args.nominal and args.trade_off:
         raise InputError("--trade-off designs robust controllers: drop --nominal")
+    if args.robust_pidnn and (args.nominal or args.no_envelope):
+        raise InputError("--robust-pidnn adds the robust PIDNN over the envelope: drop --nominal/--no-envelope "
+                         "(without the envelope the robust PIDNN is the recommended design already)")
     if args.u_range is not None and not args.u_range[0] < args.u_range[1]:
         raise InputError(f"--u-range: MIN ({args.u_range[0]:g}) must be below MAX ({args.u_range[1]:g})")
     if args.u_range is not None and (args.u_min, args.u_max) != (-10.0, 10.0):
@@ -146,7 +152,8 @@ def _options(args):
         uncertainty=None if args.spreads is None else tuple(args.spreads[k] for k in "KTL"),
         trade_off=args.trade_off, allow_negative_gain=args.allow_negative_gain,
         envelope=not args.no_envelope, envelope_spec=_envelope_spec(args),
-        u_range=None if args.u_range is None else tuple(args.u_range), y_unit=args.y_units)
+        u_range=None if args.u_range is None else tuple(args.u_range), y_unit=args.y_units,
+        robust_pidnn=args.robust_pidnn)
 
 
 def _envelope_spec(args) -> dict | None:
