@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from servotune.design.bounds import setpoint_step_bound_s
 from servotune.kernel.model import FopdtModel
 from servotune.kernel.plant import discretise, simulate
 
@@ -107,18 +108,32 @@ def zoh_settling_limit(model: FopdtModel, from_v: float, to_v: float, band_v: fl
         raise ValueError("the new set-point cannot be held with this input range, or band/Ts <= 0")
     if abs(to_v - from_v) <= band_v:
         return ZohLimit(0, 0.0, ())
-    # Settling is monotone in k (a sequence that settles by k also settles by k + 1), so bisect
-    # between an infeasible and a feasible k.
-    lo, hi = 0, 1
-    while _inputs_settling_at(model, from_v, to_v, band_v, sample_time_s, u_min_v, u_max_v, hi, tail) is None:
-        lo, hi = hi, 2 * hi
+    # Settling is monotone in k (a sequence that settles by k also settles by k + 1): start at the
+    # continuous held-input bound, which the sampled limit lies within a sample or two of, and walk
+    # to the earliest feasible k (2–3 LPs instead of a bisection's 8–9; the same k).
+    def settles(k: int):
+        return _inputs_settling_at(model, from_v, to_v, band_v, sample_time_s, u_min_v, u_max_v, k, tail)
+
+    try:
+        guess = int(math.floor(setpoint_step_bound_s(model, from_v, to_v, band_v, u_min_v, u_max_v)
+                               / sample_time_s))
+    except ValueError:
+        guess = 1
+    k = min(max(1, guess), max_samples)
+    u = settles(k)
+    if u is not None:
+        while k > 1 and (earlier := settles(k - 1)) is not None:
+            k, u = k - 1, earlier
+        return ZohLimit(k, k * sample_time_s, tuple(float(x) for x in u))
+    lo, hi = k, k + 1
+    while (u := settles(hi)) is None:
+        lo, hi = hi, hi + 2 * (hi - lo)
         if hi > max_samples:
             raise ValueError(f"no held input settles by {max_samples} samples")
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        ok = _inputs_settling_at(model, from_v, to_v, band_v, sample_time_s, u_min_v, u_max_v, mid, tail)
-        lo, hi = (lo, mid) if ok is not None else (mid, hi)
-    u = _inputs_settling_at(model, from_v, to_v, band_v, sample_time_s, u_min_v, u_max_v, hi, tail)
+        ok = settles(mid)
+        lo, hi, u = (lo, mid, ok) if ok is not None else (mid, hi, u)
     return ZohLimit(hi, hi * sample_time_s, tuple(float(x) for x in u))
 
 

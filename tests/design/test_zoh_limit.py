@@ -6,6 +6,7 @@ import pytest
 from servotune.design.bounds import sampled_bound_s, setpoint_step_bound_s
 from servotune.design.zoh_limit import ratio_target_samples, zoh_settling_limit
 from servotune.kernel import plant as sysid_plant
+from servotune.kernel.model import FopdtModel
 from tests.conftest import STANDARD_PLANTS
 
 TS = 0.01
@@ -46,3 +47,19 @@ def test_a_short_limit_leaves_no_slack_under_the_ratio_target():
 def test_an_unholdable_set_point_is_an_error():
     with pytest.raises(ValueError):
         zoh_settling_limit(STANDARD_PLANTS["paper"], 0.0, 20.0, 0.4, TS)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_limit_is_the_earliest_sample_any_held_input_settles_at(seed):
+    """On seeded random plants and steps: the returned k settles and k − 1 does not (the search
+    starts at the continuous bound; settling is monotone in k, so this is the earliest)."""
+    from servotune.design.zoh_limit import _inputs_settling_at
+
+    rng = np.random.default_rng(seed)
+    m = FopdtModel(rng.uniform(0.5, 1.5), rng.uniform(0.1, 1.0), rng.uniform(0.0, 0.08))
+    top = 9.0 * m.gain
+    for a, b in [tuple(rng.uniform(0.0, top, 2)), (0.5 * top, 0.5 * top + 0.05), (top, 0.1 * top)]:
+        band = 0.02 * abs(b - a)
+        k = zoh_settling_limit(m, a, b, band, 0.01).samples
+        assert _inputs_settling_at(m, a, b, band, 0.01, -10.0, 10.0, k, 20) is not None
+        assert k == 1 or _inputs_settling_at(m, a, b, band, 0.01, -10.0, 10.0, k - 1, 20) is None
