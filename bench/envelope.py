@@ -68,6 +68,12 @@ def _report(name: str, folder: Path, summary: dict, env: Envelope, extra: list[f
         print(f"{key}: step from rest   " + "  ".join(f"{s.to_rpm:>6g}" for s in steps))
         print(f"{key}: overshoot %      " + "  ".join(f"{s.overshoot_percent:>6.2f}" for s in steps))
         print(f"{key}: final speed RPM  " + "  ".join(f"{s.to_rpm - s.steady_state_error_rpm:>6.1f}" for s in steps))
+        sizes = np.arange(10.0, env.step_max_rpm + 1e-9, 10.0)
+        top = env.setpoint_max_rpm
+        sweep = simulate_steps(ctrl, model, [(0.0, x) for x in sizes] + [(x, 0.0) for x in sizes]
+                               + [(top - x, top) for x in sizes] + [(top, top - x) for x in sizes])
+        met = sum(r.ok_overshoot and r.ok_settling and r.ok_sse for r in sweep)
+        print(f"{key}: nominal sweep every 10 RPM from rest, to rest and at the top: {met} of {len(sweep)} met")
         nom = check_envelope(ctrl, model, env, extra_sizes_rpm=extra).worst()
         rob = check_envelope(ctrl, corners, env, EnvelopeTargets.robust(), extra_sizes_rpm=extra).worst()
         for label, w in (("nominal model", nom), ("8 corners    ", rob)):

@@ -41,6 +41,8 @@ BENCHES: dict[str, tuple[str, list[str]]] = {
     "heldout_bound": ("Reachability: the margin NLP at two held-out plants' own targets",
                       ["bench/heldout_bound.py", "--plants", "0,1", "--starts", "3", "--candidates", "4000"]),
     "envelope": ("Operating envelope: the paper-only pipeline against the envelope pipeline", ["bench/envelope.py"]),
+    "envelope_level": ("Operating envelope: how low the 27-grid level goes for a controller that holds it",
+                       ["bench/envelope_level.py", "--levels", "6,5"]),
     "motor": ("The physical motor: identification, staircase, ripple on 20 random motors", ["bench/motor.py"]),
     "follow_check": ("Rig safety: the follow check on floating tachos and fault-free runs",
                      ["bench/follow_check.py"]),
