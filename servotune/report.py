@@ -149,7 +149,9 @@ def warnings(summary: dict) -> list[str]:
     """Everything a user should read before trusting the controllers."""
     out = [f"identification: {w}" for w in summary["identification"].get("warnings", [])]
     unsettled = [name for name, ok in summary["pid111"]["settles"].items() if not ok]
-    if unsettled:
+    # The paper's hand-picked PID (1,1,1) is the CE110's; on another rig it is only a row of the
+    # tables (drawn where it settles), not something to warn about.
+    if unsettled and not summary.get("rig"):
         out.append(f"PID (1,1,1) does not settle on this model in scenario(s) {', '.join(unsettled)} "
                    "(with the dead time and N = 100 it cycles against the actuator limits); it is left "
                    "out of those figures, its numbers stay in the tables")

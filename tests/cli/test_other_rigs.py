@@ -260,6 +260,9 @@ def _pipeline_in_rig_units(rig, capsys, out_name):
     # No spurious warning: nothing about the ±10 V converter, a tacho, or a guessed column.
     assert summary["identification"]["warnings"] == [] and "identification:" not in err
     assert "±10 V" not in err and "tacho" not in err
+    # What is left is about the designs' quality on this plant, not units.
+    warned = [line for line in err.splitlines() if line.startswith("warning: ")]
+    assert all(w.startswith(("warning: optimised PIDNN misses", "warning: the recommended controller")) for w in warned)
     model = json.loads((folder / "model.json").read_text())
     assert model["rig"]["K_unit"] == f"{case.y_unit}/{case.u_unit}" and model["units"]["y"] == case.y_unit
     # The pipeline's model file is the identify command's: the same K and rig.
