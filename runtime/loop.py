@@ -1,12 +1,12 @@
 """The fixed-rate control loop: sample instants, missed-sample accounting, safe stop, live log.
 
-Pacing (``RunResult.pacing``; chosen from ``LoopSettings.realtime`` and the backend):
-
-- ``"none"``: as fast as it can (simulation); lateness is not measured.
-- ``"software"``: cycle k starts at the deadline t0 + k·Ts. The loop sleeps until about
-  ``spin_s`` (1 ms, at most Ts/4) before it and spins on the clock for the rest.
-- ``"hardware"``: the backend's read blocks until the card's next sample clock edge
-  (``backend.hardware_timed``; ``servotune.runtime.daq_backend``), which paces the loop.
+The loop is built around a pacer (``servotune.runtime.pacing``; ``RunResult.pacing``), chosen from
+``LoopSettings.realtime`` and the backend: ``"none"`` (as fast as it can: simulation),
+``"software"`` (deadlines t0 + k·Ts on the PC's clock) or ``"hardware"`` (the card's sample
+clock, ``backend.hardware_timed``). The pacer hands the loop a typed ``Sample``: the reading and the
+instant it belongs to. ``run_loop`` is its named steps: the limits of the run, the pacer, the
+cycles (``_Cycles``: command → write → account, each returning an ``Ending`` or None), the shut-down
+(``Shutdown``: the final 0 V write, then the backend closed) and the log's trailer.
 
 Either way a cycle belongs to a sample instant, and a step is only run on a fresh sample
 (``servotune.runtime.timing``): after a stall the instants that went by are skipped, counted in the log's
@@ -38,8 +38,9 @@ import numpy as np
 
 from servotune.runtime.controllers import bumpless_state
 from servotune.runtime.log import FLAG_SHUTDOWN, trailer_lines
+from servotune.runtime.pacing import Clock, Pacer, Sample, make_pacer, run_clock
 from servotune.runtime.safety import EmergencyStop, SafetyGuard, SafetyLimits, StopRequest
-from servotune.runtime.timing import REAL_CLOCK, LateCycleError, software_instant
+from servotune.runtime.timing import LateCycleError
 
 # Bits of the log's ``flags`` column.
 FLAG_LATE = 1  # the cycle started late, or instants were missed before it
@@ -181,6 +182,187 @@ def _percentiles(x: np.ndarray) -> dict | None:
     return {"p50": float(p50), "p99": float(p99), "max": float(np.max(x))}
 
 
+@dataclass(frozen=True)
+class Ending:
+    """How a run ended: one of ``ENDINGS``, the reason in words, and a traceback for an exception."""
+
+    ended: str
+    reason: str
+    error: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.ended not in ENDINGS:
+            raise ValueError(f"ended must be one of {ENDINGS}, got {self.ended!r}")
+
+
+@dataclass(frozen=True)
+class Shutdown:
+    """The final 0 V write and what it left: whether it succeeded, the output then, the row's time."""
+
+    safe_stop_ok: bool
+    u_final_v: float
+    t_end_s: float
+    k_final: int
+    t_final_s: float  # k_final·Ts: the instant of the 0 V row
+    note: str  # appended to the ending's reason (a refused write, a failed close)
+
+
+class _Record:
+    """The run's columns, allocated before the first sample, and the live log that receives each row."""
+
+    def __init__(self, n: int, log: Any) -> None:
+        self.cols = np.full((9, n + 1), np.nan)
+        self.cols[7:] = 0.0  # missed, flags
+        self.rows = 0
+        self.log = log
+
+    def append(self, t, r, y, u, t_actual, late_ms, comp_ms, missed, flags) -> None:
+        self.cols[:, self.rows] = (t, r, y, u, t_actual, late_ms, comp_ms, missed, flags)
+        self.rows += 1
+        if self.log is not None:
+            self.log.row(t, r, y, u, t_actual, late_ms, comp_ms, missed, flags)
+
+    def last_t_s(self) -> float:
+        return float(self.cols[0, self.rows - 1])
+
+    def columns(self) -> list[np.ndarray]:
+        """The nine columns of the rows recorded (``missed`` and ``flags`` as integers)."""
+        keep = self.cols[:, :self.rows].copy()
+        return [*keep[:7], keep[7].astype(np.int64), keep[8].astype(np.int64)]
+
+
+class _Cycles:
+    """The cycles of one run: pace, read, check, step, write, account, until an ending.
+
+    Small mutable state of one run (like ``SafetyGuard``), not a controller on the step contract.
+    """
+
+    def __init__(self, controller: Any, backend: Any, ref: np.ndarray, settings: LoopSettings, limits: SafetyLimits,
+                 pacer: Pacer, clock: Clock, guard: SafetyGuard, record: _Record, closed_loop: bool,
+                 u0_v: float) -> None:
+        self.controller, self.backend, self.ref = controller, backend, ref
+        self.pacer, self.now, self.guard, self.record = pacer, clock.now, guard, record
+        self.ts = settings.sample_time_s
+        self.late_tol = settings.late_fraction * self.ts
+        self.max_late = limits.max_consecutive_late or 0
+        self.closed_loop = closed_loop
+        self.n = int(ref.size)
+        self.events: list[tuple[float, str]] = []
+        self.late_total = self.consecutive = 0
+        self.state: Any = None
+        self.k_next = 0
+        self.y = self.y_last_ok = math.nan
+        self.u_written = float(u0_v)
+        self.end_skipped = 0  # instants skipped after the last cycle (a stall at the very end)
+        self.r = float(ref[0])
+
+    def run(self, stop: StopRequest | None) -> Ending:
+        """Cycles until the reference ends or something ends the run; every exception becomes an ending."""
+        try:
+            if stop is not None:
+                stop.emergency_zero = getattr(self.backend, "emergency_zero", None)  # for a third signal
+                stop.armed = True  # inside the try: an escalation always reaches the 0 V write
+            while self.k_next < self.n:
+                sample = self.pacer.next_sample(self.k_next)
+                self.y = sample.y
+                if sample.past_end:
+                    self.end_skipped, self.k_next = self.n - self.k_next, self.n
+                    break
+                ending = self.cycle(sample) or self.stop_requested(stop)
+                if ending is not None:
+                    return self.ended(ending, sample.k)
+            return Ending("completed", f"completed {self.n} samples")
+        except EmergencyStop as exc:
+            return self.ended(Ending("signal", f"stopped by {stop.reason if stop else 'a signal'}, then {exc}"))
+        except KeyboardInterrupt:
+            return self.ended(Ending("signal", "stopped by SIGINT (KeyboardInterrupt)"))
+        except LateCycleError as exc:
+            return self.ended(Ending("late cycles", str(exc)))
+        except Exception as exc:  # the motor must stop whatever went wrong; the error is reported
+            why = f"{type(exc).__name__}: {exc}"
+            self.events.append((self.k_next * self.ts, f"exception: {why}"))
+            return Ending("exception", why, traceback.format_exc())
+        finally:
+            if stop is not None:
+                stop.armed = False
+
+    def ended(self, ending: Ending, k: int | None = None) -> Ending:
+        """``ending``, noted as an event at instant ``k`` (default: the next one)."""
+        self.events.append(((self.k_next if k is None else k) * self.ts, ending.reason))
+        return ending
+
+    def cycle(self, sample: Sample) -> Ending | None:
+        """One cycle on a fresh sample: checks, the controller's step, the write; an ending or None."""
+        self.guard.skipped(sample.missed)
+        self.r = float(self.ref[sample.k])
+        checked = self.command(sample)
+        if isinstance(checked, Ending):
+            self.record.append(sample.k * self.ts, self.r, sample.y, self.guard.u_prev_v,
+                               sample.start_s - self.t0_s(), sample.lateness_s * 1e3, 0.0, sample.missed, FLAG_FAULT)
+            return checked
+        self.backend.write_u(checked)
+        self.u_written = checked
+        self.guard.commanded(checked)
+        done = self.now()
+        return self.account(sample, checked, done)
+
+    def t0_s(self) -> float:
+        t0 = self.pacer.t0_s
+        return math.nan if t0 is None else t0
+
+    def command(self, sample: Sample) -> float | Ending:
+        """The command to write for ``sample``, or the ending a sensor or controller check calls."""
+        guard, y = self.guard, sample.y
+        fault = guard.sensor_fault(y)
+        if fault is not None:
+            return Ending("sensor fault", fault)
+        self.y_last_ok = y
+        response = guard.response_fault(y, self.r if self.closed_loop else None)
+        if response is not None:
+            return Ending(*response)
+        if self.state is None:
+            self.state = bumpless_state(self.controller, y, guard.u_prev_v)
+        u_cmd, self.state = self.controller.step(self.state, self.r, y)
+        u_cmd = float(u_cmd)
+        bad = guard.controller_fault(u_cmd)
+        if bad is not None:
+            return Ending("controller fault", bad)
+        u = guard.limit_output(u_cmd)
+        bad = guard.chatter_fault(u)
+        return u if bad is None else Ending("controller fault", bad)
+
+    def account(self, sample: Sample, u: float, done_s: float) -> Ending | None:
+        """Flags, events and lateness of a cycle run; its row; the late-cycles ending, if reached."""
+        k, ts = sample.k, self.ts
+        flags = 0
+        event = getattr(self.state, "event", "")
+        if event:
+            flags |= FLAG_EVENT
+            self.events.append((k * ts, event))
+        if getattr(self.state, "learned", False):
+            flags |= FLAG_LEARNING
+        if sample.missed > 0 or sample.lateness_s > self.late_tol:
+            flags |= FLAG_LATE
+            self.late_total += 1
+            # Every instant a stall or a freeze (SIGSTOP, a swapped-out process) skipped is a
+            # cycle that did not run: a 1 s freeze is 100 late instants, not one late cycle.
+            self.consecutive += sample.missed + (1 if sample.lateness_s > self.late_tol else 0)
+        else:
+            self.consecutive = 0
+        self.record.append(k * ts, self.r, sample.y, u, sample.start_s - self.t0_s(), sample.lateness_s * 1e3,
+                           (done_s - sample.start_s) * 1e3, sample.missed, flags)
+        self.k_next = k + 1
+        if self.max_late and self.consecutive >= self.max_late:
+            return Ending("late cycles", f"{self.consecutive} consecutive late cycles (sample instants missed, or "
+                                         f"cycles that started > {self.late_tol * 1e3:.3g} ms after their instant)")
+        return None
+
+    def stop_requested(self, stop: StopRequest | None) -> Ending | None:
+        if stop is not None and stop.reason:
+            return Ending("signal", f"stopped by {stop.reason}")
+        return None
+
+
 def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSettings,
              limits: SafetyLimits = SafetyLimits(), stop: StopRequest | None = None,
              u0_v: float = 0.0, log: Any = None, clock: Any = None, closed_loop: bool = True,
@@ -194,7 +376,7 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
         Opened and closed here, after the final 0 V write. A ``hardware_timed`` backend paces
         the loop itself when ``settings.realtime``.
     reference_v : array
-        Set-point of every sample instant [tacho V].
+        Set-point of every sample instant [the sensor's unit; tacho V on the CE110].
     settings : LoopSettings
     limits : SafetyLimits
         Narrowed here to the controller's range and to the backend's ``output_range_v``.
@@ -218,6 +400,41 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
         A failure to open the backend propagates (nothing has been written yet); every later
         exception ends the run as ``"exception"`` with its traceback in ``error``.
     """
+    ref = _checked_reference(reference_v)
+    n, ts = int(ref.size), settings.sample_time_s
+    limits = _run_limits(limits, controller, backend)
+    clock = run_clock(backend, clock)
+    # Never spin more than a quarter period: at 1 kHz a 1 ms spin would be a busy loop (and a
+    # SCHED_FIFO busy loop gets throttled by the kernel for tens of ms).
+    pacer = make_pacer(backend, settings.realtime, clock, ts, settings.late_fraction * ts,
+                       min(settings.spin_s, 0.25 * ts), n)
+    guard = SafetyGuard(limits, ts, closed_loop=closed_loop, model=model, u0_v=float(u0_v))
+    guard.u_prev_v = float(u0_v)
+    record = _Record(n, log)
+    cycles = _Cycles(controller, backend, ref, settings, limits, pacer, clock, guard, record, closed_loop, u0_v)
+    collector = _PausedCollector(pacer.name != "none")
+    collector.pause()
+    try:
+        backend.open()
+    except BaseException:
+        collector.resume()
+        raise
+    ending = Ending("completed", f"completed {n} samples")  # what the log says if a SystemExit gets through
+    try:
+        ending = cycles.run(stop)
+    finally:  # whatever ended the cycles, even an exception no ending names: 0 V, then the log
+        down = _shut_down(backend, cycles, clock)
+        t0 = _origin(pacer, down.t_end_s)
+        record.append(down.t_final_s, cycles.r, cycles.y_last_ok if math.isfinite(cycles.y_last_ok) else cycles.y,
+                      down.u_final_v, down.t_end_s - t0, 0.0, 0.0, cycles.end_skipped, FLAG_SHUTDOWN)
+        collector.resume()
+        log_error, reason = _close_log(log, down, ending.ended, ending.reason + down.note, t0)
+    return RunResult(*record.columns(), ts, pacer.name, ending.ended, reason, cycles.late_total,
+                     tuple(cycles.events), ending.error, down.safe_stop_ok, cycles.state,
+                     None if log is None else log.path, log_error)
+
+
+def _checked_reference(reference_v: np.ndarray) -> np.ndarray:
     ref = np.asarray(reference_v, dtype=float)
     n = int(ref.size)
     if n < 1:
@@ -225,232 +442,74 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
     if record_bytes(n) > MAX_RECORD_BYTES:
         raise ValueError(f"{n} samples need {record_bytes(n) / 1e9:.3g} GB of record; the most is "
                          f"{MAX_RECORD_BYTES / 1e9:.3g} GB: shorten the run")
-    ts = settings.sample_time_s
+    return ref
+
+
+def _run_limits(limits: SafetyLimits, controller: Any, backend: Any) -> SafetyLimits:
+    """The limits narrowed to the controller's range and to the backend's ``output_range_v``."""
     limits = limits.narrowed_to(getattr(controller, "u_min_v", limits.u_min_v),
                                 getattr(controller, "u_max_v", limits.u_max_v))
     out_range = getattr(backend, "output_range_v", None)
-    if out_range is not None:
-        limits = limits.narrowed_to(*out_range)
-    clock = clock or getattr(backend, "clock", None) or REAL_CLOCK
-    now, sleep = clock.now, clock.sleep
-    hardware = bool(settings.realtime and getattr(backend, "hardware_timed", False))
-    pacing = "hardware" if hardware else ("software" if settings.realtime else "none")
-    guard = SafetyGuard(limits, ts, closed_loop=closed_loop, model=model, u0_v=float(u0_v))
-    guard.u_prev_v = float(u0_v)
-    cols = np.full((9, n + 1), np.nan)
-    t_col, r_col, y_col, u_col, ta_col, late_col, comp_col, miss_col, flag_col = cols
-    flag_col[:] = 0.0
-    miss_col[:] = 0.0
-    late_tol = settings.late_fraction * ts
-    max_late = limits.max_consecutive_late or 0
-    # Never spin more than a quarter period: at 1 kHz a 1 ms spin would be a busy loop (and a
-    # SCHED_FIFO busy loop gets throttled by the kernel for tens of ms).
-    spin = min(settings.spin_s, 0.25 * ts)
+    return limits if out_range is None else limits.narrowed_to(*out_range)
 
-    ended, reason, error = "completed", f"completed {n} samples", None
-    events: list[tuple[float, str]] = []
-    late_total = consecutive = 0
-    state = None
-    rows = 0
-    k_next = 0
-    y = math.nan
-    y_last_ok = math.nan
-    u_written = float(u0_v)
-    end_skipped = 0  # instants skipped after the last cycle (a stall at the very end)
-    r = float(ref[0])
-    t0 = None
 
-    def record(i, t, r_, y_, u_, ta, late_ms, comp_ms, missed, flags):
-        t_col[i], r_col[i], y_col[i], u_col[i] = t, r_, y_, u_
-        ta_col[i], late_col[i], comp_col[i], miss_col[i], flag_col[i] = ta, late_ms, comp_ms, missed, flags
-        if log is not None:
-            log.row(t, r_, y_, u_, ta, late_ms, comp_ms, missed, flags)
+def _origin(pacer: Pacer, t_end_s: float) -> float:
+    """Clock time of instant 0 (the end itself when no sample was ever taken)."""
+    return t_end_s if pacer.t0_s is None else pacer.t0_s
 
-    def stop_with(i, k, t_start, lateness, missed, y_, ending, why):
-        nonlocal ended, reason
-        record(i, k * ts, r, y_, guard.u_prev_v, t_start - t0, lateness * 1e3, 0.0, missed, FLAG_FAULT)
-        ended, reason = ending, why
-        events.append((k * ts, why))
 
-    paced = pacing != "none"
-    gc_enabled = gc.isenabled()
-    if paced:
-        # Collect now, move what survives out of the collector's sight, and collect nothing during
-        # the cycles: a full collection in a big process (an autotune after its designs) takes
-        # 25-40 ms, several samples. Collection resumes after the run.
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-    try:
-        backend.open()
-    except BaseException:
-        if paced:
+class _PausedCollector:
+    """Garbage collection off during a paced run's cycles, and what survives out of the collector's sight.
+
+    A full collection in a big process (an autotune after its designs) takes 25-40 ms, several
+    samples. It collects before the first cycle, freezes what survives, and resumes after the run.
+    """
+
+    def __init__(self, paced: bool) -> None:
+        self.paced, self.was_enabled, self.paused = paced, gc.isenabled(), False
+
+    def pause(self) -> None:
+        if self.paced:
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+            self.paused = True
+
+    def resume(self) -> None:
+        if self.paused:
             gc.unfreeze()
-            if gc_enabled:
+            if self.was_enabled:
                 gc.enable()
-        raise
-    try:
-        if stop is not None:
-            stop.emergency_zero = getattr(backend, "emergency_zero", None)  # for a third signal
-            stop.armed = True  # inside the try: an escalation always reaches the 0 V write below
-        while k_next < n:
-            if hardware:
-                y = float(backend.read_y())  # blocks until the next usable sample clock edge
-                start = float(backend.t_read_s)
-                if t0 is None:
-                    t0 = start - backend.sample_index * ts
-                k = int(backend.sample_index)
-                lateness = float(backend.staleness_s)
-                if k < k_next:  # a backend bug, and the record has one row per instant at most
-                    raise RuntimeError(f"the backend's sample index went back from {k_next} to {k}")
-                if k >= n:
-                    end_skipped, k_next = n - k_next, n
-                    break
-            elif pacing == "software":
-                t_now = now()
-                if t0 is None:
-                    t0 = t_now
-                while True:
-                    inst = software_instant(t_now, t0, k_next, ts, late_tol)
-                    if inst.k >= n:
-                        break
-                    wait = inst.deadline_s - now()
-                    if wait > spin:
-                        sleep(wait - spin)
-                    while now() < inst.deadline_s:
-                        pass
-                    start = now()
-                    # A sleep that overslept past the tolerance (a busy PC) moves on to the
-                    # next instant too, rather than stepping on a stale deadline.
-                    if start - inst.deadline_s <= late_tol:
-                        break
-                    t_now = start
-                k = inst.k
-                if k >= n:
-                    end_skipped, k_next = n - k_next, n
-                    break
-                lateness = start - inst.deadline_s
-                hold = getattr(backend, "hold", None)
-                if inst.missed and hold is not None:
-                    hold(inst.missed)  # a plant on virtual time lives through the skipped instants too
-                y = float(backend.read_y())
-            else:
-                start = now()
-                if t0 is None:
-                    t0 = start
-                k, lateness = k_next, 0.0
-                y = float(backend.read_y())
-            missed = k - k_next
-            guard.skipped(missed)
-            r = float(ref[k])
-            flags = 0
-            late = missed > 0 or lateness > late_tol
-            fault = guard.sensor_fault(y)
-            if fault is not None:
-                stop_with(rows, k, start, lateness, missed, y, "sensor fault", fault)
-                rows += 1
-                break
-            y_last_ok = y
-            response = guard.response_fault(y, r if closed_loop else None)
-            if response is not None:
-                stop_with(rows, k, start, lateness, missed, y, *response)
-                rows += 1
-                break
-            if state is None:
-                state = bumpless_state(controller, y, guard.u_prev_v)
-            u_cmd, state = controller.step(state, r, y)
-            u_cmd = float(u_cmd)
-            bad = guard.controller_fault(u_cmd)
-            if bad is not None:
-                stop_with(rows, k, start, lateness, missed, y, "controller fault", bad)
-                rows += 1
-                break
-            u = guard.limit_output(u_cmd)
-            bad = guard.chatter_fault(u)
-            if bad is not None:
-                stop_with(rows, k, start, lateness, missed, y, "controller fault", bad)
-                rows += 1
-                break
-            backend.write_u(u)
-            u_written = u
-            guard.commanded(u)
-            done = now()
-            event = getattr(state, "event", "")
-            if event:
-                flags |= FLAG_EVENT
-                events.append((k * ts, event))
-            if getattr(state, "learned", False):
-                flags |= FLAG_LEARNING
-            if late:
-                flags |= FLAG_LATE
-                late_total += 1
-                # Every instant a stall or a freeze (SIGSTOP, a swapped-out process) skipped is a
-                # cycle that did not run: a 1 s freeze is 100 late instants, not one late cycle.
-                consecutive += missed + (1 if lateness > late_tol else 0)
-            else:
-                consecutive = 0
-            record(rows, k * ts, r, y, u, start - t0, lateness * 1e3, (done - start) * 1e3, missed, flags)
-            rows += 1
-            k_next = k + 1
-            if max_late and consecutive >= max_late:
-                ended = "late cycles"
-                reason = (f"{consecutive} consecutive late cycles (sample instants missed, or cycles that started "
-                          f"> {late_tol * 1e3:.3g} ms after their instant)")
-                events.append((k * ts, reason))
-                break
-            if stop is not None and stop.reason:
-                ended, reason = "signal", f"stopped by {stop.reason}"
-                events.append((k * ts, reason))
-                break
-    except EmergencyStop as exc:
-        ended, reason = "signal", f"stopped by {stop.reason if stop else 'a signal'}, then {exc}"
-        events.append((k_next * ts, reason))
-    except KeyboardInterrupt:
-        ended, reason = "signal", "stopped by SIGINT (KeyboardInterrupt)"
-        events.append((k_next * ts, reason))
-    except LateCycleError as exc:
-        ended, reason = "late cycles", str(exc)
-        events.append((k_next * ts, reason))
-    except Exception as exc:  # the motor must stop whatever went wrong; the error is reported
-        ended, reason = "exception", f"{type(exc).__name__}: {exc}"
-        error = traceback.format_exc()
-        events.append((k_next * ts, f"exception: {reason}"))
-    finally:
-        if stop is not None:
-            stop.armed = False
-        safe_ok, reason_extra = _write_zero(backend)
-        reason += reason_extra
-        u_final = 0.0 if safe_ok else u_written  # what the card last accepted
-        t_end = now()
-        t0 = t_end if t0 is None else t0
-        guard.u_prev_v = u_final
-        k_final = k_next if rows == 0 else max(k_next, int(round(t_col[rows - 1] / ts)) + 1)
-        y_final = y_last_ok if math.isfinite(y_last_ok) else y
-        try:
-            backend.close()
-        except Exception as exc:  # noqa: BLE001
-            reason += f"; closing the backend failed: {type(exc).__name__}: {exc}"
-        record(rows, k_final * ts, r, y_final, u_final, t_end - t0, 0.0, 0.0, end_skipped, FLAG_SHUTDOWN)
-        if paced:
-            gc.unfreeze()
-            if gc_enabled:
-                gc.enable()
-        log_error = None
-        if log is not None:
-            try:
-                log.close(trailer_lines(k_final * ts, u_final, t_end - t0, safe_ok, ended, reason))
-            except OSError as exc:  # a full disk must not hide how the run ended
-                log.abandon()
-                log_error = (f"cannot write {log.path}: {exc.strerror or exc}; the rows up to the failure are in "
-                             f"{log.partial}")
-                reason += f"; the log could not be completed ({exc}); its rows are in {log.partial}"
+            self.paused = False
 
-    keep = rows + 1
-    return RunResult(t_col[:keep].copy(), r_col[:keep].copy(), y_col[:keep].copy(), u_col[:keep].copy(),
-                     ta_col[:keep].copy(), late_col[:keep].copy(), comp_col[:keep].copy(),
-                     miss_col[:keep].astype(np.int64), flag_col[:keep].astype(np.int64), ts, pacing, ended,
-                     reason, late_total, tuple(events), error, safe_ok, state,
-                     None if log is None else log.path, log_error)
+
+def _shut_down(backend: Any, cycles: _Cycles, clock: Clock) -> Shutdown:
+    """The final 0 V write (whatever ended the run), then the backend closed."""
+    safe_ok, note = _write_zero(backend)
+    u_final = 0.0 if safe_ok else cycles.u_written  # what the card last accepted
+    t_end = clock.now()
+    cycles.guard.u_prev_v = u_final
+    rows, ts = cycles.record.rows, cycles.ts
+    k_final = cycles.k_next if rows == 0 else max(cycles.k_next, int(round(cycles.record.last_t_s() / ts)) + 1)
+    try:
+        backend.close()
+    except Exception as exc:  # noqa: BLE001
+        note += f"; closing the backend failed: {type(exc).__name__}: {exc}"
+    return Shutdown(safe_ok, u_final, t_end, k_final, k_final * ts, note)
+
+
+def _close_log(log: Any, down: Shutdown, ended: str, reason: str, t0_s: float) -> tuple[str | None, str]:
+    """The log's trailer and rename; (the error to report if the file could not be completed, the reason)."""
+    if log is None:
+        return None, reason
+    try:
+        log.close(trailer_lines(down.t_final_s, down.u_final_v, down.t_end_s - t0_s,
+                                down.safe_stop_ok, ended, reason))
+    except OSError as exc:  # a full disk must not hide how the run ended
+        log.abandon()
+        return (f"cannot write {log.path}: {exc.strerror or exc}; the rows up to the failure are in {log.partial}",
+                reason + f"; the log could not be completed ({exc}); its rows are in {log.partial}")
+    return None, reason
 
 
 def _write_zero(backend: Any) -> tuple[bool, str]:

@@ -8,6 +8,7 @@ taken off the list.
 from __future__ import annotations
 
 import ast
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,7 +22,6 @@ MERGED = ("grew past 80 lines with the units, rig and validate work of issue 22 
           "loading), merged in parallel with this rule: to be split with the deferred refactor")
 # (file, function) -> reason
 EXCEPTIONS = {
-    ("runtime/loop.py", "run_loop"): DEFERRED,
     ("servotune/autotune.py", "autotune"): DEFERRED,
     ("servotune/pipeline.py", "build_pipeline"): DEFERRED,
     ("runtime/learning.py", "step"): DEFERRED,
@@ -59,8 +59,13 @@ def _long_functions() -> dict[tuple[str, str], tuple[int, int]]:
 LONG = _long_functions()
 
 
-def test_the_scan_finds_functions():
-    assert ("runtime/loop.py", "run_loop") in LONG  # 241 lines when this test was written
+def test_the_scan_finds_functions(tmp_path, monkeypatch):
+    # run_loop (241 lines when this test was written) is now short: the scan is shown on a stand-in.
+    (tmp_path / "runtime").mkdir()
+    body = "".join(f"    x{i} = {i}\n" for i in range(LIMIT))
+    (tmp_path / "runtime" / "long.py").write_text(f"def long_one():\n{body}\n\ndef short_one():\n    return 1\n")
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
+    assert _long_functions() == {("runtime/long.py", "long_one"): (LIMIT + 1, LIMIT + 1)}
 
 
 def test_no_function_is_over_80_lines_unless_listed():
