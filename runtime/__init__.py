@@ -8,6 +8,8 @@ needs neither the design stack nor a plotting library. Modules:
 ``daq_backend``  the NI PCIe-6321 through ``nidaqmx``
 ``safety``       clamp and slew limit, sensor / wiring / controller checks, signal handling
 ``loop``         the fixed-rate loop on sample instants, and ``run`` (loop + live log)
+``pacing``       the pacing strategies (free-running, software clock, the card's sample clock) and ``Sample``
+``options``      ``RigOptions``: the rig a run drives, its limits, pacing and card, built once
 ``timing``       which sample instant a cycle belongs to; clocks; the Windows timer resolution
 ``log``          the run / experiment CSV log
 ``reference``    set-point files for ``servotune run --reference``
@@ -38,6 +40,8 @@ if TYPE_CHECKING:  # for static tools; at run time each name is imported on firs
     from servotune.runtime.learning import ModelLearningPidnn
     from servotune.runtime.log import read_log, write_log
     from servotune.runtime.loop import LoopSettings, RunResult, run, run_loop
+    from servotune.runtime.options import RigOptions
+    from servotune.runtime.pacing import Sample
     from servotune.runtime.reference import load_reference
     from servotune.runtime.safety import SafetyLimits, StopRequest
 
@@ -48,6 +52,8 @@ _EXPORTS = {
     "RunResult": "servotune.runtime.loop",
     "run": "servotune.runtime.loop",
     "run_loop": "servotune.runtime.loop",
+    "RigOptions": "servotune.runtime.options",
+    "Sample": "servotune.runtime.pacing",
     "SafetyLimits": "servotune.runtime.safety",
     "StopRequest": "servotune.runtime.safety",
     "Backend": "servotune.runtime.backends",
@@ -67,7 +73,8 @@ _EXPORTS = {
 }
 __all__ = [
     "Backend", "DaqBackend", "DaqConfig", "LearningPidnn", "LearningSettings", "LoopSettings",
-    "ModelLearningPidnn", "RunResult", "SafetyLimits", "SimBackend", "StepExperiment", "StopRequest",
+    "ModelLearningPidnn", "RigOptions", "RunResult", "SafetyLimits", "Sample", "SimBackend", "StepExperiment",
+    "StopRequest",
     "load_controller", "load_reference", "read_log", "run", "run_loop", "run_step_experiment",
     "with_learning", "write_log",
 ]

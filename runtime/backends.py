@@ -23,6 +23,7 @@ loop skipped.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -60,6 +61,11 @@ class SimBackend:
         per sample (the last value holds after the end).
     noise_rpm : float
         Standard deviation of white Gaussian measurement noise [RPM] (1 V = 200 RPM).
+    noise_y : float, optional
+        The noise's standard deviation in the plant's own output unit instead (a rig other than
+        the CE110, whose output is not tacho volts); given, ``noise_rpm`` must be 0.
+    offset_y : float
+        Added to the plant's output (a model's identified offset: a heater's ambient).
     seed : int or None
         Seed of the noise.
     u0_v : float
@@ -69,15 +75,21 @@ class SimBackend:
     name = "sim"
 
     def __init__(self, model: Any, sample_time_s: float, load_v=0.0, noise_rpm: float = 0.0,
-                 seed: int | None = 0, u0_v: float = 0.0) -> None:
-        if noise_rpm < 0.0:
-            raise ValueError("noise_rpm must be >= 0")
+                 seed: int | None = 0, u0_v: float = 0.0, noise_y: float | None = None,
+                 offset_y: float = 0.0) -> None:
+        if noise_rpm < 0.0 or (noise_y is not None and not noise_y >= 0.0):
+            raise ValueError("noise_rpm and noise_y must be >= 0")
+        if noise_y is not None and noise_rpm:
+            raise ValueError("give the noise as noise_rpm or as noise_y, not both")
         self.model = model
         self.plant = as_plant(model, sample_time_s)
         self._load = np.atleast_1d(np.asarray(load_v, dtype=float))
-        self._noise_v = noise_rpm / RPM_PER_VOLT
+        self._noise_v = noise_rpm / RPM_PER_VOLT if noise_y is None else float(noise_y)
         self._rng = np.random.default_rng(seed)
         self._u0 = float(u0_v)
+        if not math.isfinite(offset_y):
+            raise ValueError(f"offset_y must be finite, got {offset_y!r}")
+        self.offset_y = float(offset_y)
         self._state = self.plant.initial_state(self._u0)
         self.k = 0  # samples the plant has advanced
         self.writes: list[float] = []  # every command written, for tests and summaries
@@ -88,11 +100,11 @@ class SimBackend:
 
     def read_y(self) -> float:
         noise = self._noise_v * float(self._rng.standard_normal()) if self._noise_v else 0.0
-        return float(self.plant.measure(self._state, noise))
+        return float(self.plant.measure(self._state, noise)) + self.offset_y
 
     def true_y(self) -> float:
         """The plant's true output now (no noise, no sensor): what a test judges the run on."""
-        return float(self.plant.output_v(self._state))
+        return float(self.plant.output_v(self._state)) + self.offset_y
 
     def write_u(self, u_v: float) -> None:
         load = self._load

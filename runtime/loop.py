@@ -366,7 +366,7 @@ class _Cycles:
 def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSettings,
              limits: SafetyLimits = SafetyLimits(), stop: StopRequest | None = None,
              u0_v: float = 0.0, log: Any = None, clock: Any = None, closed_loop: bool = True,
-             model: Any = None) -> RunResult:
+             model: Any = None, y_offset: float = 0.0) -> RunResult:
     """Run ``controller`` on ``backend`` over the sample instants of ``reference_v``; see the module doc.
 
     Parameters
@@ -393,6 +393,9 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
     model : FopdtModel, optional
         The plant the controller was designed for: the reading is checked against what it
         predicts from the commands written (``servotune.runtime.follow``).
+    y_offset : float
+        The reading at rest under 0 command [the sensor's unit] (a model's identified offset, such
+        as a heater's ambient): the follow and wrong-sign checks judge the reading less it.
 
     Returns
     -------
@@ -408,7 +411,7 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
     # SCHED_FIFO busy loop gets throttled by the kernel for tens of ms).
     pacer = make_pacer(backend, settings.realtime, clock, ts, settings.late_fraction * ts,
                        min(settings.spin_s, 0.25 * ts), n)
-    guard = SafetyGuard(limits, ts, closed_loop=closed_loop, model=model, u0_v=float(u0_v))
+    guard = SafetyGuard(limits, ts, closed_loop=closed_loop, model=model, u0_v=float(u0_v), y_offset_v=y_offset)
     guard.u_prev_v = float(u0_v)
     record = _Record(n, log)
     cycles = _Cycles(controller, backend, ref, settings, limits, pacer, clock, guard, record, closed_loop, u0_v)
@@ -536,7 +539,7 @@ def _write_zero(backend: Any) -> tuple[bool, str]:
 
 def run(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSettings,
         limits: SafetyLimits = SafetyLimits(), log_path=None, u0_v: float = 0.0, clock: Any = None,
-        closed_loop: bool = True, model: Any = None) -> RunResult:
+        closed_loop: bool = True, model: Any = None, y_offset: float = 0.0) -> RunResult:
     """``run_loop`` with the stop signals turned into a clean stop, and the log written as it goes.
 
     The rows go to ``log_path + ".partial"`` during the run; at the end it is renamed over
@@ -563,6 +566,8 @@ def run(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSe
         False for an open-loop schedule (see ``SafetyGuard``).
     model : FopdtModel, optional
         The plant the controller was designed for (``run_loop``'s follow check).
+    y_offset : float
+        The reading at rest under 0 command (``run_loop``).
 
     Returns
     -------
@@ -576,7 +581,7 @@ def run(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSe
         log = LogStream(log_path) if log_path is not None else None
         try:
             return run_loop(controller, backend, reference_v, settings, limits, stop, u0_v, log, clock,
-                            closed_loop, model)
+                            closed_loop, model, y_offset)
         except BaseException:
             # Only set-up errors get here (the loop itself always closes the log): no row was
             # written, so no partial file is worth keeping.

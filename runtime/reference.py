@@ -1,9 +1,9 @@
 """A set-point file for ``servotune run --reference REF.csv`` (numpy only).
 
-The file is a CSV with a header and the columns ``t`` [s] and either ``r`` [tacho V] or
-``r_rpm`` [RPM]; other columns are ignored. The set-point is held from each row's ``t`` until
-the next (zero-order hold) and sampled at the controller's Ts; before the first row it is the
-first row's value. A piecewise-constant reference with few changes also becomes a
+The file is a CSV with a header and the columns ``t`` [s] and either ``r`` [the sensor's unit:
+tacho V on the CE110] or ``r_rpm`` [RPM, for a speed]; other columns are ignored. The set-point
+is held from each row's ``t`` until the next (zero-order hold) and sampled at the controller's
+Ts; before the first row it is the first row's value. A piecewise-constant reference with few changes also becomes a
 ``servotune.kernel.scenarios.Scenario``, so that the run can report segment metrics.
 """
 
@@ -24,8 +24,24 @@ MAX_SEGMENTS = 20  # beyond this the reference is a trajectory, not a set of ste
 MAX_REFERENCE_BYTES = 16 * 1024 * 1024  # a set-point file is a few lines; bounded so memory is too
 
 
-def load_reference(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """``(t_s, r_v)`` of a reference file; raises ``InputError`` with the reason if unusable."""
+def load_reference(path: str | os.PathLike, rpm_per_y: float | None = RPM_PER_VOLT,
+                   y_unit: str = "tacho V") -> tuple[np.ndarray, np.ndarray]:
+    """``(t_s, r)`` of a reference file, r in the sensor's unit; ``InputError`` with the reason if unusable.
+
+    Parameters
+    ----------
+    path : path-like
+        The set-point file: columns ``t`` [s] and ``r`` [the sensor's unit] or ``r_rpm`` [RPM].
+    rpm_per_y : float or None
+        RPM per sensor unit, to read an ``r_rpm`` column (the CE110 tacho's 200; None: the sensor
+        measures no speed, and only ``r`` is read).
+    y_unit : str
+        The sensor's unit, for messages.
+
+    Returns
+    -------
+    t_s, r : ndarray
+    """
     from servotune.kernel.jsonfile import describe_missing
 
     path = Path(path)
@@ -42,9 +58,12 @@ def load_reference(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"{path}: empty file")
     header = [h.strip() for h in rows[0]]
     if "t" not in header or not ({"r", "r_rpm"} & set(header)):
-        raise InputError(f"{path}: needs a header with 't' and 'r' (tacho V) or 'r_rpm'; found {header}")
+        raise InputError(f"{path}: needs a header with 't' and 'r' ({y_unit}) or 'r_rpm'; found {header}")
+    if "r" not in header and rpm_per_y is None:
+        raise InputError(f"{path}: 'r_rpm' is a speed, and this rig's output is in {y_unit}; give the set-point "
+                         f"in a column 'r' [{y_unit}]")
     it = header.index("t")
-    ir, scale = (header.index("r"), 1.0) if "r" in header else (header.index("r_rpm"), 1.0 / RPM_PER_VOLT)
+    ir, scale = (header.index("r"), 1.0) if "r" in header else (header.index("r_rpm"), 1.0 / float(rpm_per_y or 1.0))
     t, r = [], []
     for line, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):

@@ -75,7 +75,9 @@ class SafetyLimits:
     slew_v_per_s : float or None
         Largest |du/dt| of the command [V/s]; None for no limit.
     y_min_v, y_max_v : float
-        Plausible sensor range [tacho V]; a reading outside it is a fault.
+        Plausible sensor range [the sensor's unit, ``y_unit``; tacho V on the CE110]; a reading
+        outside it is a fault. ``-inf``/``inf`` for a sensor of unknown range (only a NaN or an
+        infinite reading is then a fault).
     response_samples : int
         Samples in a row of driving command with a still reading that mean "not responding"
         (the CE110 answers a move within its dead time plus a fraction of its time constant).
@@ -97,6 +99,12 @@ class SafetyLimits:
     follow : FollowSettings
         The bound of the model-based follow check (``servotune.runtime.follow``), used when the run
         knows the plant's model.
+    noise_band_cap_v : float
+        The widest derived noise band [sensor unit] (``NOISE_BAND_CAP_V`` on the CE110's tacho).
+    y_unit : str
+        The sensor's unit, for messages (``V`` on the CE110: tacho volts).
+    u_unit : str
+        The actuator's unit, for messages.
     """
 
     u_min_v: float = -10.0
@@ -112,12 +120,19 @@ class SafetyLimits:
     wrong_sign_samples: int = 30
     max_consecutive_late: int | None = 5
     follow: FollowSettings = FollowSettings()
+    noise_band_cap_v: float = NOISE_BAND_CAP_V
+    y_unit: str = "V"
+    u_unit: str = "V"
 
     def __post_init__(self) -> None:
-        for name in ("u_min_v", "u_max_v", "y_min_v", "y_max_v", "response_du_v", "noise_band_floor_v"):
+        for name in ("u_min_v", "u_max_v", "response_du_v", "noise_band_floor_v", "noise_band_cap_v"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value)):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
+        for name in ("y_min_v", "y_max_v"):  # a sensor of unknown range: -inf / inf
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and not math.isnan(value)):
+                raise ValueError(f"{name} must be a number, got {value!r}")
         if not self.u_min_v < self.u_max_v:
             raise ValueError(f"u_min_v ({self.u_min_v}) must be < u_max_v ({self.u_max_v})")
         if not self.u_min_v <= 0.0 <= self.u_max_v:
@@ -130,8 +145,8 @@ class SafetyLimits:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 4):
                 raise ValueError(f"{name} must be an integer >= 4, got {value!r}")
-        if not self.response_du_v > 0.0 or not self.noise_band_floor_v > 0.0:
-            raise ValueError("response_du_v and noise_band_floor_v must be > 0")
+        if not self.response_du_v > 0.0 or not 0.0 < self.noise_band_floor_v <= self.noise_band_cap_v:
+            raise ValueError("response_du_v must be > 0 and 0 < noise_band_floor_v <= noise_band_cap_v")
         if self.noise_band_v is not None and not (math.isfinite(self.noise_band_v) and self.noise_band_v > 0.0):
             raise ValueError(f"noise_band_v must be > 0 or None, got {self.noise_band_v!r}")
         if self.max_consecutive_late is not None and self.max_consecutive_late < 0:
@@ -159,7 +174,8 @@ def effective_clamp(limits: SafetyLimits, *ranges: tuple[float, float] | None) -
     return limits
 
 
-def check_setpoints_holdable(reference_v: np.ndarray, gain: float, u_min_v: float, u_max_v: float) -> None:
+def check_setpoints_holdable(reference_v: np.ndarray, gain: float, u_min_v: float, u_max_v: float,
+                             y_unit: str = "V", u_unit: str = "V") -> None:
     """Refuse a set-point whose steady-state command r/K lies outside the clamp (``ValueError``).
 
     Parameters
@@ -170,6 +186,8 @@ def check_setpoints_holdable(reference_v: np.ndarray, gain: float, u_min_v: floa
         Static gain K of the plant model [tacho V / V].
     u_min_v, u_max_v : float
         The run's clamp [V].
+    y_unit, u_unit : str
+        The sensor's and the actuator's units (``V``, ``V``: the CE110's tacho and drive).
     """
     r = np.asarray(reference_v, dtype=float)
     if r.size == 0 or not (math.isfinite(gain) and gain != 0.0):
@@ -178,8 +196,9 @@ def check_setpoints_holdable(reference_v: np.ndarray, gain: float, u_min_v: floa
     bad = np.flatnonzero((needed > u_max_v) | (needed < u_min_v))
     if bad.size:
         k = int(bad[np.argmax(np.abs(needed[bad]))])
-        raise ValueError(f"set-point {r[k]:g} V ({r[k] * 200.0:g} RPM) needs {needed[k]:.3g} V at steady state "
-                         f"(K = {gain:g}), outside the clamp [{u_min_v:g}, {u_max_v:g}] V (the intersection of "
+        what = f"{r[k]:g} V ({r[k] * 200.0:g} RPM)" if y_unit == "V" else f"{r[k]:g} {y_unit}"
+        raise ValueError(f"set-point {what} needs {needed[k]:.3g} {u_unit} at steady state "
+                         f"(K = {gain:g}), outside the clamp [{u_min_v:g}, {u_max_v:g}] {u_unit} (the intersection of "
                          "--u-limit, the controller's range and --ao-range); lower the set-point or widen the clamp")
 
 
@@ -211,11 +230,19 @@ class SafetyGuard:
     closed_loop : bool
         Whether a controller closes the loop (a command held at the clamp then means it is
         asking for more than it gets); an open-loop experiment may hold the clamp on purpose.
+    model : FopdtModel, optional
+        The plant's model, for the follow check.
+    u0_v : float
+        The command in force before the run.
+    y_offset_v : float
+        The reading at rest under 0 command (a model's identified offset: a thermal plant's
+        ambient); the follow and wrong-sign checks judge the reading less it. 0 on the CE110.
     """
 
     def __init__(self, limits: SafetyLimits, sample_time_s: float, closed_loop: bool = True,
-                 model: FopdtModel | None = None, u0_v: float = 0.0) -> None:
+                 model: FopdtModel | None = None, u0_v: float = 0.0, y_offset_v: float = 0.0) -> None:
         self.limits = limits
+        self.y_offset_v = float(y_offset_v)
         # The first line: does the reading move as the model says it must (servotune.runtime.follow)?
         self.follow = None if model is None else FollowCheck(
             model, sample_time_s, max(abs(limits.u_min_v), abs(limits.u_max_v)), limits.follow, u0_v)
@@ -241,7 +268,8 @@ class SafetyGuard:
         if not math.isfinite(y_v):
             return f"sensor fault: reading is {y_v}"
         if not lim.y_min_v <= y_v <= lim.y_max_v:
-            return f"sensor fault: reading {y_v:.4g} V outside [{lim.y_min_v:g}, {lim.y_max_v:g}] V"
+            unit = lim.y_unit
+            return f"sensor fault: reading {y_v:.4g} {unit} outside [{lim.y_min_v:g}, {lim.y_max_v:g}] {unit}"
         return None
 
     def response_fault(self, y_v: float, r_v: float | None = None) -> tuple[str, str] | None:
@@ -255,7 +283,7 @@ class SafetyGuard:
         lim = self.limits
         u = self.u_prev_v
         if self.follow is not None:
-            self.follow.observe(y_v)
+            self.follow.observe(y_v - self.y_offset_v)
             if self.follow.tripped:
                 return self.follow.reason()
         # The command's level, smoothed: a controller's sample-to-sample jitter (derivative
@@ -266,7 +294,7 @@ class SafetyGuard:
             if len(self._first) < lim.noise_samples:
                 return None
             sigma = robust_noise_std(np.array(self._first))
-            self.band_v = min(NOISE_BAND_CAP_V, max(lim.noise_band_floor_v, NOISE_BAND_SIGMAS * sigma))
+            self.band_v = min(lim.noise_band_cap_v, max(lim.noise_band_floor_v, NOISE_BAND_SIGMAS * sigma))
         if math.isnan(self._y_a) or abs(y_v - self._y_a) > self.band_v:
             self._y_a, self._u_a, self._driving = y_v, self._u_f, 0
         else:
@@ -286,14 +314,15 @@ class SafetyGuard:
             if at_clamp or pushing:
                 self._driving += 1
                 if self._driving >= lim.response_samples:
-                    why = f"at the {u:+g} V clamp" if at_clamp else f"moved {moved:+.3g} V"
+                    why = f"at the {u:+g} {lim.u_unit} clamp" if at_clamp else f"moved {moved:+.3g} {lim.u_unit}"
                     return ("sensor not responding",
                             f"sensor not responding: command {why} for {self._driving} samples while the reading "
-                            f"stayed within ±{self.band_v:.3g} V of {self._y_a:.4g} V (tacho disconnected or "
-                            "stuck, motor drive off, or a plant that cannot follow the set-point)")
+                            f"stayed within ±{self.band_v:.3g} {lim.y_unit} of {self._y_a:.4g} {lim.y_unit} "
+                            "(tacho disconnected or stuck, motor drive off, or a plant that cannot follow the "
+                            "set-point)")
             else:
                 self._driving = 0
-        return self._wrong_sign(y_v, u, self.band_v)
+        return self._wrong_sign(y_v - self.y_offset_v, u, self.band_v)
 
     def _wrong_sign(self, y_v: float, u: float, band: float) -> tuple[str, str] | None:
         lim = self.limits
@@ -358,7 +387,8 @@ class SafetyGuard:
         self._clamp_side = side
         if self._clamp_run >= CHATTER_SAMPLES and self._switches >= CHATTER_SWITCHES:
             return (f"controller fault: for {self._clamp_run} samples the command was only ever at the "
-                    f"{lim.u_min_v:g} V or {lim.u_max_v:g} V clamp, switching {self._switches} times "
+                    f"{lim.u_min_v:g} {lim.u_unit} or {lim.u_max_v:g} {lim.u_unit} clamp, switching {self._switches} "
+                    "times "
                     "(a relay, not a controller: broken gains or weights)")
         return None
 

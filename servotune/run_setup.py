@@ -15,6 +15,7 @@ import numpy as np
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import FopdtModel
+from servotune.kernel.rig import CE110, Rig
 from servotune.kernel.scenarios import Scenario
 
 __all__ = ["RunSignals", "designed_model", "learning_controller", "run_signals"]
@@ -66,8 +67,14 @@ def designed_model(data: dict, where: str) -> FopdtModel | None:
 
 def run_signals(sample_time_s: float, scenario: str | None = None, load_v: float | None = None,
                 duration_s: float | None = None, reference_file: str | os.PathLike | None = None,
-                check_duration: Callable[[float, float], None] | None = None) -> RunSignals:
+                check_duration: Callable[[float, float], None] | None = None, rig: Rig = CE110,
+                offset_y: float = 0.0) -> RunSignals:
     """The set-point (and load) of a run: a named scenario, cut to ``duration_s``, or a set-point file.
+
+    The set-point is in the rig's output unit: a scenario's design-frame step times
+    :meth:`Rig.design_scale` (1 on the CE110, whose set-points are tacho volts) from the rest
+    level ``offset_y``; a set-point file's values are taken as they are. The scenario itself stays
+    in the design frame (from rest at 0), for the metrics.
 
     Parameters
     ----------
@@ -83,6 +90,10 @@ def run_signals(sample_time_s: float, scenario: str | None = None, load_v: float
         A set-point file with columns t and r (or r_rpm).
     check_duration : callable, optional
         ``check_duration(duration_s, sample_time_s)`` refuses a length (``InputError``).
+    rig : Rig
+        The rig the run drives (the CE110 by default).
+    offset_y : float
+        The plant's output at rest under 0 command [the rig's output unit] (a model's offset).
 
     Returns
     -------
@@ -95,12 +106,12 @@ def run_signals(sample_time_s: float, scenario: str | None = None, load_v: float
     if reference_file:
         if load_v is not None:
             raise InputError("--load sets the load step of --scenario load; it does not apply to --reference")
-        t_ref, r_ref = load_reference(reference_file)
+        t_ref, r_ref = load_reference(reference_file, rig.rpm_per_y, "tacho V" if rig.y_unit == "V" else rig.y_unit)
         duration = duration_s if duration_s is not None else float(t_ref[-1]) + sample_time_s
         if check_duration is not None:
             check_duration(duration, sample_time_s)
         reference = sample_reference(t_ref, r_ref, sample_time_s, duration)
-        sc = reference_scenario(reference, sample_time_s)
+        sc = reference_scenario((reference - offset_y) / rig.design_scale(), sample_time_s)
     else:
         name = scenario or "step"
         if load_v is not None and name != "load":
@@ -113,11 +124,24 @@ def run_signals(sample_time_s: float, scenario: str | None = None, load_v: float
                               tuple(c for c in sc.loads_v if c[0] < d))
         except ValueError as exc:
             raise InputError(f"scenario: {exc}") from None
-        reference = sc.reference_v(sample_time_s)
+        reference = sc.reference_v(sample_time_s) * rig.design_scale() + offset_y
         load = sc.load_v(sample_time_s)
-    if np.any(np.abs(reference) >= SETPOINT_LIMIT_V):
-        raise InputError("the set-point reaches the tacho's 10 V (2000 RPM) full scale")
+    _check_setpoint_range(reference, rig)
     return RunSignals(sc, reference, load)
+
+
+def _check_setpoint_range(reference: np.ndarray, rig: Rig) -> None:
+    """Refuse a set-point the sensor cannot read: the tacho's full scale, or the rig's sensor range."""
+    if rig.output_in_converter_volts:
+        if np.any(np.abs(reference) >= SETPOINT_LIMIT_V):
+            raise InputError("the set-point reaches the tacho's 10 V (2000 RPM) full scale")
+        return
+    lo = -np.inf if rig.y_min is None else rig.y_min
+    hi = np.inf if rig.y_max is None else rig.y_max
+    outside = (reference <= lo) | (reference >= hi)
+    if np.any(outside):
+        r = float(reference[np.argmax(outside)])
+        raise InputError(f"the set-point {r:g} {rig.y_unit} reaches the sensor's range [{lo:g}, {hi:g}] {rig.y_unit}")
 
 
 def learning_controller(controller: Controller, data: dict, where: str, rule: str | None = None,

@@ -32,7 +32,6 @@ EXCEPTIONS = {
     ("servotune/kernel/simulate.py", "simulate_closed_loop"): LONG_DOC,
     ("sysid/columns.py", "resolve_columns"): LONG_DOC,
     # Grown past the limit by the work merged in parallel in 0.2.0 (issues 20-22); they join the refactor.
-    ("servotune/commands/run.py", "handle"): MERGED,
     ("sysid/csvload.py", "parse_step_csv"): MERGED,
     ("sysid/csvload.py", "checked_step_record"): MERGED,
     ("design/validation.py", "validate_run"): MERGED,

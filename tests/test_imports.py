@@ -90,7 +90,7 @@ EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
     "servotune.commands.run": (COMMAND, frozenset({"servotune.runtime.compensation",
         "numpy", "servotune.commands.loop_options", "servotune.design.metrics", "servotune.kernel.errors",
         "servotune.kernel.jsonfile", "servotune.kernel.model_file", "servotune.outputs", "servotune.run_setup",
-        "servotune.runtime.backends", "servotune.runtime.controllers", "servotune.runtime.daq_backend",
+        "servotune.runtime.backends", "servotune.runtime.controllers", "servotune.runtime.options",
         "servotune.runtime.log", "servotune.runtime.loop", "servotune.runtime.safety", "servotune.runtime.timing",
         "signal"})),
     "servotune.commands.simulate": (COMMAND, frozenset({"dataclasses", "servotune.design.envelope",
