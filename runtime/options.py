@@ -148,6 +148,8 @@ class RigOptions:
         SafetyLimits
         """
         rig = self.rig
+        if daq:
+            self.check_card()
         lo, hi = self.clamp()
         y_lo, y_hi = self.sensor_range(daq)
         y_scale = rig.design_scale()
@@ -162,10 +164,9 @@ class RigOptions:
         return RealtimePriority(self.rt_priority)
 
     # --- the card -------------------------------------------------------------------------------------
-    def daq_config(self, sample_time_s: float) -> DaqConfig:
-        """The card's ``DaqConfig`` at Ts = ``sample_time_s`` (``ValueError`` for a rig it cannot drive)."""
+    def check_card(self) -> None:
+        """Refuse (``ValueError``) a rig the card cannot drive: its actuator, then its sensor."""
         rig = self.rig
-        ao_lo, ao_hi = self.ao_range_v
         lo, hi = self.clamp()
         # The command is written to the AO as volts, one to one (the CE110's drive input is ±10 V);
         # the clamp is narrowed to --ao-range later. A drive beyond what the card can give at all has
@@ -176,6 +177,11 @@ class RigOptions:
                              "gain the rig description does not carry; narrow the clamp with --u-limit or --u-range, "
                              "or run on --backend sim")
         self.y_per_adc_volt()  # refuses a sensor in other units without its scale
+
+    def daq_config(self, sample_time_s: float) -> DaqConfig:
+        """The card's ``DaqConfig`` at Ts = ``sample_time_s`` (``ValueError`` for a rig it cannot drive)."""
+        self.check_card()
+        ao_lo, ao_hi = self.ao_range_v
         return DaqConfig(self.ai_channel, self.ao_channel, self.ai_range_v[0], self.ai_range_v[1], ao_lo, ao_hi,
                          self.terminal_config, pacing=self.pacing or "hardware", sample_time_s=sample_time_s,
                          # Default: 0.25 s, or two samples at a longer Ts.

@@ -138,3 +138,95 @@ def test_an_empty_u_range_is_one_error_line(tmp_path, capsys):
     (tmp_path / "m.json").write_text("{}")
     code, out, err = _cli(capsys, "design", tmp_path / "m.json", "--u-range", "5", "5")
     assert code == 2 and err.startswith("error: ") and err.count("\n") == 1
+
+
+def _read_run_log(path):
+    rows = [line.split(",") for line in path.read_text().splitlines()[1:] if line and not line.startswith("#")]
+    return [[float(v) for v in row[:4]] for row in rows]  # t, r, y, u
+
+
+def test_identify_design_run_on_the_sim_backend_validate(rig, capsys):
+    """``run --backend sim`` drives the rig's own plant (its offset included) in the rig's units: the
+    actuator range is the clamp, the sensor has no ±10 V converter limit, the design scenario's
+    set-points are its steps from the plant's rest level, a set-point file's are the lab's own
+    (2000 → 2500 → 2000 rpm for the drive), and ``validate`` of the run's log says AGREE."""
+    name, case, root = rig
+    lo, hi = case.u_range
+    assert _cli(capsys, "identify", root / "step.csv", "--u-range", lo, hi, "-o", root / "m3.json")[0] == 0
+    assert _cli(capsys, "design", root / "m3.json", *case.design_args, "-o", root / "c3.json")[0] == 0
+    model = json.loads((root / "m3.json").read_text())
+    step_y = json.loads((root / "c3.json").read_text())["rig"]["step"]
+    code, out, err = _cli(capsys, "run", root / "c3.json", "--backend", "sim", "--model", root / "m3.json",
+                          "--scenario", "profile", "--noise", case.noise, "-o", root / "run3.csv", "--json")
+    assert code == 0 and err == "", err
+    summary = json.loads(out)
+    assert summary["ended"] == "completed" and summary["clamp_v"] == [lo, hi]
+    k_unit = f"{case.y_unit}/{case.u_unit}"
+    assert summary["units"] == {"r": case.y_unit, "y": case.y_unit, "u": case.u_unit, "K": k_unit}
+    segments = summary["segments"]
+    assert [s["name"] for s in segments] == ["step", "accelerate", "decelerate"]
+    for seg in segments:
+        assert seg["y_unit"] == case.y_unit and "steady_state_error_rpm" not in seg
+        assert abs(seg["steady_state_error_y"]) < 0.05 * step_y and seg["overshoot_percent"] < 25.0
+    rows = _read_run_log(root / "run3.csv")
+    assert rows[0][1] == pytest.approx(model["offset"] + step_y)  # the first design step from the rest level
+    assert max(row[2] for row in rows) > 10.0  # beyond the CE110 converter's 10 V: no sensor fault here
+    assert all(lo <= row[3] <= hi for row in rows)
+
+    hold = 8 * case.hold_s / 3
+    (root / "ref.csv").write_text("t,r\n" + "".join(f"{i * hold!r},{s!r}\n" for i, s in enumerate(case.setpoints)))
+    code, out, err = _cli(capsys, "run", root / "c3.json", "--backend", "sim", "--model", root / "m3.json",
+                          "--reference", root / "ref.csv", "--duration", 3 * hold, "--noise", case.noise,
+                          "-o", root / "lab.csv", "--json")
+    assert code == 0 and err == "" and json.loads(out)["ended"] == "completed", err
+    control = _read_run_log(root / "lab.csv")[:-1]  # the last row is the final 0 V write
+    assert [row[1] for row in control][::int(round(hold / case.ts_s))] == list(case.setpoints)
+    code, out, err = _cli(capsys, "validate", root / "m3.json", root / "c3.json", root / "lab.csv", "--json")
+    assert code == 0 and err == "", err
+    result = json.loads(out)
+    assert result["agrees"], result["warnings"]
+    assert result["units"]["y"] == case.y_unit
+
+
+def test_run_without_a_model_file_says_the_offset_is_not_simulated(rig, capsys):
+    name, case, root = rig
+    lo, hi = case.u_range
+    assert _cli(capsys, "identify", root / "step.csv", "--u-range", lo, hi, "-o", root / "m4.json")[0] == 0
+    assert _cli(capsys, "design", root / "m4.json", *case.design_args, "-o", root / "c4.json")[0] == 0
+    code, out, err = _cli(capsys, "run", root / "c4.json", "--backend", "sim", "-o", root / "run4.csv", "--json")
+    assert code == 0 and json.loads(out)["ended"] == "completed"
+    assert f"{case.y_unit}/{case.u_unit}" in err and "gives no offset" in err
+
+
+def test_run_refuses_an_output_unit_the_controller_was_not_designed_for(rig, capsys):
+    name, case, root = rig
+    lo, hi = case.u_range
+    assert _cli(capsys, "identify", root / "step.csv", "--u-range", lo, hi, "-o", root / "m5.json")[0] == 0
+    assert _cli(capsys, "design", root / "m5.json", *case.design_args, "-o", root / "c5.json")[0] == 0
+    other = "V" if case.y_unit != "V" else "rpm"
+    code, out, err = _cli(capsys, "run", root / "c5.json", "--backend", "sim", "--y-units", other, "-o",
+                          root / "run5.csv")
+    assert code == 2 and err.startswith("error: --y-units") and err.count("\n") == 1
+    assert not (root / "run5.csv").exists()
+    # --u-range narrows the actuator range the run may use
+    code, out, err = _cli(capsys, "run", root / "c5.json", "--backend", "sim", "--model", root / "m5.json",
+                          "--u-range", lo, lo + 0.9 * (hi - lo), "-o", root / "run5.csv", "--json")
+    assert code == 0, err
+    assert json.loads(out)["clamp_v"] == [lo, pytest.approx(lo + 0.9 * (hi - lo))]
+
+
+def test_the_card_is_refused_a_drive_beyond_its_output_before_anything_is_written(tmp_path, capsys):
+    case = CASES["drive-24V-rpm"]
+    t, u, y = step_record(case.plant, case.ts_s, case.u_levels, case.hold_s, noise=case.noise, seed=1)
+    (tmp_path / "step.csv").write_text(case.header + "\n" + "\n".join(
+        f"{float(a)!r},{float(b)!r},{float(c)!r}" for a, b, c in zip(t, u, y)) + "\n")
+    assert _cli(capsys, "identify", tmp_path / "step.csv", "--u-range", 0, 24, "-o", tmp_path / "m.json")[0] == 0
+    assert _cli(capsys, "design", tmp_path / "m.json", "-o", tmp_path / "c.json")[0] == 0
+    code, out, err = _cli(capsys, "run", tmp_path / "c.json", "--backend", "daq", "--model", tmp_path / "m.json",
+                          "-o", tmp_path / "daq.csv")
+    assert code == 2 and err.count("\n") == 1 and "±10 V at most" in err, err
+    assert not (tmp_path / "daq.csv").exists()
+    # within the card's range, the sensor in rpm still needs its scale to the card's volts
+    code, out, err = _cli(capsys, "run", tmp_path / "c.json", "--backend", "daq", "--model", tmp_path / "m.json",
+                          "--u-limit", 10, "-o", tmp_path / "daq.csv")
+    assert code == 2 and err.count("\n") == 1 and "per_adc_volt" in err, err
