@@ -32,7 +32,7 @@ def test_free_running_serves_each_instant_in_turn():
     clock = VirtualClock()
     pacer = FreeRunning(Reader(), clock)
     samples = [pacer.next_sample(k) for k in range(3)]
-    assert [(s.k, s.y, s.missed, s.lateness_s) for s in samples] == [(0, 1.0, 0, 0.0), (1, 2.0, 0, 0.0), (2, 3.0, 0, 0.0)]
+    assert [(s.k, s.y, s.missed, s.lateness_s) for s in samples] == [(k, k + 1.0, 0, 0.0) for k in range(3)]
     assert pacer.t0_s == samples[0].start_s
 
 
