@@ -4,6 +4,7 @@ Numpy only on this path (``nidaqmx`` is imported lazily by the ``daq`` backend),
 needs neither the design stack nor a plotting library. Modules:
 
 ``controllers``  controllers from controller files; PIDNN online learning with guard rails
+``guard_rails``  the learning rules' shared settings, fall-back check and wrapper
 ``backends``     the ``Backend`` interface and the simulated plant (any kernel ``Plant``)
 ``daq_backend``  the NI PCIe-6321 through ``nidaqmx``
 ``safety``       clamp and slew limit, sensor / wiring / controller checks, signal handling
@@ -34,9 +35,10 @@ from servotune.kernel.exports import lazy_exports
 
 if TYPE_CHECKING:  # for static tools; at run time each name is imported on first use
     from servotune.runtime.backends import Backend, SimBackend
-    from servotune.runtime.controllers import LearningPidnn, LearningSettings, load_controller, with_learning
+    from servotune.runtime.controllers import LearningPidnn, load_controller, with_learning
     from servotune.runtime.daq_backend import DaqBackend, DaqConfig
     from servotune.runtime.experiment import StepExperiment, run_step_experiment
+    from servotune.runtime.guard_rails import LearningSettings
     from servotune.runtime.learning import ModelLearningPidnn
     from servotune.runtime.log import read_log, write_log
     from servotune.runtime.loop import LoopSettings, RunResult, run, run_loop
@@ -61,7 +63,7 @@ _EXPORTS = {
     "DaqBackend": "servotune.runtime.daq_backend",
     "DaqConfig": "servotune.runtime.daq_backend",
     "LearningPidnn": "servotune.runtime.controllers",
-    "LearningSettings": "servotune.runtime.controllers",
+    "LearningSettings": "servotune.runtime.guard_rails",
     "load_controller": "servotune.runtime.controllers",
     "with_learning": "servotune.runtime.controllers",
     "ModelLearningPidnn": "servotune.runtime.learning",

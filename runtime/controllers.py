@@ -9,7 +9,6 @@ and ``servotune.kernel.pidnn.shu_update`` sample by sample.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 from typing import Any, NamedTuple, cast
@@ -22,6 +21,18 @@ from servotune.kernel.errors import InputError
 from servotune.kernel.kinds import is_learnable
 from servotune.kernel.pidnn import PidnnController, PidnnState, pidnn_forward
 from servotune.kernel.saturation import FLOATS, clip
+from servotune.runtime.guard_rails import (  # re-exported: the learning API has always been here
+    LEARNING_RULES,
+    MODEL_STEP_RULES,
+    LearningSettings,
+    LearningWrapper,
+    fall_back_check,
+)
+from servotune.runtime.learning import ModelLearningPidnn
+
+__all__ = ["LEARNING_RULES", "LearningPidnn", "LearningSettings", "LearningState", "LearningWrapper",
+           "MODEL_STEP_RULES", "ModelLearningPidnn", "bumpless_state", "fall_back_check", "load_controller",
+           "with_learning"]
 
 
 def load_controller(path: str | os.PathLike) -> tuple[RangedController, dict]:
@@ -40,93 +51,7 @@ def bumpless_state(controller: Any, y0_v: float, u0_v: float = 0.0) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------
-# PIDNN online learning with guard rails
-
-
-LEARNING_RULES = ("shu", "model")
-# The model-based rule's steps (servotune.runtime.learning.STEP_RULES; that module imports this one).
-MODEL_STEP_RULES = ("nlms", "gauss-newton")
-
-
-@dataclass(frozen=True)
-class LearningSettings:
-    """How a PIDNN learns online, and the guard rails around it.
-
-    Parameters
-    ----------
-    rate : float
-        Gradient step of Shu's rule (normalised units).
-    batch_samples : int
-        m: the weights are updated once every m learning samples with the mean gradient of
-        J = (1/m)·Σ e² over them (``servotune.kernel.pidnn.shu_update`` on the batch).
-    bound_fraction : float
-        Every weight stays inside w0 ± bound_fraction·max(|w0|, bound_floor) of its initial value
-        (a box, so a sign never flips and the loop stays near the designed one).
-    bound_floor : float
-        Smallest half-width of the box, so that a zero initial weight may still move a little.
-    error_band_v : float
-        Learning pauses while |r − y| < error_band_v [tacho V]: around the set-point the error is
-        mostly sensor noise, and learning from it only makes the weights drift.
-    loss_window_samples : int
-        Length of the window of the loss used by the fall-back.
-    loss_limit_v2 : float
-        Absolute fall-back limit on the windowed mean of (r − y)² [V²].
-    loss_growth : float or None
-        Relative fall-back limit: the windowed loss may not exceed loss_growth times the largest
-        windowed loss of the first ``baseline_samples`` samples (the designed weights have barely
-        moved then, so that is what the frozen network achieves on this plant). None disables it.
-        It assumes the first seconds of the run excite the loop as much as later ones (true of
-        the paper's scenarios and of repeated steps); if not, it falls back early, which is safe.
-    baseline_samples : int
-        Length of that baseline period (>= loss_window_samples).
-
-    Once the learned weights have moved and either limit is exceeded, the initial weights are
-    restored, learning stays off for the rest of the run and an event is logged.
-    tie_integral_weights : bool
-        Keep the I neuron's weights opposite (w_r = −w_y) by projecting its update on (1, −1).
-        The I neuron integrates w_r·r + w_y·y, which vanishes at y = r only if w_r = −w_y: left
-        free, Shu's rule breaks the symmetry and leaves a steady-state error (10 RPM on the
-        paper's plant in the load scenario). False gives Shu's rule exactly.
-    rule : {"shu", "model"}
-        Which learning rule :func:`with_learning` builds: Shu's sign-Jacobian rule
-        (:class:`LearningPidnn`) or the gradient through the identified plant model
-        (:class:`servotune.runtime.learning.ModelLearningPidnn`, which needs the model).
-    model_step_rule : {"nlms", "gauss-newton"}
-        The model-based rule's step (``ModelLearningPidnn.step_rule``): a normalised step per
-        batch, or a Gauss–Newton step per set-point change (then ``rate`` is its fraction, 1
-        for the full step). Ignored by Shu's rule.
-    """
-
-    rate: float = 0.02
-    batch_samples: int = 10
-    bound_fraction: float = 0.5
-    bound_floor: float = 1e-3
-    error_band_v: float = 0.02
-    loss_window_samples: int = 100
-    loss_limit_v2: float = 0.25
-    loss_growth: float | None = 1.25
-    baseline_samples: int = 300
-    tie_integral_weights: bool = True
-    rule: str = "shu"
-    model_step_rule: str = "nlms"
-
-    def __post_init__(self) -> None:
-        if self.rule not in LEARNING_RULES:
-            raise ValueError(f"rule must be one of {LEARNING_RULES}, got {self.rule!r}")
-        if self.model_step_rule not in MODEL_STEP_RULES:
-            raise ValueError(f"model_step_rule must be one of {MODEL_STEP_RULES}, got {self.model_step_rule!r}")
-        for name in ("rate", "bound_fraction", "bound_floor", "error_band_v", "loss_limit_v2"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        for name in ("batch_samples", "loss_window_samples", "baseline_samples"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if self.baseline_samples < self.loss_window_samples:
-            raise ValueError("baseline_samples must be >= loss_window_samples")
-        if self.loss_growth is not None and not (math.isfinite(self.loss_growth) and self.loss_growth >= 1.0):
-            raise ValueError(f"loss_growth must be >= 1 or None, got {self.loss_growth!r}")
+# PIDNN online learning with guard rails (the settings and the fall-back: servotune.runtime.guard_rails)
 
 
 class LearningState(NamedTuple):
@@ -163,60 +88,6 @@ def _sgn(x: float) -> float:
 
 _ZERO6 = (0.0,) * 6
 _ZERO3 = (0.0,) * 3
-
-
-def fall_back_check(s: LearningSettings, k: int, baseline: float, losses) -> tuple[float, str | None]:
-    """The guard rail shared by every learning rule, on a full window of squared errors.
-
-    Returns the baseline (the largest windowed loss of the first ``baseline_samples`` samples)
-    and, when the windowed loss exceeds its limit, the event text of a fall-back (else None).
-    """
-    loss = sum(losses) / s.loss_window_samples
-    if k <= s.baseline_samples:
-        baseline = max(baseline, loss)
-    limit = s.loss_limit_v2
-    if s.loss_growth is not None and k > s.baseline_samples and baseline > 0.0:
-        limit = min(limit, s.loss_growth * baseline)
-    if loss > limit:
-        return baseline, (f"learning fall-back: windowed loss {loss:.4g} V^2 > limit {limit:.4g} V^2; "
-                          "initial weights restored, learning off")
-    return baseline, None
-
-
-class LearningWrapper:
-    """What every learning PIDNN shows the loop and the safety clamp, whatever its rule.
-
-    A subclass holds ``network`` (the PIDNN it wraps) and sets ``_w0``, ``_lower`` and ``_upper``
-    (initial weights and the weight box) in ``__post_init__``.
-    """
-
-    # Declared for static tools; the subclasses (frozen dataclasses) set them (Shu's rule as
-    # tuples of floats, the model-based rule as arrays).
-    network: PidnnController
-    _w0: Any
-    _lower: Any
-    _upper: Any
-
-    @property
-    def sample_time_s(self) -> float:
-        return self.network.sample_time_s
-
-    @property
-    def u_min_v(self) -> float:
-        return self.network.u_min_v
-
-    @property
-    def u_max_v(self) -> float:
-        return self.network.u_max_v
-
-    @property
-    def initial_weights(self) -> np.ndarray:
-        return np.array(self._w0)  # a copy: the caller may change it
-
-    @property
-    def weight_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """(lower, upper) of the weight box, layout of ``PidnnController.weights``."""
-        return np.array(self._lower), np.array(self._upper)
 
 
 @dataclass(frozen=True)
@@ -287,7 +158,10 @@ class LearningPidnn(LearningWrapper):
 
         The forward pass is :func:`servotune.kernel.pidnn.pidnn_forward` on floats, and the
         command :func:`servotune.kernel.saturation.clip`: with the rate at 0 this is the designed
-        network's ``step`` exactly (tests/kernel/test_loop_definitions.py).
+        network's ``step`` exactly (tests/kernel/test_loop_definitions.py). The steps, each a
+        state to the next: the previous step's learning sample completed (:meth:`_learn_from`,
+        with Shu's update when the batch is full, :meth:`_shu_update`), the windowed loss's
+        fall-back (:meth:`_fall_back`), and the forward pass (:meth:`_forward`).
 
         Parameters
         ----------
@@ -301,75 +175,80 @@ class LearningPidnn(LearningWrapper):
         (u, state)
             The clipped command [V] and the state after this sample.
         """
-        net = self.network
         s = self.settings
-        ys = net.y_scale_v
-        r_n = r / ys
-        y_n = y / ys
-        weights = state.weights
-        acc_in, acc_out, n_acc = state.acc_in, state.acc_out, state.n_acc
-        active, updates, fallbacks = state.active, state.updates, state.fallbacks
-        event = ""
-        learned = False
-
+        ys = self.network.y_scale_v
+        r_n, y_n = r / ys, y / ys
         e_v = r - y
         losses = state.losses + (e_v * e_v,)
         if len(losses) > s.loss_window_samples:
             losses = losses[1:]
+        work = state._replace(losses=losses, event="", learned=False)
+        if work.active and work.prev is not None and abs(e_v) >= s.error_band_v:
+            work = self._learn_from(work, r_n, y_n)
+        work = self._fall_back(work._replace(k=state.k + 1))
+        return self._forward(work, r_n, y_n)
 
-        prev = state.prev
-        if active and prev is not None and abs(e_v) >= s.error_band_v:
-            # Complete the learning sample of the previous step (see LearningSample).
-            p_in_r, p_in_y, _, p_dv, hidden, dhidden, dnet, _ = prev
-            p_y_n = p_in_y
-            e_next = r_n - y_n
-            delta = e_next * _sgn(y_n - p_y_n) * _sgn(p_dv)
-            if delta != 0.0:
-                a = list(acc_in)
-                for j in range(3):
-                    g = delta * _sgn(dhidden[j]) * _sgn(dnet[j])
-                    a[2 * j] += g * p_in_r
-                    a[2 * j + 1] += g * p_in_y
-                acc_in = tuple(a)
-                acc_out = (acc_out[0] + delta * hidden[0], acc_out[1] + delta * hidden[1],
-                           acc_out[2] + delta * hidden[2])
-            n_acc += 1
-            learned = True
-            if n_acc >= s.batch_samples:
-                # shu_update: W -= rate·dJ/dW with dJ/dW[j,i] = −2·w_out[j]·acc_in[j,i]/m,
-                # w_out -= rate·dJ/dw_out with dJ/dw_out = −2·acc_out/m (old w_out in both).
-                gain = 2.0 * s.rate / n_acc
-                w = list(weights)
-                w_out = weights[6:]
-                for j in range(3):
-                    w[2 * j] += gain * w_out[j] * acc_in[2 * j]
-                    w[2 * j + 1] += gain * w_out[j] * acc_in[2 * j + 1]
-                    w[6 + j] += gain * acc_out[j]
-                if s.tie_integral_weights:
-                    half = 0.5 * ((w[2] - weights[2]) - (w[3] - weights[3]))
-                    w[2], w[3] = weights[2] + half, weights[3] - half
-                lo, hi = self._lower, self._upper
-                weights = tuple(lo[i] if w[i] < lo[i] else (hi[i] if w[i] > hi[i] else w[i]) for i in range(9))
-                acc_in, acc_out, n_acc = _ZERO6, _ZERO3, 0
-                updates += 1
+    def _learn_from(self, work: LearningState, r_n: float, y_n: float) -> LearningState:
+        """Complete the learning sample of the previous step (see ``LearningSample``) and add it to the batch."""
+        prev = work.prev
+        if prev is None:  # the first sample: no step before it to learn from (step does not call it then)
+            return work
+        p_in_r, p_in_y, _, p_dv, hidden, dhidden, dnet, _ = prev
+        acc_in, acc_out = work.acc_in, work.acc_out
+        e_next = r_n - y_n
+        delta = e_next * _sgn(y_n - p_in_y) * _sgn(p_dv)
+        if delta != 0.0:
+            a = list(acc_in)
+            for j in range(3):
+                g = delta * _sgn(dhidden[j]) * _sgn(dnet[j])
+                a[2 * j] += g * p_in_r
+                a[2 * j + 1] += g * p_in_y
+            acc_in = tuple(a)
+            acc_out = (acc_out[0] + delta * hidden[0], acc_out[1] + delta * hidden[1],
+                       acc_out[2] + delta * hidden[2])
+        work = work._replace(acc_in=acc_in, acc_out=acc_out, n_acc=work.n_acc + 1, learned=True)
+        return self._shu_update(work) if work.n_acc >= self.settings.batch_samples else work
 
-        k = state.k + 1
-        baseline = state.baseline
-        if active and len(losses) == s.loss_window_samples:
-            baseline, fell_back = fall_back_check(s, k, baseline, losses)
-            if fell_back is not None and weights != self._w0:
-                weights = self._w0
-                acc_in, acc_out, n_acc = _ZERO6, _ZERO3, 0
-                active = False
-                fallbacks += 1
-                event = fell_back
+    def _shu_update(self, work: LearningState) -> LearningState:
+        """The batch's update, clipped into the weight box; the batch starts again.
 
-        # The forward pass of PidnnController, in floats.
-        ns = state.net_state
-        (net_p, net_i, net_d), (x_p, x_i, x_d), v = pidnn_forward(weights, r_n, y_n, ns.x_i, ns.net_d_prev,
+        shu_update: W -= rate·dJ/dW with dJ/dW[j,i] = −2·w_out[j]·acc_in[j,i]/m, w_out -=
+        rate·dJ/dw_out with dJ/dw_out = −2·acc_out/m (old w_out in both).
+        """
+        s = self.settings
+        weights, acc_in, acc_out = work.weights, work.acc_in, work.acc_out
+        gain = 2.0 * s.rate / work.n_acc
+        w = list(weights)
+        w_out = weights[6:]
+        for j in range(3):
+            w[2 * j] += gain * w_out[j] * acc_in[2 * j]
+            w[2 * j + 1] += gain * w_out[j] * acc_in[2 * j + 1]
+            w[6 + j] += gain * acc_out[j]
+        if s.tie_integral_weights:
+            half = 0.5 * ((w[2] - weights[2]) - (w[3] - weights[3]))
+            w[2], w[3] = weights[2] + half, weights[3] - half
+        lo, hi = self._lower, self._upper
+        clipped = tuple(lo[i] if w[i] < lo[i] else (hi[i] if w[i] > hi[i] else w[i]) for i in range(9))
+        return work._replace(weights=clipped, acc_in=_ZERO6, acc_out=_ZERO3, n_acc=0, updates=work.updates + 1)
+
+    def _fall_back(self, work: LearningState) -> LearningState:
+        """The windowed loss's check (``fall_back_check``): back to the designed weights, learning off."""
+        s = self.settings
+        if not (work.active and len(work.losses) == s.loss_window_samples):
+            return work
+        baseline, fell_back = fall_back_check(s, work.k, work.baseline, work.losses)
+        work = work._replace(baseline=baseline)
+        if fell_back is None or work.weights == self._w0:
+            return work
+        return work._replace(weights=self._w0, acc_in=_ZERO6, acc_out=_ZERO3, n_acc=0, active=False,
+                             fallbacks=work.fallbacks + 1, event=fell_back)
+
+    def _forward(self, work: LearningState, r_n: float, y_n: float) -> tuple[float, LearningState]:
+        """The forward pass of ``PidnnController`` in floats, and the signals the next step learns from."""
+        net, prev, ns = self.network, work.prev, work.net_state
+        (net_p, net_i, net_d), (x_p, x_i, x_d), v = pidnn_forward(work.weights, r_n, y_n, ns.x_i, ns.net_d_prev,
                                                                   ops=FLOATS)
         u = clip(net.u_scale_v * v, net.u_min_v, net.u_max_v, ops=FLOATS)
-
         if prev is None:
             dv, dhidden, dnet = 0.0, _ZERO3, _ZERO3
         else:
@@ -379,8 +258,7 @@ class LearningPidnn(LearningWrapper):
             dnet = (net_p - p_net[0], net_i - p_net[1], net_d - p_net[2])
         # (inputs r_n, y_n; v; Δv; hidden; Δhidden; Δnet; net) of this step, for the next one.
         new_prev = (r_n, y_n, v, dv, (x_p, x_i, x_d), dhidden, dnet, (net_p, net_i, net_d))
-        return float(u), LearningState(PidnnState(x_i, net_d), weights, new_prev, acc_in, acc_out, n_acc,
-                                       losses, k, baseline, active, learned, updates, fallbacks, event)
+        return float(u), work._replace(net_state=PidnnState(x_i, net_d), prev=new_prev)
 
 
 def with_learning(controller: Controller, settings: LearningSettings | None = None, model: Any = None) -> Controller:
@@ -406,8 +284,6 @@ def with_learning(controller: Controller, settings: LearningSettings | None = No
     network = cast(PidnnController, controller)
     settings = settings or LearningSettings()
     if settings.rule == "model":
-        from servotune.runtime.learning import ModelLearningPidnn  # it imports this module
-
         if model is None:
             raise InputError("the model-based learning rule needs the plant model (the controller file's)")
         return ModelLearningPidnn(network, model, settings, step_rule=settings.model_step_rule)

@@ -55,7 +55,7 @@ from servotune.kernel.model import FopdtModel
 from servotune.kernel.pidnn import PidnnController, PidnnState, pidnn_forward
 from servotune.kernel.plant import DiscreteFopdt, delayed_inputs, discretise, fopdt_next
 from servotune.kernel.saturation import FLOATS, clip
-from servotune.runtime.controllers import MODEL_STEP_RULES, LearningSettings, LearningWrapper, fall_back_check
+from servotune.runtime.guard_rails import MODEL_STEP_RULES, LearningSettings, LearningWrapper, fall_back_check
 
 # Added to the NLMS denominator, relative to the sensitivities' scale, so that a batch with no
 # excitation (every s ≈ 0) does not divide by zero.
@@ -290,7 +290,11 @@ class ModelLearningPidnn(LearningWrapper):
 
         The forward pass is :func:`servotune.kernel.pidnn.pidnn_forward` on floats, and the
         command :func:`servotune.kernel.saturation.clip`: with the rate at 0 this is the designed
-        network's ``step`` exactly (tests/kernel/test_loop_definitions.py).
+        network's ``step`` exactly (tests/kernel/test_loop_definitions.py). The steps, each a
+        state to the next: a set-point change closes a segment (:meth:`_close_segment`), a sample
+        outside the error band is learned from (:meth:`_learn_from`), the windowed loss may fall
+        back to the designed weights (:meth:`_fall_back`), and the forward pass carries the
+        sensitivities on (:meth:`_forward`).
 
         Parameters
         ----------
@@ -304,102 +308,111 @@ class ModelLearningPidnn(LearningWrapper):
         (u, state)
             The clipped command [V] and the state after this sample.
         """
-        net = self.network
-        s = self.settings
-        ys = net.y_scale_v
-        r_n, y_n = r / ys, y / ys
-        weights = state.weights
-        acc_g, acc_n, n_acc = state.acc_g, state.acc_n, state.n_acc
-        active, updates, fallbacks = state.active, state.updates, state.fallbacks
-        event = ""
-        learned = False
-
+        s, ts = self.settings, self.network.sample_time_s
         e_v = r - y
         losses = state.losses + (e_v * e_v,)
         if len(losses) > s.loss_window_samples:
             losses = losses[1:]
-
-        since = 0.0 if r != state.r_prev else state.since_change_s + net.sample_time_s
-        seg_from, seg_iae, seg_weights = state.seg_from, state.seg_iae, state.seg_weights
-        memory, rate_scale, rejections = state.memory, state.rate_scale, state.rejections
-        gn = self.step_rule == "gauss-newton"
-        acc_h, gn_memory = state.acc_h, state.gn_memory
-        if seg_weights is None:
-            seg_weights = weights
-        if gn and state.k > 0 and r != state.r_prev:
-            # A set-point change closes a segment: keep its linearisation about the weights it
-            # ran with, then step on the last segments_per_step of them.
-            if active and n_acc > 0 and acc_h is not None:
-                theta_j = weights / self._scale
-                gn_memory = (gn_memory + ((acc_h, acc_g + acc_h @ theta_j),))[-self.segments_per_step:]
-            acc_g, acc_n, n_acc, acc_h = np.zeros(9), 0.0, 0, None
-            if active and len(gn_memory) == self.segments_per_step:
-                # An array start (not 0) keeps the sums typed as arrays; 0-array + a is a exactly.
-                h_sum = sum((m[0] for m in gn_memory), np.zeros_like(gn_memory[0][0]))
-                b_sum = sum((m[1] for m in gn_memory), np.zeros_like(gn_memory[0][1]))
-                d_theta = gauss_newton_step(h_sum, b_sum, weights / self._scale, self._lower / self._scale,
-                                            self._upper / self._scale, s.rate, self.damping,
-                                            self.trust_radius, s.tie_integral_weights)
-                weights = np.clip(weights + d_theta * self._scale, self._lower, self._upper)
-                updates += 1
+        since = 0.0 if r != state.r_prev else state.since_change_s + ts
+        work = state._replace(losses=losses, since_change_s=since, event="", learned=False,
+                              seg_weights=state.weights if state.seg_weights is None else state.seg_weights)
         if state.k > 0 and r != state.r_prev:
-            # A set-point change closes a segment. Its IAE is compared with that of the last
-            # segment of the same step (same from → to): if the weights learned since made it
-            # worse, they are rejected (back to the weights that started that better segment)
-            # and the rate is halved — a trust region on the measured loss, so that learning
-            # cannot leave the loop worse than it found it for long.
-            key = (seg_from, float(state.r_prev))
-            last = next((m for m in memory if m[0] == key), None)
-            if self.segment_guard and active and last is not None and seg_iae > _SEGMENT_TOLERANCE * last[1]:
-                weights = last[2]
-                acc_g, acc_n, n_acc = np.zeros(9), 0.0, 0
-                rate_scale *= 0.5
-                rejections += 1
-            else:
-                memory = tuple(m for m in memory if m[0] != key) + ((key, seg_iae, seg_weights),)
-            seg_from, seg_iae, seg_weights = float(state.r_prev), 0.0, weights
-        seg_iae += abs(e_v) * net.sample_time_s
-        if active and state.k > 0 and abs(e_v) >= s.error_band_v:
-            # J = c·e², ∂J/∂w = −2·c·e·s_y; in relative coordinates s_θ = s_y·scale. ``itse``
-            # weighs each error by the time since the set-point last changed (c = t − t0): the
-            # error of the first samples after a step no controller can avoid, the tail and
-            # overshoot it can.
-            # ``iae`` reweights e² by 1/|e| (iteratively reweighted least squares): the step
-            # then follows the gradient of Σ|e|, the figure the loop is judged by.
-            c = 1.0 if self.loss == "ise" else (since if self.loss == "itse" else 1.0 / max(abs(e_v), _IAE_FLOOR_V))
-            s_theta = state.s_y * self._scale
-            acc_g = acc_g + c * e_v * s_theta
-            acc_n = acc_n + c * float(s_theta @ s_theta)
-            n_acc += 1
-            learned = True
-            if gn:
-                acc_h = c * np.outer(s_theta, s_theta) + (0.0 if acc_h is None else acc_h)
-            elif n_acc >= s.batch_samples:
-                d_theta = rate_scale * s.rate * acc_g / (acc_n + _EPS)
-                dw = d_theta * self._scale
-                if s.tie_integral_weights:
-                    half = 0.5 * (dw[2] - dw[3])
-                    dw[2], dw[3] = half, -half
-                weights = np.clip(weights + dw, self._lower, self._upper)
-                acc_g, acc_n, n_acc = np.zeros(9), 0.0, 0
-                updates += 1
+            work = self._close_segment(work)
+        work = work._replace(seg_iae=work.seg_iae + abs(e_v) * ts)
+        if work.active and state.k > 0 and abs(e_v) >= s.error_band_v:
+            work = self._learn_from(work, e_v)
+        work = self._fall_back(work._replace(k=state.k + 1))
+        return self._forward(work, r, y)
 
-        k = state.k + 1
-        baseline = state.baseline
-        if active and len(losses) == s.loss_window_samples:
-            baseline, fell_back = fall_back_check(s, k, baseline, losses)
-            if fell_back is not None and not np.array_equal(weights, self._w0):
-                weights = self._w0.copy()
-                acc_g, acc_n, n_acc, acc_h, gn_memory = np.zeros(9), 0.0, 0, None, ()
-                active = False
-                fallbacks += 1
-                event = fell_back
+    def _close_segment(self, work: ModelLearningState) -> ModelLearningState:
+        """A set-point change (from ``work.r_prev``) closes a segment: the Gauss–Newton step, the segment guard.
 
-        # Forward pass (as PidnnController.forward) and its derivative with respect to w.
-        w = weights.tolist()  # plain floats for the scalar pass
+        Its IAE is compared with that of the last segment of the same step (same from → to): if
+        the weights learned since made it worse, they are rejected (back to the weights that
+        started that better segment) and the rate is halved — a trust region on the measured
+        loss, so that learning cannot leave the loop worse than it found it for long.
+        """
+        if self.step_rule == "gauss-newton":
+            work = self._gauss_newton_at_change(work)
+        key = (work.seg_from, float(work.r_prev))
+        last = next((m for m in work.memory if m[0] == key), None)
+        if self.segment_guard and work.active and last is not None and work.seg_iae > _SEGMENT_TOLERANCE * last[1]:
+            work = work._replace(weights=last[2], acc_g=np.zeros(9), acc_n=0.0, n_acc=0,
+                                 rate_scale=work.rate_scale * 0.5, rejections=work.rejections + 1)
+        else:
+            memory = tuple(m for m in work.memory if m[0] != key) + ((key, work.seg_iae, work.seg_weights),)
+            work = work._replace(memory=memory)
+        return work._replace(seg_from=float(work.r_prev), seg_iae=0.0, seg_weights=work.weights)
+
+    def _gauss_newton_at_change(self, work: ModelLearningState) -> ModelLearningState:
+        """Keep the closed segment's linearisation about the weights it ran with, then step on the last
+        ``segments_per_step`` of them."""
+        s = self.settings
+        weights, gn_memory, acc_h, updates = work.weights, work.gn_memory, work.acc_h, work.updates
+        if work.active and work.n_acc > 0 and acc_h is not None:
+            theta_j = weights / self._scale
+            gn_memory = (gn_memory + ((acc_h, work.acc_g + acc_h @ theta_j),))[-self.segments_per_step:]
+        if work.active and len(gn_memory) == self.segments_per_step:
+            # An array start (not 0) keeps the sums typed as arrays; 0-array + a is a exactly.
+            h_sum = sum((m[0] for m in gn_memory), np.zeros_like(gn_memory[0][0]))
+            b_sum = sum((m[1] for m in gn_memory), np.zeros_like(gn_memory[0][1]))
+            d_theta = gauss_newton_step(h_sum, b_sum, weights / self._scale, self._lower / self._scale,
+                                        self._upper / self._scale, s.rate, self.damping,
+                                        self.trust_radius, s.tie_integral_weights)
+            weights = np.clip(weights + d_theta * self._scale, self._lower, self._upper)
+            updates += 1
+        return work._replace(weights=weights, gn_memory=gn_memory, updates=updates, acc_g=np.zeros(9), acc_n=0.0,
+                             n_acc=0, acc_h=None)
+
+    def _learn_from(self, work: ModelLearningState, e_v: float) -> ModelLearningState:
+        """Accumulate one sample's gradient; an NLMS step when the batch is full (``gauss-newton``: its curvature).
+
+        J = c·e², ∂J/∂w = −2·c·e·s_y; in relative coordinates s_θ = s_y·scale. ``itse`` weighs each
+        error by the time since the set-point last changed (c = t − t0): the error of the first
+        samples after a step no controller can avoid, the tail and overshoot it can. ``iae``
+        reweights e² by 1/|e| (iteratively reweighted least squares): the step then follows the
+        gradient of Σ|e|, the figure the loop is judged by.
+        """
+        s = self.settings
+        since = work.since_change_s
+        c = 1.0 if self.loss == "ise" else (since if self.loss == "itse" else 1.0 / max(abs(e_v), _IAE_FLOOR_V))
+        s_theta = work.s_y * self._scale
+        acc_g = work.acc_g + c * e_v * s_theta
+        acc_n = work.acc_n + c * float(s_theta @ s_theta)
+        work = work._replace(acc_g=acc_g, acc_n=acc_n, n_acc=work.n_acc + 1, learned=True)
+        if self.step_rule == "gauss-newton":
+            return work._replace(acc_h=c * np.outer(s_theta, s_theta) + (0.0 if work.acc_h is None else work.acc_h))
+        if work.n_acc < s.batch_samples:
+            return work
+        dw = (work.rate_scale * s.rate * acc_g / (acc_n + _EPS)) * self._scale
+        if s.tie_integral_weights:
+            half = 0.5 * (dw[2] - dw[3])
+            dw[2], dw[3] = half, -half
+        return work._replace(weights=np.clip(work.weights + dw, self._lower, self._upper), acc_g=np.zeros(9),
+                             acc_n=0.0, n_acc=0, updates=work.updates + 1)
+
+    def _fall_back(self, work: ModelLearningState) -> ModelLearningState:
+        """The windowed loss's check (``fall_back_check``): back to the designed weights, learning off."""
+        s = self.settings
+        if not (work.active and len(work.losses) == s.loss_window_samples):
+            return work
+        baseline, fell_back = fall_back_check(s, work.k, work.baseline, work.losses)
+        work = work._replace(baseline=baseline)
+        if fell_back is None or np.array_equal(work.weights, self._w0):
+            return work
+        return work._replace(weights=self._w0.copy(), acc_g=np.zeros(9), acc_n=0.0, n_acc=0, acc_h=None, gn_memory=(),
+                             active=False, fallbacks=work.fallbacks + 1, event=fell_back)
+
+    def _forward(self, work: ModelLearningState, r: float, y: float) -> tuple[float, ModelLearningState]:
+        """The forward pass (as ``PidnnController.forward``) with the weights learned, its derivative with
+        respect to them, and the model plant's sensitivity one sample on."""
+        net = self.network
+        ys = net.y_scale_v
+        r_n, y_n = r / ys, y / ys
+        w = work.weights.tolist()  # plain floats for the scalar pass
         w_py, w_iy, w_dy, o_p, o_i, o_d = w[1], w[3], w[5], w[6], w[7], w[8]
-        ns = state.net_state
-        s_yn = state.s_y / ys
+        ns = work.net_state
+        s_yn = work.s_y / ys
         (net_p, net_i, net_d), (x_p, x_i, x_d), v = pidnn_forward(w, r_n, y_n, ns.x_i, ns.net_d_prev, ops=FLOATS)
         pre_i = ns.x_i + net_i  # the saturations' inputs, for their derivatives
         pre_d = net_d - ns.net_d_prev
@@ -410,18 +423,15 @@ class ModelLearningPidnn(LearningWrapper):
         d_net_i = r_n * _EYE[2] + y_n * _EYE[3] + w_iy * s_yn
         d_net_d = r_n * _EYE[4] + y_n * _EYE[5] + w_dy * s_yn
         d_x_p = d_net_p if abs(net_p) < 1.0 else np.zeros(9)
-        d_x_i = state.s_xi + d_net_i if abs(pre_i) < 1.0 else np.zeros(9)
-        d_x_d = d_net_d - state.s_netd if abs(pre_d) < 1.0 else np.zeros(9)
+        d_x_i = work.s_xi + d_net_i if abs(pre_i) < 1.0 else np.zeros(9)
+        d_x_d = d_net_d - work.s_netd if abs(pre_d) < 1.0 else np.zeros(9)
         d_v = o_p * d_x_p + o_i * d_x_i + o_d * d_x_d + x_p * _EYE[6] + x_i * _EYE[7] + x_d * _EYE[8]
         clipped = u_raw < net.u_min_v or u_raw > net.u_max_v
         s_u = np.zeros(9) if clipped else net.u_scale_v * d_v
 
         # The model plant's sensitivity one sample on (servotune.kernel.plant.step, differentiated).
         p = self._plant
-        hist = np.vstack([state.s_u_hist[1:], s_u])
-        s_y_next = fopdt_next(p.a, p.b_new, p.b_old, state.s_y, *delayed_inputs(hist, p.delay_samples))
-        return float(u), ModelLearningState(PidnnState(x_i, net_d), weights, s_y_next, hist, d_x_i, d_net_d,
-                                            acc_g, acc_n, n_acc, losses, k, baseline, active, learned,
-                                            updates, fallbacks, event, float(r), since, seg_from, seg_iae,
-                                            seg_weights, memory, rate_scale, rejections, acc_h, gn_memory)
-
+        hist = np.vstack([work.s_u_hist[1:], s_u])
+        s_y_next = fopdt_next(p.a, p.b_new, p.b_old, work.s_y, *delayed_inputs(hist, p.delay_samples))
+        return float(u), work._replace(net_state=PidnnState(x_i, net_d), s_y=s_y_next, s_u_hist=hist, s_xi=d_x_i,
+                                       s_netd=d_net_d, r_prev=float(r))

@@ -31,13 +31,17 @@ from __future__ import annotations
 import gc
 import math
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from servotune.kernel.contract import Controller
+from servotune.kernel.model import FopdtModel
+from servotune.runtime.backends import Backend
 from servotune.runtime.controllers import bumpless_state
-from servotune.runtime.log import FLAG_SHUTDOWN, trailer_lines
+from servotune.runtime.log import FLAG_SHUTDOWN, LogStream, trailer_lines
 from servotune.runtime.pacing import Clock, Pacer, Sample, make_pacer, run_clock
 from servotune.runtime.safety import EmergencyStop, SafetyGuard, SafetyLimits, StopRequest
 from servotune.runtime.timing import LateCycleError
@@ -210,7 +214,7 @@ class Shutdown:
 class _Record:
     """The run's columns, allocated before the first sample, and the live log that receives each row."""
 
-    def __init__(self, n: int, log: Any) -> None:
+    def __init__(self, n: int, log: LogStream | None) -> None:
         self.cols = np.full((9, n + 1), np.nan)
         self.cols[7:] = 0.0  # missed, flags
         self.rows = 0
@@ -237,7 +241,8 @@ class _Cycles:
     Small mutable state of one run (like ``SafetyGuard``), not a controller on the step contract.
     """
 
-    def __init__(self, controller: Any, backend: Any, ref: np.ndarray, settings: LoopSettings, limits: SafetyLimits,
+    def __init__(self, controller: Controller, backend: Backend, ref: np.ndarray, settings: LoopSettings,
+                 limits: SafetyLimits,
                  pacer: Pacer, clock: Clock, guard: SafetyGuard, record: _Record, closed_loop: bool,
                  u0_v: float) -> None:
         self.controller, self.backend, self.ref = controller, backend, ref
@@ -363,10 +368,10 @@ class _Cycles:
         return None
 
 
-def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSettings,
+def run_loop(controller: Controller, backend: Backend, reference_v: np.ndarray, settings: LoopSettings,
              limits: SafetyLimits = SafetyLimits(), stop: StopRequest | None = None,
-             u0_v: float = 0.0, log: Any = None, clock: Any = None, closed_loop: bool = True,
-             model: Any = None, y_offset: float = 0.0) -> RunResult:
+             u0_v: float = 0.0, log: LogStream | None = None, clock: Clock | None = None, closed_loop: bool = True,
+             model: FopdtModel | None = None, y_offset: float = 0.0) -> RunResult:
     """Run ``controller`` on ``backend`` over the sample instants of ``reference_v``; see the module doc.
 
     Parameters
@@ -432,8 +437,9 @@ def run_loop(controller: Any, backend: Any, reference_v: np.ndarray, settings: L
                       down.u_final_v, down.t_end_s - t0, 0.0, 0.0, cycles.end_skipped, FLAG_SHUTDOWN)
         collector.resume()
         log_error, reason = _close_log(log, down, ending.ended, ending.reason + down.note, t0)
-    return RunResult(*record.columns(), ts, pacer.name, ending.ended, reason, cycles.late_total,
-                     tuple(cycles.events), ending.error, down.safe_stop_ok, cycles.state,
+    t, r, y, u, t_actual, lateness, compute, missed, flags = record.columns()
+    return RunResult(t, r, y, u, t_actual, lateness, compute, missed, flags, ts, pacer.name, ending.ended, reason,
+                     cycles.late_total, tuple(cycles.events), ending.error, down.safe_stop_ok, cycles.state,
                      None if log is None else log.path, log_error)
 
 
@@ -448,7 +454,7 @@ def _checked_reference(reference_v: np.ndarray) -> np.ndarray:
     return ref
 
 
-def _run_limits(limits: SafetyLimits, controller: Any, backend: Any) -> SafetyLimits:
+def _run_limits(limits: SafetyLimits, controller: Controller, backend: Backend) -> SafetyLimits:
     """The limits narrowed to the controller's range and to the backend's ``output_range_v``."""
     limits = limits.narrowed_to(getattr(controller, "u_min_v", limits.u_min_v),
                                 getattr(controller, "u_max_v", limits.u_max_v))
@@ -486,7 +492,7 @@ class _PausedCollector:
             self.paused = False
 
 
-def _shut_down(backend: Any, cycles: _Cycles, clock: Clock) -> Shutdown:
+def _shut_down(backend: Backend, cycles: _Cycles, clock: Clock) -> Shutdown:
     """The final 0 V write (whatever ended the run), then the backend closed."""
     safe_ok, note = _write_zero(backend)
     u_final = 0.0 if safe_ok else cycles.u_written  # what the card last accepted
@@ -501,7 +507,7 @@ def _shut_down(backend: Any, cycles: _Cycles, clock: Clock) -> Shutdown:
     return Shutdown(safe_ok, u_final, t_end, k_final, k_final * ts, note)
 
 
-def _close_log(log: Any, down: Shutdown, ended: str, reason: str, t0_s: float) -> tuple[str | None, str]:
+def _close_log(log: LogStream | None, down: Shutdown, ended: str, reason: str, t0_s: float) -> tuple[str | None, str]:
     """The log's trailer and rename; (the error to report if the file could not be completed, the reason)."""
     if log is None:
         return None, reason
@@ -515,11 +521,11 @@ def _close_log(log: Any, down: Shutdown, ended: str, reason: str, t0_s: float) -
     return None, reason
 
 
-def _write_zero(backend: Any) -> tuple[bool, str]:
+def _write_zero(backend: Backend) -> tuple[bool, str]:
     """The final 0 V write, tried twice, then from a fresh task where the backend has one; (succeeded, text to add
     to the reason)."""
     problems: list[str] = []
-    attempts = [backend.write_u, backend.write_u]
+    attempts: list[Callable[[float], object]] = [backend.write_u, backend.write_u]
     fresh = getattr(backend, "emergency_zero", None)
     if fresh is not None:
         attempts.append(lambda _v: fresh())  # a new task: the run's own may be what is broken
@@ -537,9 +543,9 @@ def _write_zero(backend: Any) -> tuple[bool, str]:
     return False, "; the final 0 V write failed (" + "; ".join(problems) + "): the output may still be driven"
 
 
-def run(controller: Any, backend: Any, reference_v: np.ndarray, settings: LoopSettings,
-        limits: SafetyLimits = SafetyLimits(), log_path=None, u0_v: float = 0.0, clock: Any = None,
-        closed_loop: bool = True, model: Any = None, y_offset: float = 0.0) -> RunResult:
+def run(controller: Controller, backend: Backend, reference_v: np.ndarray, settings: LoopSettings,
+        limits: SafetyLimits = SafetyLimits(), log_path=None, u0_v: float = 0.0, clock: Clock | None = None,
+        closed_loop: bool = True, model: FopdtModel | None = None, y_offset: float = 0.0) -> RunResult:
     """``run_loop`` with the stop signals turned into a clean stop, and the log written as it goes.
 
     The rows go to ``log_path + ".partial"`` during the run; at the end it is renamed over

@@ -24,8 +24,6 @@ MERGED = ("grew past 80 lines with the units, rig and validate work of issue 22 
 EXCEPTIONS = {
     ("servotune/autotune.py", "autotune"): DEFERRED,
     ("servotune/pipeline.py", "build_pipeline"): DEFERRED,
-    ("runtime/learning.py", "step"): DEFERRED,
-    ("runtime/controllers.py", "step"): DEFERRED,
     ("sysid/closed_loop.py", "fit_closed_loop"): DEFERRED,
     ("sysid/identify.py", "identify"): MERGED,
     ("sysid/matload.py", "read_mat_table"): DEFERRED,

@@ -120,7 +120,6 @@ EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
     "servotune.design.search": (LAYER, frozenset({"servotune.design.cmaes",
                                                   "servotune.design.exact_loop", "servotune.design.spaces"})),
     "servotune.design.validation": (LAYER, frozenset({"servotune.sysid.identify"})),
-    "servotune.runtime.controllers": (CYCLE, frozenset({"servotune.runtime.learning"})),
     "servotune.runtime.log": (LAYER, frozenset({"servotune.kernel.jsonfile"})),
     "servotune.runtime.loop": (PLATFORM, frozenset({"os", "servotune.runtime.log"})),
     "servotune.runtime.reference": (LAYER, frozenset({"servotune.kernel.jsonfile"})),
@@ -141,7 +140,6 @@ EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
 
 # Cycles through imports inside functions (there is none through top-level imports alone).
 KNOWN_CYCLES = [
-    {"servotune.runtime.controllers", "servotune.runtime.learning"},
     {"servotune.sysid.identify", "servotune.sysid.identify_p2d"},
     {"servotune.sysid.csvtable", "servotune.sysid.matload", "servotune.sysid.records", "servotune.sysid.tdmsload"},
 ]

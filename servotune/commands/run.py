@@ -394,8 +394,9 @@ def _model_rig(model_data: dict) -> Rig:
 def _model_offset(model_data: dict) -> float:
     """A model file's identified offset (the output at 0 command), 0 when it gives none."""
     value = model_data.get("offset")
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    return float(value) if ok else 0.0
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+        return float(value)
+    return 0.0
 
 
 def _controller_rig(data: dict, where: str) -> Rig | None:
@@ -421,8 +422,8 @@ def _plant_and_model(args, data: dict, ts: float):
         allow = args.allow_negative_gain or designed_negative
         plant, model = load_plant(args.model, ts, allow, warn=lambda text: sys.stderr.write(f"warning: {text}\n"))
         return plant, model, args.model, load_model_file(args.model, ts, allow)[1]
-    model = designed_model(data, args.controller)
-    return None, model, None if model is None else "controller file", None
+    designed = designed_model(data, args.controller)
+    return None, designed, None if designed is None else "controller file", None
 
 
 def _run_rig(args, file_rig: Rig | None, model_rig: Rig | None) -> Rig:
