@@ -158,10 +158,11 @@ class LearningPidnn(LearningWrapper):
 
         The forward pass is :func:`servotune.kernel.pidnn.pidnn_forward` on floats, and the
         command :func:`servotune.kernel.saturation.clip`: with the rate at 0 this is the designed
-        network's ``step`` exactly (tests/kernel/test_loop_definitions.py). The steps, each a
-        state to the next: the previous step's learning sample completed (:meth:`_learn_from`,
-        with Shu's update when the batch is full, :meth:`_shu_update`), the windowed loss's
-        fall-back (:meth:`_fall_back`), and the forward pass (:meth:`_forward`).
+        network's ``step`` exactly (tests/kernel/test_loop_definitions.py). The steps: the previous
+        step's learning sample is completed (:meth:`_accumulate`) and, when the batch is full,
+        Shu's update applied (:meth:`_shu_update`); the windowed loss's fall-back
+        (``fall_back_check``); the forward pass (:meth:`_forward`). Plain values pass between them
+        and one state is built at the end: the step runs once per sample on the rig.
 
         Parameters
         ----------
@@ -182,42 +183,35 @@ class LearningPidnn(LearningWrapper):
         losses = state.losses + (e_v * e_v,)
         if len(losses) > s.loss_window_samples:
             losses = losses[1:]
-        work = state._replace(losses=losses, event="", learned=False)
-        if work.active and work.prev is not None and abs(e_v) >= s.error_band_v:
-            work = self._learn_from(work, r_n, y_n)
-        work = self._fall_back(work._replace(k=state.k + 1))
-        return self._forward(work, r_n, y_n)
+        weights, acc_in, acc_out, n_acc = state.weights, state.acc_in, state.acc_out, state.n_acc
+        active, updates, fallbacks, learned, event = state.active, state.updates, state.fallbacks, False, ""
+        if active and state.prev is not None and abs(e_v) >= s.error_band_v:
+            acc_in, acc_out = _accumulate(state.prev, acc_in, acc_out, r_n, y_n)
+            n_acc += 1
+            learned = True
+            if n_acc >= s.batch_samples:
+                weights = self._shu_update(weights, acc_in, acc_out, n_acc)
+                acc_in, acc_out, n_acc = _ZERO6, _ZERO3, 0
+                updates += 1
+        k = state.k + 1
+        baseline = state.baseline
+        if active and len(losses) == s.loss_window_samples:
+            baseline, fell_back = fall_back_check(s, k, baseline, losses)
+            if fell_back is not None and weights != self._w0:
+                weights, acc_in, acc_out, n_acc = self._w0, _ZERO6, _ZERO3, 0
+                active, fallbacks, event = False, fallbacks + 1, fell_back
+        u, net_state, new_prev = self._forward(weights, state, r_n, y_n)
+        return u, LearningState(net_state, weights, new_prev, acc_in, acc_out, n_acc, losses, k, baseline, active,
+                                learned, updates, fallbacks, event)
 
-    def _learn_from(self, work: LearningState, r_n: float, y_n: float) -> LearningState:
-        """Complete the learning sample of the previous step (see ``LearningSample``) and add it to the batch."""
-        prev = work.prev
-        if prev is None:  # the first sample: no step before it to learn from (step does not call it then)
-            return work
-        p_in_r, p_in_y, _, p_dv, hidden, dhidden, dnet, _ = prev
-        acc_in, acc_out = work.acc_in, work.acc_out
-        e_next = r_n - y_n
-        delta = e_next * _sgn(y_n - p_in_y) * _sgn(p_dv)
-        if delta != 0.0:
-            a = list(acc_in)
-            for j in range(3):
-                g = delta * _sgn(dhidden[j]) * _sgn(dnet[j])
-                a[2 * j] += g * p_in_r
-                a[2 * j + 1] += g * p_in_y
-            acc_in = tuple(a)
-            acc_out = (acc_out[0] + delta * hidden[0], acc_out[1] + delta * hidden[1],
-                       acc_out[2] + delta * hidden[2])
-        work = work._replace(acc_in=acc_in, acc_out=acc_out, n_acc=work.n_acc + 1, learned=True)
-        return self._shu_update(work) if work.n_acc >= self.settings.batch_samples else work
-
-    def _shu_update(self, work: LearningState) -> LearningState:
-        """The batch's update, clipped into the weight box; the batch starts again.
+    def _shu_update(self, weights: tuple, acc_in: tuple, acc_out: tuple, n_acc: int) -> tuple:
+        """The batch's update, clipped into the weight box.
 
         shu_update: W -= rate·dJ/dW with dJ/dW[j,i] = −2·w_out[j]·acc_in[j,i]/m, w_out -=
         rate·dJ/dw_out with dJ/dw_out = −2·acc_out/m (old w_out in both).
         """
         s = self.settings
-        weights, acc_in, acc_out = work.weights, work.acc_in, work.acc_out
-        gain = 2.0 * s.rate / work.n_acc
+        gain = 2.0 * s.rate / n_acc
         w = list(weights)
         w_out = weights[6:]
         for j in range(3):
@@ -228,25 +222,13 @@ class LearningPidnn(LearningWrapper):
             half = 0.5 * ((w[2] - weights[2]) - (w[3] - weights[3]))
             w[2], w[3] = weights[2] + half, weights[3] - half
         lo, hi = self._lower, self._upper
-        clipped = tuple(lo[i] if w[i] < lo[i] else (hi[i] if w[i] > hi[i] else w[i]) for i in range(9))
-        return work._replace(weights=clipped, acc_in=_ZERO6, acc_out=_ZERO3, n_acc=0, updates=work.updates + 1)
+        return tuple(lo[i] if w[i] < lo[i] else (hi[i] if w[i] > hi[i] else w[i]) for i in range(9))
 
-    def _fall_back(self, work: LearningState) -> LearningState:
-        """The windowed loss's check (``fall_back_check``): back to the designed weights, learning off."""
-        s = self.settings
-        if not (work.active and len(work.losses) == s.loss_window_samples):
-            return work
-        baseline, fell_back = fall_back_check(s, work.k, work.baseline, work.losses)
-        work = work._replace(baseline=baseline)
-        if fell_back is None or work.weights == self._w0:
-            return work
-        return work._replace(weights=self._w0, acc_in=_ZERO6, acc_out=_ZERO3, n_acc=0, active=False,
-                             fallbacks=work.fallbacks + 1, event=fell_back)
-
-    def _forward(self, work: LearningState, r_n: float, y_n: float) -> tuple[float, LearningState]:
-        """The forward pass of ``PidnnController`` in floats, and the signals the next step learns from."""
-        net, prev, ns = self.network, work.prev, work.net_state
-        (net_p, net_i, net_d), (x_p, x_i, x_d), v = pidnn_forward(work.weights, r_n, y_n, ns.x_i, ns.net_d_prev,
+    def _forward(self, weights: tuple, state: LearningState, r_n: float, y_n: float) -> tuple[float, PidnnState, tuple]:
+        """The forward pass of ``PidnnController`` in floats: (u, the network's state, the signals the next step
+        learns from)."""
+        net, prev, ns = self.network, state.prev, state.net_state
+        (net_p, net_i, net_d), (x_p, x_i, x_d), v = pidnn_forward(weights, r_n, y_n, ns.x_i, ns.net_d_prev,
                                                                   ops=FLOATS)
         u = clip(net.u_scale_v * v, net.u_min_v, net.u_max_v, ops=FLOATS)
         if prev is None:
@@ -258,7 +240,21 @@ class LearningPidnn(LearningWrapper):
             dnet = (net_p - p_net[0], net_i - p_net[1], net_d - p_net[2])
         # (inputs r_n, y_n; v; Δv; hidden; Δhidden; Δnet; net) of this step, for the next one.
         new_prev = (r_n, y_n, v, dv, (x_p, x_i, x_d), dhidden, dnet, (net_p, net_i, net_d))
-        return float(u), work._replace(net_state=PidnnState(x_i, net_d), prev=new_prev)
+        return float(u), PidnnState(x_i, net_d), new_prev
+
+
+def _accumulate(prev: tuple, acc_in: tuple, acc_out: tuple, r_n: float, y_n: float) -> tuple[tuple, tuple]:
+    """Complete the learning sample of the previous step (see ``LearningSample``): the batch's sums with it."""
+    p_in_r, p_in_y, _, p_dv, hidden, dhidden, dnet, _ = prev
+    delta = (r_n - y_n) * _sgn(y_n - p_in_y) * _sgn(p_dv)
+    if delta == 0.0:
+        return acc_in, acc_out
+    a = list(acc_in)
+    for j in range(3):
+        g = delta * _sgn(dhidden[j]) * _sgn(dnet[j])
+        a[2 * j] += g * p_in_r
+        a[2 * j + 1] += g * p_in_y
+    return tuple(a), (acc_out[0] + delta * hidden[0], acc_out[1] + delta * hidden[1], acc_out[2] + delta * hidden[2])
 
 
 def with_learning(controller: Controller, settings: LearningSettings | None = None, model: Any = None) -> Controller:

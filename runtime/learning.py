@@ -111,6 +111,47 @@ class ModelLearningState(NamedTuple):
     gn_memory: tuple = ()
 
 
+@dataclass(slots=True)
+class _Work:
+    """The fields of a ``ModelLearningState`` while one sample is worked on: mutable, so that the
+    step's named parts pass one value between them and the state is built once (``frozen``)."""
+
+    net_state: PidnnState
+    weights: np.ndarray
+    s_y: np.ndarray
+    s_u_hist: np.ndarray
+    s_xi: np.ndarray
+    s_netd: np.ndarray
+    acc_g: np.ndarray
+    acc_n: float
+    n_acc: int
+    losses: tuple
+    k: int
+    baseline: float
+    active: bool
+    learned: bool
+    updates: int
+    fallbacks: int
+    event: str
+    r_prev: float
+    since_change_s: float
+    seg_from: float
+    seg_iae: float
+    seg_weights: np.ndarray | None
+    memory: tuple
+    rate_scale: float
+    rejections: int
+    acc_h: np.ndarray | None
+    gn_memory: tuple
+
+    def frozen(self) -> ModelLearningState:
+        return ModelLearningState(self.net_state, self.weights, self.s_y, self.s_u_hist, self.s_xi, self.s_netd,
+                                  self.acc_g, self.acc_n, self.n_acc, self.losses, self.k, self.baseline, self.active,
+                                  self.learned, self.updates, self.fallbacks, self.event, self.r_prev,
+                                  self.since_change_s, self.seg_from, self.seg_iae, self.seg_weights, self.memory,
+                                  self.rate_scale, self.rejections, self.acc_h, self.gn_memory)
+
+
 _EYE = np.eye(9)
 # The I row tied: θ_yI = −θ_rI, so the Gauss–Newton step lives on the 8 columns of this map.
 _TIE = np.delete(_EYE, 3, axis=1)
@@ -290,11 +331,12 @@ class ModelLearningPidnn(LearningWrapper):
 
         The forward pass is :func:`servotune.kernel.pidnn.pidnn_forward` on floats, and the
         command :func:`servotune.kernel.saturation.clip`: with the rate at 0 this is the designed
-        network's ``step`` exactly (tests/kernel/test_loop_definitions.py). The steps, each a
-        state to the next: a set-point change closes a segment (:meth:`_close_segment`), a sample
-        outside the error band is learned from (:meth:`_learn_from`), the windowed loss may fall
-        back to the designed weights (:meth:`_fall_back`), and the forward pass carries the
-        sensitivities on (:meth:`_forward`).
+        network's ``step`` exactly (tests/kernel/test_loop_definitions.py). The steps, on one
+        working copy of the state (built into the new state once: the step runs once per sample on
+        the rig): a set-point change closes a segment (:meth:`_close_segment`), a sample outside
+        the error band is learned from (:meth:`_learn_from`), the windowed loss may fall back to
+        the designed weights (:meth:`_fall_back`), and the forward pass carries the sensitivities
+        on (:meth:`_forward`).
 
         Parameters
         ----------
@@ -314,17 +356,21 @@ class ModelLearningPidnn(LearningWrapper):
         if len(losses) > s.loss_window_samples:
             losses = losses[1:]
         since = 0.0 if r != state.r_prev else state.since_change_s + ts
-        work = state._replace(losses=losses, since_change_s=since, event="", learned=False,
-                              seg_weights=state.weights if state.seg_weights is None else state.seg_weights)
+        work = _Work(*state)
+        work.losses, work.since_change_s, work.event, work.learned = losses, since, "", False
+        if work.seg_weights is None:
+            work.seg_weights = state.weights
         if state.k > 0 and r != state.r_prev:
-            work = self._close_segment(work)
-        work = work._replace(seg_iae=work.seg_iae + abs(e_v) * ts)
+            self._close_segment(work)
+        work.seg_iae += abs(e_v) * ts
         if work.active and state.k > 0 and abs(e_v) >= s.error_band_v:
-            work = self._learn_from(work, e_v)
-        work = self._fall_back(work._replace(k=state.k + 1))
-        return self._forward(work, r, y)
+            self._learn_from(work, e_v)
+        work.k = state.k + 1
+        self._fall_back(work)
+        u = self._forward(work, r, y)
+        return u, work.frozen()
 
-    def _close_segment(self, work: ModelLearningState) -> ModelLearningState:
+    def _close_segment(self, work: _Work) -> None:
         """A set-point change (from ``work.r_prev``) closes a segment: the Gauss–Newton step, the segment guard.
 
         Its IAE is compared with that of the last segment of the same step (same from → to): if
@@ -333,38 +379,38 @@ class ModelLearningPidnn(LearningWrapper):
         loss, so that learning cannot leave the loop worse than it found it for long.
         """
         if self.step_rule == "gauss-newton":
-            work = self._gauss_newton_at_change(work)
+            self._gauss_newton_at_change(work)
         key = (work.seg_from, float(work.r_prev))
         last = next((m for m in work.memory if m[0] == key), None)
         if self.segment_guard and work.active and last is not None and work.seg_iae > _SEGMENT_TOLERANCE * last[1]:
-            work = work._replace(weights=last[2], acc_g=np.zeros(9), acc_n=0.0, n_acc=0,
-                                 rate_scale=work.rate_scale * 0.5, rejections=work.rejections + 1)
+            work.weights, work.acc_g, work.acc_n, work.n_acc = last[2], np.zeros(9), 0.0, 0
+            work.rate_scale *= 0.5
+            work.rejections += 1
         else:
-            memory = tuple(m for m in work.memory if m[0] != key) + ((key, work.seg_iae, work.seg_weights),)
-            work = work._replace(memory=memory)
-        return work._replace(seg_from=float(work.r_prev), seg_iae=0.0, seg_weights=work.weights)
+            work.memory = tuple(m for m in work.memory if m[0] != key) + ((key, work.seg_iae, work.seg_weights),)
+        work.seg_from, work.seg_iae, work.seg_weights = float(work.r_prev), 0.0, work.weights
 
-    def _gauss_newton_at_change(self, work: ModelLearningState) -> ModelLearningState:
+    def _gauss_newton_at_change(self, work: _Work) -> None:
         """Keep the closed segment's linearisation about the weights it ran with, then step on the last
         ``segments_per_step`` of them."""
         s = self.settings
-        weights, gn_memory, acc_h, updates = work.weights, work.gn_memory, work.acc_h, work.updates
-        if work.active and work.n_acc > 0 and acc_h is not None:
-            theta_j = weights / self._scale
-            gn_memory = (gn_memory + ((acc_h, work.acc_g + acc_h @ theta_j),))[-self.segments_per_step:]
+        if work.active and work.n_acc > 0 and work.acc_h is not None:
+            theta_j = work.weights / self._scale
+            closed = (work.acc_h, work.acc_g + work.acc_h @ theta_j)
+            work.gn_memory = (work.gn_memory + (closed,))[-self.segments_per_step:]
+        work.acc_g, work.acc_n, work.n_acc, work.acc_h = np.zeros(9), 0.0, 0, None
+        gn_memory = work.gn_memory
         if work.active and len(gn_memory) == self.segments_per_step:
             # An array start (not 0) keeps the sums typed as arrays; 0-array + a is a exactly.
             h_sum = sum((m[0] for m in gn_memory), np.zeros_like(gn_memory[0][0]))
             b_sum = sum((m[1] for m in gn_memory), np.zeros_like(gn_memory[0][1]))
-            d_theta = gauss_newton_step(h_sum, b_sum, weights / self._scale, self._lower / self._scale,
+            d_theta = gauss_newton_step(h_sum, b_sum, work.weights / self._scale, self._lower / self._scale,
                                         self._upper / self._scale, s.rate, self.damping,
                                         self.trust_radius, s.tie_integral_weights)
-            weights = np.clip(weights + d_theta * self._scale, self._lower, self._upper)
-            updates += 1
-        return work._replace(weights=weights, gn_memory=gn_memory, updates=updates, acc_g=np.zeros(9), acc_n=0.0,
-                             n_acc=0, acc_h=None)
+            work.weights = np.clip(work.weights + d_theta * self._scale, self._lower, self._upper)
+            work.updates += 1
 
-    def _learn_from(self, work: ModelLearningState, e_v: float) -> ModelLearningState:
+    def _learn_from(self, work: _Work, e_v: float) -> None:
         """Accumulate one sample's gradient; an NLMS step when the batch is full (``gauss-newton``: its curvature).
 
         J = c·e², ∂J/∂w = −2·c·e·s_y; in relative coordinates s_θ = s_y·scale. ``itse`` weighs each
@@ -377,35 +423,38 @@ class ModelLearningPidnn(LearningWrapper):
         since = work.since_change_s
         c = 1.0 if self.loss == "ise" else (since if self.loss == "itse" else 1.0 / max(abs(e_v), _IAE_FLOOR_V))
         s_theta = work.s_y * self._scale
-        acc_g = work.acc_g + c * e_v * s_theta
-        acc_n = work.acc_n + c * float(s_theta @ s_theta)
-        work = work._replace(acc_g=acc_g, acc_n=acc_n, n_acc=work.n_acc + 1, learned=True)
+        work.acc_g = work.acc_g + c * e_v * s_theta
+        work.acc_n = work.acc_n + c * float(s_theta @ s_theta)
+        work.n_acc += 1
+        work.learned = True
         if self.step_rule == "gauss-newton":
-            return work._replace(acc_h=c * np.outer(s_theta, s_theta) + (0.0 if work.acc_h is None else work.acc_h))
+            work.acc_h = c * np.outer(s_theta, s_theta) + (0.0 if work.acc_h is None else work.acc_h)
+            return
         if work.n_acc < s.batch_samples:
-            return work
-        dw = (work.rate_scale * s.rate * acc_g / (acc_n + _EPS)) * self._scale
+            return
+        dw = (work.rate_scale * s.rate * work.acc_g / (work.acc_n + _EPS)) * self._scale
         if s.tie_integral_weights:
             half = 0.5 * (dw[2] - dw[3])
             dw[2], dw[3] = half, -half
-        return work._replace(weights=np.clip(work.weights + dw, self._lower, self._upper), acc_g=np.zeros(9),
-                             acc_n=0.0, n_acc=0, updates=work.updates + 1)
+        work.weights = np.clip(work.weights + dw, self._lower, self._upper)
+        work.acc_g, work.acc_n, work.n_acc = np.zeros(9), 0.0, 0
+        work.updates += 1
 
-    def _fall_back(self, work: ModelLearningState) -> ModelLearningState:
+    def _fall_back(self, work: _Work) -> None:
         """The windowed loss's check (``fall_back_check``): back to the designed weights, learning off."""
         s = self.settings
         if not (work.active and len(work.losses) == s.loss_window_samples):
-            return work
-        baseline, fell_back = fall_back_check(s, work.k, work.baseline, work.losses)
-        work = work._replace(baseline=baseline)
+            return
+        work.baseline, fell_back = fall_back_check(s, work.k, work.baseline, work.losses)
         if fell_back is None or np.array_equal(work.weights, self._w0):
-            return work
-        return work._replace(weights=self._w0.copy(), acc_g=np.zeros(9), acc_n=0.0, n_acc=0, acc_h=None, gn_memory=(),
-                             active=False, fallbacks=work.fallbacks + 1, event=fell_back)
+            return
+        work.weights, work.acc_g, work.acc_n, work.n_acc = self._w0.copy(), np.zeros(9), 0.0, 0
+        work.acc_h, work.gn_memory, work.active, work.event = None, (), False, fell_back
+        work.fallbacks += 1
 
-    def _forward(self, work: ModelLearningState, r: float, y: float) -> tuple[float, ModelLearningState]:
+    def _forward(self, work: _Work, r: float, y: float) -> float:
         """The forward pass (as ``PidnnController.forward``) with the weights learned, its derivative with
-        respect to them, and the model plant's sensitivity one sample on."""
+        respect to them, and the model plant's sensitivity one sample on; the command [V]."""
         net = self.network
         ys = net.y_scale_v
         r_n, y_n = r / ys, y / ys
@@ -433,5 +482,6 @@ class ModelLearningPidnn(LearningWrapper):
         p = self._plant
         hist = np.vstack([work.s_u_hist[1:], s_u])
         s_y_next = fopdt_next(p.a, p.b_new, p.b_old, work.s_y, *delayed_inputs(hist, p.delay_samples))
-        return float(u), work._replace(net_state=PidnnState(x_i, net_d), s_y=s_y_next, s_u_hist=hist, s_xi=d_x_i,
-                                       s_netd=d_net_d, r_prev=float(r))
+        work.net_state, work.s_y, work.s_u_hist = PidnnState(x_i, net_d), s_y_next, hist
+        work.s_xi, work.s_netd, work.r_prev = d_x_i, d_net_d, float(r)
+        return float(u)
