@@ -328,8 +328,8 @@ class RunPlan:
     signals : RunSignals
         The set-point [the rig's output unit] and the load of every sample.
     offset_y : float
-        The output at rest under 0 command: ``--model``'s identified offset on a rig other than
-        the CE110 (a heater's ambient), else 0 (the CE110's runs are from rest at 0 V).
+        The output at rest under 0 command: ``--model``'s identified offset for a sensor in its
+        own unit (a heater's ambient), else 0 (a tacho in converter volts runs from rest at 0 V).
     """
 
     controller: Any
@@ -378,7 +378,9 @@ def _plan(args) -> RunPlan:
     if file_rig is None and model_rig is not None:  # an older controller file: --model's rig
         check_rig_arguments(args, ts, rig)
     _check_backend_arguments(args, model)
-    offset = 0.0 if rig.is_ce110 or model_data is None else _model_offset(model_data)
+    # The offset is simulated for a sensor in its own unit (a heater's ambient); a tacho in converter
+    # volts runs from rest at 0 V, as the CE110's always has.
+    offset = 0.0 if rig.output_in_converter_volts or model_data is None else _model_offset(model_data)
     signals = run_signals(ts, args.scenario, args.load, args.duration, args.reference, check_duration, rig, offset)
     follow_model = None if args.no_follow_check else (designed_model(data, args.controller) or model)
     return RunPlan(controller, data, _controller_to_run(controller, data, args), rig, rig_options(args, rig), model,
@@ -511,7 +513,7 @@ def _say_before(plan: RunPlan, args, log_path: str) -> None:
         sys.stderr.write(f"run: simulating the model the controller was designed for "
                          f"(K={model.gain:g}{unit}, T={model.time_constant_s:g} s, L={model.dead_time_s:g} s); "
                          "give --model to use another\n")
-    if args.backend == "sim" and not plan.rig.is_ce110 and plan.model_source == "controller file":
+    if args.backend == "sim" and not plan.rig.output_in_converter_volts and plan.model_source == "controller file":
         sys.stderr.write("run: the controller file gives no offset (the output at 0 command): the simulated plant "
                          "starts from 0; give --model MODEL.json to simulate the model file's offset\n")
     if args.backend == "daq" and model is None:
