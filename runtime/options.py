@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from servotune.kernel.rig import CE110, Rig
+from servotune.runtime.backends import Backend
 from servotune.runtime.daq_backend import DaqBackend, DaqConfig
 from servotune.runtime.loop import RealtimePriority
 from servotune.runtime.safety import NOISE_BAND_CAP_V, SafetyLimits
@@ -192,7 +193,7 @@ class RigOptions:
                          max_stale_reads=max(4, self.max_late) if self.max_late else STALE_READS_WITHOUT_LIMIT,
                          watchdog_line=self.watchdog_line)
 
-    def daq_backend(self, sample_time_s: float, nidaqmx_module: Any = None) -> Any:
+    def daq_backend(self, sample_time_s: float, nidaqmx_module: Any = None) -> Backend:
         """The card as a backend whose readings are in the sensor's unit (:class:`ScaledSensor` if it must be)."""
         backend = DaqBackend(self.daq_config(sample_time_s), nidaqmx_module)
         scale = self.y_per_adc_volt()
@@ -212,13 +213,23 @@ class ScaledSensor:
         Sensor units per ADC volt.
     """
 
-    def __init__(self, backend: Any, y_per_volt: float) -> None:
+    def __init__(self, backend: Backend, y_per_volt: float) -> None:
         if not (math.isfinite(y_per_volt) and y_per_volt > 0.0):
             raise ValueError(f"y_per_volt must be > 0, got {y_per_volt!r}")
         self.inner, self.y_per_volt = backend, float(y_per_volt)
+        self.name = backend.name
+
+    def open(self) -> None:
+        self.inner.open()
 
     def read_y(self) -> float:
         return float(self.inner.read_y()) * self.y_per_volt
+
+    def write_u(self, u_v: float) -> None:
+        self.inner.write_u(u_v)
+
+    def close(self) -> None:
+        self.inner.close()
 
     def __getattr__(self, name: str) -> Any:
         # Only reached for names this adapter does not define: the card's own.

@@ -471,3 +471,27 @@ def test_a_sigstop_freeze_counts_every_sample_it_missed(files, tmp_path):
     data = read_log(log)
     assert data["missed"].max() >= 80 and data["final_ok"]  # the freeze is one row's skipped instants
     assert summary["cycles"] < 300  # it ended at the freeze (0.8 s in), not at the end of the 6 s
+
+
+def test_a_sensor_read_through_the_adc_in_its_own_unit_on_the_card(tmp_path, capsys, card):
+    """The CE110's tacho described as a speed sensor in rpm at 200 rpm per ADC volt: the card reads
+    volts, the loop sees rpm (set-points, log, checks), and the clamp is the drive's ±10 V."""
+    from servotune.kernel.model import PAPER_MODEL
+    from servotune.kernel.model_file import write_model_file
+    from servotune.kernel.rig import Rig
+
+    rig = Rig(name="ce110-in-rpm", y_unit="rpm", y_quantity="speed", rpm_per_y=1.0, y_per_adc_volt=200.0,
+              y_min=-2000.0, y_max=2000.0, step_y=200.0)
+    model = {**PAPER_MODEL.to_dict(), "K": PAPER_MODEL.gain * 200.0, "rig": rig.to_dict()}
+    write_model_file(tmp_path / "m.json", model)
+    assert main(["design", str(tmp_path / "m.json"), "-o", str(tmp_path / "c.json")]) == 0
+    card(noise_lsb=1)
+    capsys.readouterr()
+    log = tmp_path / "r.csv"
+    code, summary, err = _json_run(capsys, ["run", str(tmp_path / "c.json"), "--backend", "daq", "--duration", "1",
+                                            *STEADY, "-o", str(log), "--json"])
+    assert code == 0, err
+    assert summary["ended"] == "completed" and summary["units"]["y"] == "rpm" and summary["clamp_v"] == [-10.0, 10.0]
+    rows = [line.split(",") for line in log.read_text().splitlines()[1:] if line and not line.startswith("#")]
+    r, y = [float(row[1]) for row in rows[:-1]], [float(row[2]) for row in rows[:-1]]
+    assert set(r) == {200.0} and 100.0 < max(y) < 260.0  # rpm, read as volts × 200

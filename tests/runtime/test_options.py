@@ -66,6 +66,7 @@ def test_the_card_writes_volts_one_to_one_and_refuses_a_drive_it_cannot_give():
 
 def test_a_scaled_sensor_reads_in_its_unit_and_is_the_card_otherwise():
     class Card:
+        name = "daq"
         hardware_timed = True
         sample_index = 7
 
