@@ -21,11 +21,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, cast
 
 from servotune.runtime.timing import REAL_CLOCK, software_instant
 
-__all__ = ["Clock", "FreeRunning", "Pacer", "Sample", "SampleClock", "SoftwareClock", "make_pacer", "run_clock"]
+__all__ = ["Clock", "FreeRunning", "HardwareTimed", "Pacer", "Reader", "Sample", "SampleClock", "SoftwareClock",
+           "make_pacer", "run_clock"]
 
 
 class Clock(Protocol):
@@ -34,6 +35,20 @@ class Clock(Protocol):
     def now(self) -> float: ...
 
     def sleep(self, seconds: float) -> None: ...
+
+
+class Reader(Protocol):
+    """What a pacer reads: the backend's ``read_y`` (``servotune.runtime.backends.Backend``)."""
+
+    def read_y(self) -> float: ...
+
+
+class HardwareTimed(Reader, Protocol):
+    """A backend whose ``read_y`` waits for the card's sample clock and then says which edge it was."""
+
+    sample_index: int  # sample clock edges since the first sample
+    staleness_s: float  # age of the sample when the read returned [s]
+    t_read_s: float  # clock time of the return [s]
 
 
 @dataclass(frozen=True)
@@ -84,7 +99,7 @@ class FreeRunning:
 
     name = "none"
 
-    def __init__(self, backend, clock: Clock) -> None:
+    def __init__(self, backend: Reader, clock: Clock) -> None:
         self.backend, self.clock = backend, clock
         self.t0_s: float | None = None
 
@@ -115,7 +130,7 @@ class SoftwareClock:
 
     name = "software"
 
-    def __init__(self, backend, clock: Clock, sample_time_s: float, late_tol_s: float, spin_s: float,
+    def __init__(self, backend: Reader, clock: Clock, sample_time_s: float, late_tol_s: float, spin_s: float,
                  n_samples: int) -> None:
         self.backend, self.clock = backend, clock
         self.ts, self.late_tol, self.spin, self.n = sample_time_s, late_tol_s, spin_s, n_samples
@@ -162,7 +177,7 @@ class SampleClock:
 
     name = "hardware"
 
-    def __init__(self, backend, sample_time_s: float, n_samples: int) -> None:
+    def __init__(self, backend: HardwareTimed, sample_time_s: float, n_samples: int) -> None:
         self.backend, self.ts, self.n = backend, sample_time_s, n_samples
         self.t0_s: float | None = None
 
@@ -178,7 +193,7 @@ class SampleClock:
         return Sample(k, y, start, float(b.staleness_s), k - k_next, past_end=k >= self.n)
 
 
-def run_clock(backend, clock: Clock | None = None) -> Clock:
+def run_clock(backend: object, clock: Clock | None = None) -> Clock:
     """The time base of a run: ``clock``, else the backend's ``clock`` if it has one, else the wall clock.
 
     Parameters
@@ -195,7 +210,7 @@ def run_clock(backend, clock: Clock | None = None) -> Clock:
     return clock or getattr(backend, "clock", None) or REAL_CLOCK
 
 
-def make_pacer(backend, realtime: bool, clock: Clock, sample_time_s: float, late_tol_s: float,
+def make_pacer(backend: Reader, realtime: bool, clock: Clock, sample_time_s: float, late_tol_s: float,
                spin_s: float, n_samples: int) -> Pacer:
     """The pacing strategy of a run: the card's clock for a hardware-timed backend, else the PC's.
 
@@ -221,7 +236,7 @@ def make_pacer(backend, realtime: bool, clock: Clock, sample_time_s: float, late
     Pacer
     """
     if realtime and getattr(backend, "hardware_timed", False):
-        return SampleClock(backend, sample_time_s, n_samples)
+        return SampleClock(cast(HardwareTimed, backend), sample_time_s, n_samples)
     if realtime:
         return SoftwareClock(backend, clock, sample_time_s, late_tol_s, spin_s, n_samples)
     return FreeRunning(backend, clock)
