@@ -140,23 +140,34 @@ def test_an_empty_u_range_is_one_error_line(tmp_path, capsys):
     assert code == 2 and err.startswith("error: ") and err.count("\n") == 1
 
 
+@pytest.fixture(scope="module")
+def designed(rig):
+    """The rig's step record identified and a controller designed for it, once per rig: (name, case, root,
+    model file, controller file)."""
+    name, case, root = rig
+    lo, hi = case.u_range
+    model, ctrl = root / "m_run.json", root / "c_run.json"
+    assert main(["identify", str(root / "step.csv"), "--u-range", str(lo), str(hi), "-o", str(model)]) == 0
+    assert main(["design", str(model), *case.design_args, "-o", str(ctrl)]) == 0
+    return name, case, root, model, ctrl
+
+
 def _read_run_log(path):
     rows = [line.split(",") for line in path.read_text().splitlines()[1:] if line and not line.startswith("#")]
     return [[float(v) for v in row[:4]] for row in rows]  # t, r, y, u
 
 
-def test_identify_design_run_on_the_sim_backend_validate(rig, capsys):
+def test_identify_design_run_on_the_sim_backend_validate(designed, capsys):
     """``run --backend sim`` drives the rig's own plant (its offset included) in the rig's units: the
     actuator range is the clamp, the sensor has no ±10 V converter limit, the design scenario's
     set-points are its steps from the plant's rest level, a set-point file's are the lab's own
     (2000 → 2500 → 2000 rpm for the drive), and ``validate`` of the run's log says AGREE."""
-    name, case, root = rig
+    name, case, root, m3, c3 = designed
     lo, hi = case.u_range
-    assert _cli(capsys, "identify", root / "step.csv", "--u-range", lo, hi, "-o", root / "m3.json")[0] == 0
-    assert _cli(capsys, "design", root / "m3.json", *case.design_args, "-o", root / "c3.json")[0] == 0
-    model = json.loads((root / "m3.json").read_text())
-    step_y = json.loads((root / "c3.json").read_text())["rig"]["step"]
-    code, out, err = _cli(capsys, "run", root / "c3.json", "--backend", "sim", "--model", root / "m3.json",
+    capsys.readouterr()
+    model = json.loads(m3.read_text())
+    step_y = json.loads(c3.read_text())["rig"]["step"]
+    code, out, err = _cli(capsys, "run", c3, "--backend", "sim", "--model", m3,
                           "--scenario", "profile", "--noise", case.noise, "-o", root / "run3.csv", "--json")
     assert code == 0 and err == "", err
     summary = json.loads(out)
@@ -175,41 +186,37 @@ def test_identify_design_run_on_the_sim_backend_validate(rig, capsys):
 
     hold = 8 * case.hold_s / 3
     (root / "ref.csv").write_text("t,r\n" + "".join(f"{i * hold!r},{s!r}\n" for i, s in enumerate(case.setpoints)))
-    code, out, err = _cli(capsys, "run", root / "c3.json", "--backend", "sim", "--model", root / "m3.json",
+    code, out, err = _cli(capsys, "run", c3, "--backend", "sim", "--model", m3,
                           "--reference", root / "ref.csv", "--duration", 3 * hold, "--noise", case.noise,
                           "-o", root / "lab.csv", "--json")
     assert code == 0 and err == "" and json.loads(out)["ended"] == "completed", err
     control = _read_run_log(root / "lab.csv")[:-1]  # the last row is the final 0 V write
     assert [row[1] for row in control][::int(round(hold / case.ts_s))] == list(case.setpoints)
-    code, out, err = _cli(capsys, "validate", root / "m3.json", root / "c3.json", root / "lab.csv", "--json")
+    code, out, err = _cli(capsys, "validate", m3, c3, root / "lab.csv", "--json")
     assert code == 0 and err == "", err
     result = json.loads(out)
     assert result["agrees"], result["warnings"]
     assert result["units"]["y"] == case.y_unit
 
 
-def test_run_without_a_model_file_says_the_offset_is_not_simulated(rig, capsys):
-    name, case, root = rig
-    lo, hi = case.u_range
-    assert _cli(capsys, "identify", root / "step.csv", "--u-range", lo, hi, "-o", root / "m4.json")[0] == 0
-    assert _cli(capsys, "design", root / "m4.json", *case.design_args, "-o", root / "c4.json")[0] == 0
-    code, out, err = _cli(capsys, "run", root / "c4.json", "--backend", "sim", "-o", root / "run4.csv", "--json")
+def test_run_without_a_model_file_says_the_offset_is_not_simulated(designed, capsys):
+    name, case, root, _, ctrl = designed
+    capsys.readouterr()
+    code, out, err = _cli(capsys, "run", ctrl, "--backend", "sim", "-o", root / "run4.csv", "--json")
     assert code == 0 and json.loads(out)["ended"] == "completed"
     assert f"{case.y_unit}/{case.u_unit}" in err and "gives no offset" in err
 
 
-def test_run_refuses_an_output_unit_the_controller_was_not_designed_for(rig, capsys):
-    name, case, root = rig
+def test_run_refuses_an_output_unit_the_controller_was_not_designed_for(designed, capsys):
+    name, case, root, model, ctrl = designed
     lo, hi = case.u_range
-    assert _cli(capsys, "identify", root / "step.csv", "--u-range", lo, hi, "-o", root / "m5.json")[0] == 0
-    assert _cli(capsys, "design", root / "m5.json", *case.design_args, "-o", root / "c5.json")[0] == 0
+    capsys.readouterr()
     other = "V" if case.y_unit != "V" else "rpm"
-    code, out, err = _cli(capsys, "run", root / "c5.json", "--backend", "sim", "--y-units", other, "-o",
-                          root / "run5.csv")
+    code, out, err = _cli(capsys, "run", ctrl, "--backend", "sim", "--y-units", other, "-o", root / "run5.csv")
     assert code == 2 and err.startswith("error: --y-units") and err.count("\n") == 1
     assert not (root / "run5.csv").exists()
     # --u-range narrows the actuator range the run may use
-    code, out, err = _cli(capsys, "run", root / "c5.json", "--backend", "sim", "--model", root / "m5.json",
+    code, out, err = _cli(capsys, "run", ctrl, "--backend", "sim", "--model", model,
                           "--u-range", lo, lo + 0.9 * (hi - lo), "-o", root / "run5.csv", "--json")
     assert code == 0, err
     assert json.loads(out)["clamp_v"] == [lo, pytest.approx(lo + 0.9 * (hi - lo))]
