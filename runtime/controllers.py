@@ -21,7 +21,9 @@ from servotune.kernel.errors import InputError
 from servotune.kernel.kinds import is_learnable
 from servotune.kernel.pidnn import PidnnController, PidnnState, pidnn_forward
 from servotune.kernel.saturation import FLOATS, clip
-from servotune.runtime.guard_rails import (  # re-exported: the learning API has always been here
+
+# The learning settings and guard rails lived here before servotune.runtime.guard_rails: still importable from here.
+from servotune.runtime.guard_rails import (  # noqa: F401 - re-exported
     LEARNING_RULES,
     MODEL_STEP_RULES,
     LearningSettings,
@@ -30,9 +32,8 @@ from servotune.runtime.guard_rails import (  # re-exported: the learning API has
 )
 from servotune.runtime.learning import ModelLearningPidnn
 
-__all__ = ["LEARNING_RULES", "LearningPidnn", "LearningSettings", "LearningState", "LearningWrapper",
-           "MODEL_STEP_RULES", "ModelLearningPidnn", "bumpless_state", "fall_back_check", "load_controller",
-           "with_learning"]
+# What this module defines (the re-exported names are documented where they are defined).
+__all__ = ["LearningPidnn", "LearningState", "bumpless_state", "load_controller", "with_learning"]
 
 
 def load_controller(path: str | os.PathLike) -> tuple[RangedController, dict]:
