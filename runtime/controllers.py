@@ -9,7 +9,6 @@ and ``servotune.kernel.pidnn.shu_update`` sample by sample.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 from typing import Any, NamedTuple, cast
@@ -22,6 +21,19 @@ from servotune.kernel.errors import InputError
 from servotune.kernel.kinds import is_learnable
 from servotune.kernel.pidnn import PidnnController, PidnnState, pidnn_forward
 from servotune.kernel.saturation import FLOATS, clip
+
+# The learning settings and guard rails lived here before servotune.runtime.guard_rails: still importable from here.
+from servotune.runtime.guard_rails import (  # noqa: F401 - re-exported
+    LEARNING_RULES,
+    MODEL_STEP_RULES,
+    LearningSettings,
+    LearningWrapper,
+    fall_back_check,
+)
+from servotune.runtime.learning import ModelLearningPidnn
+
+# What this module defines (the re-exported names are documented where they are defined).
+__all__ = ["LearningPidnn", "LearningState", "bumpless_state", "load_controller", "with_learning"]
 
 
 def load_controller(path: str | os.PathLike) -> tuple[RangedController, dict]:
@@ -40,93 +52,7 @@ def bumpless_state(controller: Any, y0_v: float, u0_v: float = 0.0) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------
-# PIDNN online learning with guard rails
-
-
-LEARNING_RULES = ("shu", "model")
-# The model-based rule's steps (servotune.runtime.learning.STEP_RULES; that module imports this one).
-MODEL_STEP_RULES = ("nlms", "gauss-newton")
-
-
-@dataclass(frozen=True)
-class LearningSettings:
-    """How a PIDNN learns online, and the guard rails around it.
-
-    Parameters
-    ----------
-    rate : float
-        Gradient step of Shu's rule (normalised units).
-    batch_samples : int
-        m: the weights are updated once every m learning samples with the mean gradient of
-        J = (1/m)·Σ e² over them (``servotune.kernel.pidnn.shu_update`` on the batch).
-    bound_fraction : float
-        Every weight stays inside w0 ± bound_fraction·max(|w0|, bound_floor) of its initial value
-        (a box, so a sign never flips and the loop stays near the designed one).
-    bound_floor : float
-        Smallest half-width of the box, so that a zero initial weight may still move a little.
-    error_band_v : float
-        Learning pauses while |r − y| < error_band_v [tacho V]: around the set-point the error is
-        mostly sensor noise, and learning from it only makes the weights drift.
-    loss_window_samples : int
-        Length of the window of the loss used by the fall-back.
-    loss_limit_v2 : float
-        Absolute fall-back limit on the windowed mean of (r − y)² [V²].
-    loss_growth : float or None
-        Relative fall-back limit: the windowed loss may not exceed loss_growth times the largest
-        windowed loss of the first ``baseline_samples`` samples (the designed weights have barely
-        moved then, so that is what the frozen network achieves on this plant). None disables it.
-        It assumes the first seconds of the run excite the loop as much as later ones (true of
-        the paper's scenarios and of repeated steps); if not, it falls back early, which is safe.
-    baseline_samples : int
-        Length of that baseline period (>= loss_window_samples).
-
-    Once the learned weights have moved and either limit is exceeded, the initial weights are
-    restored, learning stays off for the rest of the run and an event is logged.
-    tie_integral_weights : bool
-        Keep the I neuron's weights opposite (w_r = −w_y) by projecting its update on (1, −1).
-        The I neuron integrates w_r·r + w_y·y, which vanishes at y = r only if w_r = −w_y: left
-        free, Shu's rule breaks the symmetry and leaves a steady-state error (10 RPM on the
-        paper's plant in the load scenario). False gives Shu's rule exactly.
-    rule : {"shu", "model"}
-        Which learning rule :func:`with_learning` builds: Shu's sign-Jacobian rule
-        (:class:`LearningPidnn`) or the gradient through the identified plant model
-        (:class:`servotune.runtime.learning.ModelLearningPidnn`, which needs the model).
-    model_step_rule : {"nlms", "gauss-newton"}
-        The model-based rule's step (``ModelLearningPidnn.step_rule``): a normalised step per
-        batch, or a Gauss–Newton step per set-point change (then ``rate`` is its fraction, 1
-        for the full step). Ignored by Shu's rule.
-    """
-
-    rate: float = 0.02
-    batch_samples: int = 10
-    bound_fraction: float = 0.5
-    bound_floor: float = 1e-3
-    error_band_v: float = 0.02
-    loss_window_samples: int = 100
-    loss_limit_v2: float = 0.25
-    loss_growth: float | None = 1.25
-    baseline_samples: int = 300
-    tie_integral_weights: bool = True
-    rule: str = "shu"
-    model_step_rule: str = "nlms"
-
-    def __post_init__(self) -> None:
-        if self.rule not in LEARNING_RULES:
-            raise ValueError(f"rule must be one of {LEARNING_RULES}, got {self.rule!r}")
-        if self.model_step_rule not in MODEL_STEP_RULES:
-            raise ValueError(f"model_step_rule must be one of {MODEL_STEP_RULES}, got {self.model_step_rule!r}")
-        for name in ("rate", "bound_fraction", "bound_floor", "error_band_v", "loss_limit_v2"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        for name in ("batch_samples", "loss_window_samples", "baseline_samples"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if self.baseline_samples < self.loss_window_samples:
-            raise ValueError("baseline_samples must be >= loss_window_samples")
-        if self.loss_growth is not None and not (math.isfinite(self.loss_growth) and self.loss_growth >= 1.0):
-            raise ValueError(f"loss_growth must be >= 1 or None, got {self.loss_growth!r}")
+# PIDNN online learning with guard rails (the settings and the fall-back: servotune.runtime.guard_rails)
 
 
 class LearningState(NamedTuple):
@@ -163,60 +89,6 @@ def _sgn(x: float) -> float:
 
 _ZERO6 = (0.0,) * 6
 _ZERO3 = (0.0,) * 3
-
-
-def fall_back_check(s: LearningSettings, k: int, baseline: float, losses) -> tuple[float, str | None]:
-    """The guard rail shared by every learning rule, on a full window of squared errors.
-
-    Returns the baseline (the largest windowed loss of the first ``baseline_samples`` samples)
-    and, when the windowed loss exceeds its limit, the event text of a fall-back (else None).
-    """
-    loss = sum(losses) / s.loss_window_samples
-    if k <= s.baseline_samples:
-        baseline = max(baseline, loss)
-    limit = s.loss_limit_v2
-    if s.loss_growth is not None and k > s.baseline_samples and baseline > 0.0:
-        limit = min(limit, s.loss_growth * baseline)
-    if loss > limit:
-        return baseline, (f"learning fall-back: windowed loss {loss:.4g} V^2 > limit {limit:.4g} V^2; "
-                          "initial weights restored, learning off")
-    return baseline, None
-
-
-class LearningWrapper:
-    """What every learning PIDNN shows the loop and the safety clamp, whatever its rule.
-
-    A subclass holds ``network`` (the PIDNN it wraps) and sets ``_w0``, ``_lower`` and ``_upper``
-    (initial weights and the weight box) in ``__post_init__``.
-    """
-
-    # Declared for static tools; the subclasses (frozen dataclasses) set them (Shu's rule as
-    # tuples of floats, the model-based rule as arrays).
-    network: PidnnController
-    _w0: Any
-    _lower: Any
-    _upper: Any
-
-    @property
-    def sample_time_s(self) -> float:
-        return self.network.sample_time_s
-
-    @property
-    def u_min_v(self) -> float:
-        return self.network.u_min_v
-
-    @property
-    def u_max_v(self) -> float:
-        return self.network.u_max_v
-
-    @property
-    def initial_weights(self) -> np.ndarray:
-        return np.array(self._w0)  # a copy: the caller may change it
-
-    @property
-    def weight_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """(lower, upper) of the weight box, layout of ``PidnnController.weights``."""
-        return np.array(self._lower), np.array(self._upper)
 
 
 @dataclass(frozen=True)
@@ -287,7 +159,11 @@ class LearningPidnn(LearningWrapper):
 
         The forward pass is :func:`servotune.kernel.pidnn.pidnn_forward` on floats, and the
         command :func:`servotune.kernel.saturation.clip`: with the rate at 0 this is the designed
-        network's ``step`` exactly (tests/kernel/test_loop_definitions.py).
+        network's ``step`` exactly (tests/kernel/test_loop_definitions.py). The steps: the previous
+        step's learning sample is completed (:meth:`_accumulate`) and, when the batch is full,
+        Shu's update applied (:meth:`_shu_update`); the windowed loss's fall-back
+        (``fall_back_check``); the forward pass (:meth:`_forward`). Plain values pass between them
+        and one state is built at the end: the step runs once per sample on the rig.
 
         Parameters
         ----------
@@ -301,75 +177,61 @@ class LearningPidnn(LearningWrapper):
         (u, state)
             The clipped command [V] and the state after this sample.
         """
-        net = self.network
         s = self.settings
-        ys = net.y_scale_v
-        r_n = r / ys
-        y_n = y / ys
-        weights = state.weights
-        acc_in, acc_out, n_acc = state.acc_in, state.acc_out, state.n_acc
-        active, updates, fallbacks = state.active, state.updates, state.fallbacks
-        event = ""
-        learned = False
-
+        ys = self.network.y_scale_v
+        r_n, y_n = r / ys, y / ys
         e_v = r - y
         losses = state.losses + (e_v * e_v,)
         if len(losses) > s.loss_window_samples:
             losses = losses[1:]
-
-        prev = state.prev
-        if active and prev is not None and abs(e_v) >= s.error_band_v:
-            # Complete the learning sample of the previous step (see LearningSample).
-            p_in_r, p_in_y, _, p_dv, hidden, dhidden, dnet, _ = prev
-            p_y_n = p_in_y
-            e_next = r_n - y_n
-            delta = e_next * _sgn(y_n - p_y_n) * _sgn(p_dv)
-            if delta != 0.0:
-                a = list(acc_in)
-                for j in range(3):
-                    g = delta * _sgn(dhidden[j]) * _sgn(dnet[j])
-                    a[2 * j] += g * p_in_r
-                    a[2 * j + 1] += g * p_in_y
-                acc_in = tuple(a)
-                acc_out = (acc_out[0] + delta * hidden[0], acc_out[1] + delta * hidden[1],
-                           acc_out[2] + delta * hidden[2])
+        weights, acc_in, acc_out, n_acc = state.weights, state.acc_in, state.acc_out, state.n_acc
+        active, updates, fallbacks, learned, event = state.active, state.updates, state.fallbacks, False, ""
+        if active and state.prev is not None and abs(e_v) >= s.error_band_v:
+            acc_in, acc_out = _accumulate(state.prev, acc_in, acc_out, r_n, y_n)
             n_acc += 1
             learned = True
             if n_acc >= s.batch_samples:
-                # shu_update: W -= rate·dJ/dW with dJ/dW[j,i] = −2·w_out[j]·acc_in[j,i]/m,
-                # w_out -= rate·dJ/dw_out with dJ/dw_out = −2·acc_out/m (old w_out in both).
-                gain = 2.0 * s.rate / n_acc
-                w = list(weights)
-                w_out = weights[6:]
-                for j in range(3):
-                    w[2 * j] += gain * w_out[j] * acc_in[2 * j]
-                    w[2 * j + 1] += gain * w_out[j] * acc_in[2 * j + 1]
-                    w[6 + j] += gain * acc_out[j]
-                if s.tie_integral_weights:
-                    half = 0.5 * ((w[2] - weights[2]) - (w[3] - weights[3]))
-                    w[2], w[3] = weights[2] + half, weights[3] - half
-                lo, hi = self._lower, self._upper
-                weights = tuple(lo[i] if w[i] < lo[i] else (hi[i] if w[i] > hi[i] else w[i]) for i in range(9))
+                weights = self._shu_update(weights, acc_in, acc_out, n_acc)
                 acc_in, acc_out, n_acc = _ZERO6, _ZERO3, 0
                 updates += 1
-
         k = state.k + 1
         baseline = state.baseline
         if active and len(losses) == s.loss_window_samples:
             baseline, fell_back = fall_back_check(s, k, baseline, losses)
             if fell_back is not None and weights != self._w0:
-                weights = self._w0
-                acc_in, acc_out, n_acc = _ZERO6, _ZERO3, 0
-                active = False
-                fallbacks += 1
-                event = fell_back
+                weights, acc_in, acc_out, n_acc = self._w0, _ZERO6, _ZERO3, 0
+                active, fallbacks, event = False, fallbacks + 1, fell_back
+        u, net_state, new_prev = self._forward(weights, state, r_n, y_n)
+        return u, LearningState(net_state, weights, new_prev, acc_in, acc_out, n_acc, losses, k, baseline, active,
+                                learned, updates, fallbacks, event)
 
-        # The forward pass of PidnnController, in floats.
-        ns = state.net_state
+    def _shu_update(self, weights: tuple, acc_in: tuple, acc_out: tuple, n_acc: int) -> tuple:
+        """The batch's update, clipped into the weight box.
+
+        shu_update: W -= rate·dJ/dW with dJ/dW[j,i] = −2·w_out[j]·acc_in[j,i]/m, w_out -=
+        rate·dJ/dw_out with dJ/dw_out = −2·acc_out/m (old w_out in both).
+        """
+        s = self.settings
+        gain = 2.0 * s.rate / n_acc
+        w = list(weights)
+        w_out = weights[6:]
+        for j in range(3):
+            w[2 * j] += gain * w_out[j] * acc_in[2 * j]
+            w[2 * j + 1] += gain * w_out[j] * acc_in[2 * j + 1]
+            w[6 + j] += gain * acc_out[j]
+        if s.tie_integral_weights:
+            half = 0.5 * ((w[2] - weights[2]) - (w[3] - weights[3]))
+            w[2], w[3] = weights[2] + half, weights[3] - half
+        lo, hi = self._lower, self._upper
+        return tuple(lo[i] if w[i] < lo[i] else (hi[i] if w[i] > hi[i] else w[i]) for i in range(9))
+
+    def _forward(self, weights: tuple, state: LearningState, r_n: float, y_n: float) -> tuple[float, PidnnState, tuple]:
+        """The forward pass of ``PidnnController`` in floats: (u, the network's state, the signals the next step
+        learns from)."""
+        net, prev, ns = self.network, state.prev, state.net_state
         (net_p, net_i, net_d), (x_p, x_i, x_d), v = pidnn_forward(weights, r_n, y_n, ns.x_i, ns.net_d_prev,
                                                                   ops=FLOATS)
         u = clip(net.u_scale_v * v, net.u_min_v, net.u_max_v, ops=FLOATS)
-
         if prev is None:
             dv, dhidden, dnet = 0.0, _ZERO3, _ZERO3
         else:
@@ -379,8 +241,21 @@ class LearningPidnn(LearningWrapper):
             dnet = (net_p - p_net[0], net_i - p_net[1], net_d - p_net[2])
         # (inputs r_n, y_n; v; Δv; hidden; Δhidden; Δnet; net) of this step, for the next one.
         new_prev = (r_n, y_n, v, dv, (x_p, x_i, x_d), dhidden, dnet, (net_p, net_i, net_d))
-        return float(u), LearningState(PidnnState(x_i, net_d), weights, new_prev, acc_in, acc_out, n_acc,
-                                       losses, k, baseline, active, learned, updates, fallbacks, event)
+        return float(u), PidnnState(x_i, net_d), new_prev
+
+
+def _accumulate(prev: tuple, acc_in: tuple, acc_out: tuple, r_n: float, y_n: float) -> tuple[tuple, tuple]:
+    """Complete the learning sample of the previous step (see ``LearningSample``): the batch's sums with it."""
+    p_in_r, p_in_y, _, p_dv, hidden, dhidden, dnet, _ = prev
+    delta = (r_n - y_n) * _sgn(y_n - p_in_y) * _sgn(p_dv)
+    if delta == 0.0:
+        return acc_in, acc_out
+    a = list(acc_in)
+    for j in range(3):
+        g = delta * _sgn(dhidden[j]) * _sgn(dnet[j])
+        a[2 * j] += g * p_in_r
+        a[2 * j + 1] += g * p_in_y
+    return tuple(a), (acc_out[0] + delta * hidden[0], acc_out[1] + delta * hidden[1], acc_out[2] + delta * hidden[2])
 
 
 def with_learning(controller: Controller, settings: LearningSettings | None = None, model: Any = None) -> Controller:
@@ -406,8 +281,6 @@ def with_learning(controller: Controller, settings: LearningSettings | None = No
     network = cast(PidnnController, controller)
     settings = settings or LearningSettings()
     if settings.rule == "model":
-        from servotune.runtime.learning import ModelLearningPidnn  # it imports this module
-
         if model is None:
             raise InputError("the model-based learning rule needs the plant model (the controller file's)")
         return ModelLearningPidnn(network, model, settings, step_rule=settings.model_step_rule)
