@@ -15,19 +15,18 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
-from typing import TYPE_CHECKING, Any, cast
+from typing import Any, cast
 
 from servotune.design.envelope import Envelope, box_corners, check_envelope
 from servotune.design.margins import margins_over
+from servotune.design.search import SearchSettings
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import FopdtModel
 
-if TYPE_CHECKING:
-    from servotune.design.search import SearchSettings
-
-__all__ = ["CONTROLLER_TYPES", "METHODS", "METHOD_NAMES", "DesignLoop", "DesignMethod", "Designed", "ImcOptions",
-           "KuhnOptions", "MethodOptions", "NoOptions", "PidnnOptOptions", "RuleOptions", "SimcOptions",
+__all__ = ["CONTROLLER_TYPES", "METHODS", "METHOD_NAMES", "PID_ENVELOPE_CANDIDATES", "PID_ENVELOPE_STAGES",
+           "PID_ENVELOPE_STARTS", "DesignLoop", "DesignMethod", "Designed", "ImcOptions", "KuhnOptions",
+           "MethodOptions", "NoOptions", "PidOptOptions", "PidnnOptOptions", "RuleOptions", "SimcOptions",
            "design_controller_file", "design_method"]
 
 Progress = Callable[[str], None] | None
@@ -404,7 +403,6 @@ def _build_pidnn_opt(model: FopdtModel, loop: DesignLoop, options: PidnnOptOptio
 
 def _build_pid_opt(model: FopdtModel, loop: DesignLoop, options: PidOptOptions, progress: Progress) -> Designed:
     from servotune.design.optimise import optimise_pid
-    from servotune.design.search import SearchSettings
     from servotune.kernel.scenarios import DEFAULT_LOAD_V
 
     settings = options.settings or SearchSettings()

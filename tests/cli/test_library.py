@@ -56,7 +56,8 @@ def test_run_pipeline_identifies_and_designs_what_the_parts_give(robust_run):
 def test_run_pipeline_writes_its_files_and_report(robust_run):
     result, _ = robust_run
     written = sorted(p.name for p in result.folder.iterdir())
-    assert written == sorted(set(FILES) - {"tradeoff.png"})
+    # Without the envelope there is no 2-DOF PID over it: the robust PIDNN is the robust design.
+    assert written == sorted(set(FILES) - {"tradeoff.png", "pid_robust.json", "pid_robust.mat"})
     on_disk = json.loads((result.folder / "pipeline.json").read_text())
     assert on_disk == result.summary
     assert result.report_path.read_text(encoding="utf-8").startswith("#")
@@ -191,3 +192,18 @@ def test_the_envelope_pipeline_designs_for_it_and_reports_it(envelope_run):
     assert kuhn_rows["worst"]["corners"] == json.loads(json.dumps(
         check_envelope(kuhn, corners, report_env, EnvelopeTargets.robust()).worst()))
     assert kuhn_rows["margins"]["nominal"]["ms"] > 1.0 and "margins" in data
+
+
+@pytest.mark.slow
+def test_the_robust_envelope_pipeline_recommends_the_pid_that_holds_the_corners(tmp_path):
+    """The default pipeline (envelope on, robust): the 2-DOF PID over the envelope is designed and
+    recommended, the robust PIDNN only with ``robust_pidnn``, and the recommended file holds the
+    envelope's steps on the model and on the corners (the report's check)."""
+    out = tmp_path / "run"
+    result = run_pipeline(DATA / "ce110_step.csv", out, PipelineOptions(search=SMALL))
+    assert (out / "pid_robust.json").exists() and not (out / "pidnn_robust.json").exists()
+    rec = result.controller_file("recommended")
+    assert rec["recommended"]["source"] == "pid_robust.json" and rec["anti_windup"] == "back-calculation"
+    assert result.summary["recommended"]["controller"] == "pid_robust"
+    ok = result.summary["envelope"]["controllers"]["pid_robust"]["ok"]
+    assert ok == {"nominal": True, "corners": True}, result.summary["envelope"]["controllers"]["pid_robust"]["worst"]
