@@ -34,8 +34,13 @@ import time
 
 import numpy as np
 
-from servotune.kernel.motor import MotorPlant, random_motor
-from servotune.kernel.simulate import simulate_open_loop
+from servotune.autotune import AutotuneSettings, autotune
+from servotune.design.envelope import Envelope, default_envelope, envelope_steps, simulate_steps
+from servotune.design.metrics import response_metrics, segment_metrics
+from servotune.kernel.controller_file import controller_from_dict
+from servotune.kernel.motor import MotorPlant, random_motor, small_signal_fopdt
+from servotune.kernel.simulate import simulate_closed_loop, simulate_open_loop
+from servotune.runtime.backends import SimBackend
 from servotune.runtime.experiment import StaircaseExperiment
 from servotune.sysid.identify import identify
 from servotune.sysid.ripple import record_ripple
@@ -56,6 +61,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--autotune", type=int, default=0, metavar="M", help="also autotune the first M motors")
+    parser.add_argument("--setpoint", type=float, default=200.0, metavar="RPM", help="the autotune's set-point")
     args = parser.parse_args()
     stairs = StaircaseExperiment()
     u_s = stairs.input_v()
@@ -100,41 +106,100 @@ def main() -> int:
     print(f"noise sigma with the ripple removed:   worst error {clean_err:.3f} RPM  ratio {raw_err / clean_err:.0f}")
     print(f"pulses per revolution named:           {sum(r['pulses_named'] for r in rows)} of {n}, "
           f"{sum(not r['pulses_ok'] for r in rows)} wrong")
+    if args.autotune:
+        print(f"\nautotune on motors 1..{args.autotune} (sim backend, {NOISE_RPM} RPM noise, set-point "
+              f"{args.setpoint:g} RPM, envelope designs as 'servotune autotune'); targets: true overshoot <= 3 % on "
+              "the profile and on every envelope step, |predicted - true| <= 1.5 points, sse <= 1 % + 2 RPM")
+    rows = []
     for seed in range(1, args.autotune + 1):
-        autotune_motor(seed)
+        rows.append(autotune_motor(seed, args.setpoint))
+        print_autotune(rows[-1])
+    if rows:
+        print(f"controllers written: {sum(r['written'] for r in rows)} of {len(rows)}; every target met: "
+              f"{sum(r.get('ok', False) for r in rows)} of {len(rows)}")
     return 0
 
 
-def autotune_motor(seed: int) -> None:
-    """Autotune on random motor ``seed``; print its true, predicted and measured figures."""
-    from servotune.autotune import AutotuneSettings, autotune
-    from servotune.design.metrics import response_metrics
-    from servotune.kernel.controller_file import controller_from_dict
-    from servotune.kernel.motor import small_signal_fopdt
-    from servotune.kernel.simulate import simulate_closed_loop
-    from servotune.runtime.backends import SimBackend
+class TruthBackend(SimBackend):
+    """The sim backend that also keeps the true output (noise- and ripple-free tacho) at every read."""
 
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.true_v: list[float] = []
+
+    def read_y(self) -> float:
+        self.true_v.append(self.true_y())
+        return super().read_y()
+
+
+def true_envelope(controller, data: dict, motor) -> dict:
+    """The controller on the motor over every step of its design's envelope, from the steady state
+    before each step: the worst true overshoot and its step, the worst steady-state error excess."""
+    env = Envelope.from_dict(data["envelope"]) if "envelope" in data else default_envelope(
+        [small_signal_fopdt(motor)], -controller.u_min_v)
+    pairs = [(s.from_rpm, s.to_rpm) for s in envelope_steps(env)]
+    rows = simulate_steps(controller, small_signal_fopdt(motor), pairs, plant=motor)
+    worst = max(rows, key=lambda r: r.overshoot_percent)
+    return {"os": worst.overshoot_percent, "step": (worst.from_rpm, worst.to_rpm), "steps": len(rows),
+            "sse": max(abs(r.steady_state_error_rpm) - 0.01 * abs(r.to_rpm) for r in rows)}
+
+
+def autotune_motor(seed: int, setpoint_rpm: float = 200.0) -> dict:
+    """Autotune random motor ``seed`` as ``servotune autotune`` does (envelope designs); judge it on the truth."""
     motor = random_motor(seed)
-    settings = AutotuneSettings(setpoint_rpm=200.0)
+    settings = AutotuneSettings(setpoint_rpm=setpoint_rpm, envelope=True)
+    backends: dict[int, TruthBackend] = {}
+
+    def factory(i: int) -> TruthBackend:
+        backends[i] = TruthBackend(motor, TS, noise_rpm=NOISE_RPM, seed=100 * seed + i)
+        return backends[i]
+
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as out:
-        result = autotune(lambda i: SimBackend(motor, TS, noise_rpm=NOISE_RPM, seed=100 * seed + i), settings, out)
+        result = autotune(factory, settings, out)
+    row = {"seed": seed, "written": result.final_index is not None, "stopped": result.stopped,
+           "took_s": time.perf_counter() - start, "runs": len(result.iterations)}
     if result.final_index is None:
-        print(f"motor {seed}: no final controller ({result.stopped})")
-        return
+        return row
     final = result.iterations[result.final_index - 1]
     controller = controller_from_dict(result.final_data)
+    predicted = final.design.predicted
+    # The run the autotune judged, on the true output it had (the backend kept it).
+    t, r, _, u = final.signals
+    y_true = np.asarray(backends[1 + final.index].true_v[:t.size])
     profile = settings.profile()
-    truth = simulate_closed_loop(controller, motor, profile, u_min_v=-10.0, u_max_v=10.0)
-    steps = [m for m in response_metrics(truth, profile, small_signal_fopdt(motor), -10.0, 10.0)
-             if m.kind == "setpoint"]
-    true_os = max(m.overshoot_percent or 0.0 for m in steps)
-    ss = max(abs(m.steady_state_error_rpm or 0.0) - 0.01 * abs(m.to_rpm) for m in steps)
-    predicted = final.design.predicted["centre_overshoot_percent"]
-    print(f"motor {seed}: true overshoot {true_os:.2f} % (<= 3), predicted {predicted:.2f} % "
-          f"(|diff| {abs(predicted - true_os):.2f} <= 1.5), measured {final.overshoot_percent:.2f} %, "
-          f"max(|e| - 1 % of r) {ss:+.2f} RPM (<= 2); final K {final.fit_model.gain:.4f} vs "
-          f"{motor.moving_gain:.4f}; {time.perf_counter() - start:.0f} s")
+    run_steps = [m for m in segment_metrics(t, r, y_true, u, profile, small_signal_fopdt(motor))
+                 if m.kind == "setpoint"]
+    # The profile re-simulated noise-free (what the prediction is a prediction of).
+    sim = simulate_closed_loop(controller, motor, profile, u_min_v=-10.0, u_max_v=10.0)
+    sim_steps = [m for m in response_metrics(sim, profile, small_signal_fopdt(motor), -10.0, 10.0)
+                 if m.kind == "setpoint"]
+    env = true_envelope(controller, result.final_data, motor)
+    env_predicted = predicted.get("structure_envelope", predicted.get("envelope", {})).get("overshoot_percent")
+    row.update(final=final.index, true_os=max(m.overshoot_percent or 0.0 for m in sim_steps),
+               predicted_os=predicted["predicted_overshoot_percent"],
+               run_true_os=max(m.overshoot_percent or 0.0 for m in run_steps), measured_os=final.overshoot_percent,
+               env_os=env["os"], env_step=env["step"], env_steps=env["steps"], env_predicted=env_predicted,
+               sse=max(env["sse"], max(abs(m.steady_state_error_rpm or 0.0) - 0.01 * abs(m.to_rpm) for m in sim_steps)),
+               structure=result.step_identification.get("structure") is not None, k=final.fit_model.gain,
+               k_true=motor.moving_gain)
+    row["ok"] = bool(row["env_os"] <= 3.0 and row["true_os"] <= 3.0 and abs(row["predicted_os"] - row["true_os"]) <= 1.5
+                     and env_predicted is not None and abs(env_predicted - row["env_os"]) <= 1.5 and row["sse"] <= 2.0)
+    return row
+
+
+def print_autotune(row: dict) -> None:
+    """One line per motor: controller written, true vs predicted overshoot, worst envelope step, sse."""
+    if not row["written"]:
+        print(f"motor {row['seed']:2d}: controller written n ({row['stopped']}); {row['took_s']:.0f} s", flush=True)
+        return
+    a, b = row["env_step"]
+    print(f"motor {row['seed']:2d}: controller written y (run {row['final']} of {row['runs']}); profile true "
+          f"{row['true_os']:.2f} % predicted {row['predicted_os']:.2f} % | envelope ({row['env_steps']} steps) true "
+          f"{row['env_os']:.2f} % predicted {row['env_predicted']:.2f} %, worst step {a:g} -> {b:g} RPM | "
+          f"the judged run: true {row['run_true_os']:.2f} % measured {row['measured_os']:.2f} % | sse excess "
+          f"{row['sse']:+.2f} RPM | P2D {'y' if row['structure'] else 'n'} | K {row['k']:.4f} ({row['k_true']:.4f}) | "
+          f"{'pass' if row['ok'] else 'FAIL'} | {row['took_s']:.0f} s", flush=True)
 
 
 if __name__ == "__main__":

@@ -57,8 +57,16 @@ from typing import Any
 
 import numpy as np
 
-from servotune.design.envelope import TRACKING_GAIN, check_envelope, default_envelope
-from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
+from servotune.design.envelope import (
+    TRACKING_GAIN,
+    check_envelope,
+    default_envelope,
+    envelope_steps,
+    simulate_steps,
+)
+from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
+from servotune.sysid.identify_p2d import second_lag_report
+from servotune.sysid.p2d import fit_p2d
 
 AUTOTUNE_SCHEMA = "servotune.autotune/1"
 PARAMETERS = ("K", "T", "L")
@@ -113,6 +121,11 @@ class AutotuneSettings:
     follow_check : bool
         Check each rig step's reading against its model (the step experiment: the probe's; a
         closed-loop run: its design model; ``servotune.runtime.follow``).
+    moving_step : bool
+        The step experiment steps between two moving levels (the operating point, the default):
+        it holds the input of the set-point (or of the probe's speed, if higher) until settled, then
+        steps to twice it, and only the record from shortly before the step is identified. False:
+        a step from rest to the set-point's input, as before (a dead band then shows as a low K).
     """
 
     setpoint_rpm: float = 200.0
@@ -136,6 +149,7 @@ class AutotuneSettings:
     closed_loop_noise_draws: int = 32
     envelope: bool = False
     follow_check: bool = True
+    moving_step: bool = True
 
     def __post_init__(self) -> None:
         def positive(name: str, hi: float | None = None) -> None:
@@ -493,7 +507,30 @@ def design_pidnn(model: FopdtModel, box: ModelBox, robust: bool, settings: Autot
     return ctrl, data
 
 
-def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings) -> dict:
+def _profile_overshoots(controller: Any, plants: Sequence[Any], fopdt: Sequence[FopdtModel],
+                        settings: AutotuneSettings) -> list[list[Any]]:
+    """The set-point steps' metrics (``SegmentMetrics``) of the profile on each plant, judged against
+    the limit of the matching FOPDT of ``fopdt``."""
+    from servotune.design.metrics import segment_metrics
+    from servotune.kernel.simulate import simulate_closed_loop
+
+    scenario = settings.profile()
+    u = settings.u_limit_v
+    responses = []
+    if all(isinstance(p, FopdtModel) for p in plants):
+        resp = simulate_closed_loop(controller, list(plants), scenario, u_min_v=-u, u_max_v=u)
+        y, uu = np.atleast_2d(resp.y_v), np.atleast_2d(resp.u_v)
+        responses = [(resp.t_s, resp.r_v, y[i], uu[i]) for i in range(len(plants))]
+    else:
+        for p in plants:
+            resp = simulate_closed_loop(controller, p, scenario, u_min_v=-u, u_max_v=u)
+            responses.append((resp.t_s, resp.r_v, resp.y_v, resp.u_v))
+    return [[s for s in segment_metrics(t, r, y, uu, scenario, m, -u, u, settings.band_fraction)
+             if s.kind == "setpoint"] for (t, r, y, uu), m in zip(responses, fopdt, strict=True)]
+
+
+def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings,
+                      structure: P2dModel | None = None) -> dict:
     """Simulate the profile on every model of ``box``; the worst overshoot [%] and settling ratio.
 
     ``ok`` (the design is *verified*) holds the robust design's contract on the run's profile:
@@ -501,19 +538,34 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
     the overshoot ceiling on every model, and the whole profile does on the centre. The worst
     overshoot of the other steps over the corners is reported, not required (the robust search
     optimises only the design step on the corners).
-    """
-    from servotune.design.metrics import segment_metrics
-    from servotune.kernel.simulate import simulate_closed_loop
 
+    With ``structure`` (the P2D the step experiment found when its second lag is significant: a
+    plant the FOPDT box cannot hold, such as a tacho filter), the profile is also simulated on it:
+    every step must settle and stay within the ceiling there, and the *predicted* overshoot
+    (``predicted_overshoot_percent``, what the autotune reports) is the structure model's, not the
+    FOPDT centre's (the closed-loop FOPDT of such a plant has a T biased high and predicts too
+    little overshoot for the faster redesigns).
+
+    Parameters
+    ----------
+    controller : step-contract controller
+    box : ModelBox
+        The design set (its centre and corners).
+    settings : AutotuneSettings
+    structure : P2dModel, optional
+        The structure model (above).
+
+    Returns
+    -------
+    dict
+        ``models``, ``worst_overshoot_percent``, ``first_step_overshoot_percent``,
+        ``centre_overshoot_percent``, ``worst_settling_ratio``, ``predicted_overshoot_percent``,
+        ``ok``; with a structure model ``structure_overshoot_percent`` and ``structure``; with
+        ``settings.envelope`` the envelope check (``envelope``, and ``structure_envelope``).
+    """
     models = box.models()
-    scenario = settings.profile()
-    u = settings.u_limit_v
-    resp = simulate_closed_loop(controller, models, scenario, u_min_v=-u, u_max_v=u)
-    y, uu = np.atleast_2d(resp.y_v), np.atleast_2d(resp.u_v)
     worst_os = worst_ratio = first_os = centre_os = 0.0
-    for i, m in enumerate(models):
-        steps = [s for s in segment_metrics(resp.t_s, resp.r_v, y[i], uu[i], scenario, m, -u, u,
-                                            settings.band_fraction) if s.kind == "setpoint"]
+    for i, steps in enumerate(_profile_overshoots(controller, models, models, settings)):
         for j, s in enumerate(steps):
             os_ = s.overshoot_percent or 0.0
             worst_os = max(worst_os, os_)
@@ -526,13 +578,49 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
     ok = first_os <= ceiling and centre_os <= ceiling and math.isfinite(worst_ratio)
     out: dict[str, Any] = {"models": len(models), "worst_overshoot_percent": worst_os,
                            "first_step_overshoot_percent": first_os, "centre_overshoot_percent": centre_os,
-                           "worst_settling_ratio": _finite(worst_ratio), "ok": bool(ok)}
+                           "worst_settling_ratio": _finite(worst_ratio), "predicted_overshoot_percent": centre_os}
+    if structure is not None:
+        steps = _profile_overshoots(controller, [structure], [box.centre], settings)[0]
+        s_os = max((s.overshoot_percent or 0.0) for s in steps)
+        settled = all(s.settling_ratio is not None for s in steps)
+        ok = ok and settled and s_os <= ceiling
+        out.update(structure=structure.to_dict(), structure_overshoot_percent=s_os, predicted_overshoot_percent=s_os)
+    out["ok"] = bool(ok)
     if settings.envelope:
         # The whole envelope on the box's centre at the nominal targets: what the written
         # controller promises beyond the run's own profile (reported; the profile decides ok).
-        check = check_envelope(controller, box.centre, default_envelope(models, u))
+        env = default_envelope(models, settings.u_limit_v)
+        check = check_envelope(controller, box.centre, env)
         out["envelope"] = {"ok": check.ok, **check.worst()}
+        if structure is not None:
+            out["structure_envelope"] = structure_envelope(controller, box.centre, structure, env)
     return out
+
+
+def structure_envelope(controller: Any, model: FopdtModel, structure: Any, env: Any) -> dict:
+    """The envelope's steps simulated on ``structure`` (any plant), judged as the nominal check.
+
+    Parameters
+    ----------
+    controller : step-contract controller
+    model : FopdtModel
+        The FOPDT whose held-input limits judge the settling.
+    structure : P2dModel, Ce110Motor or Plant
+        What is simulated.
+    env : servotune.design.envelope.Envelope
+
+    Returns
+    -------
+    dict
+        ``overshoot_percent`` (worst), ``worst_step`` [from_rpm, to_rpm], ``sse_rpm`` (largest
+        |steady-state error|), ``misses`` and ``steps``.
+    """
+    pairs = [(s.from_rpm, s.to_rpm) for s in envelope_steps(env)]
+    rows = simulate_steps(controller, model, pairs, plant=structure)
+    worst = max(rows, key=lambda r: r.overshoot_percent)
+    return {"overshoot_percent": worst.overshoot_percent, "worst_step": [worst.from_rpm, worst.to_rpm],
+            "sse_rpm": max(abs(r.steady_state_error_rpm) for r in rows),
+            "misses": sum(not r.ok for r in rows), "steps": len(rows)}
 
 
 def _interrupt_signal(exc: KeyboardInterrupt) -> int:
@@ -543,7 +631,7 @@ def _interrupt_signal(exc: KeyboardInterrupt) -> int:
 
 
 def _design(designer: Designer, model: FopdtModel, box: ModelBox, robust: bool, settings: AutotuneSettings,
-            progress: Progress, stage: str) -> Design:
+            progress: Progress, stage: str, structure: P2dModel | None = None) -> Design:
     import signal
 
     from servotune.interrupts import Terminated, received_signal
@@ -551,7 +639,7 @@ def _design(designer: Designer, model: FopdtModel, box: ModelBox, robust: bool, 
     t0 = time.perf_counter()
     try:
         ctrl, data = designer(model, box, robust, settings, progress)
-        predicted = predicted_metrics(ctrl, box, settings)
+        predicted = predicted_metrics(ctrl, box, settings, structure)
     except KeyboardInterrupt:
         raise
     except Exception as exc:
@@ -575,36 +663,39 @@ def _rest(backend: Any, settings: AutotuneSettings, sleep: Callable[[float], Non
         sleep(settings.rest_s)  # the output is at 0 V: let the motor stop, so the record starts from rest
 
 
-def _open_loop(backend_factory, index: int, to_v: float, at_s: float, duration_s: float,
-               settings: AutotuneSettings, log_path: Path, sleep, model: FopdtModel | None = None):
+def _open_loop(rig: _Rig, index: int, from_v: float, to_v: float, at_s: float, duration_s: float,
+               log_name: str, model: FopdtModel | None = None):
     from servotune.runtime.experiment import StepExperiment, run_step_experiment
 
-    backend = backend_factory(index)
-    _rest(backend, settings, sleep)
-    experiment = StepExperiment(0.0, float(to_v), at_s, duration_s, settings.sample_time_s)
+    backend = rig.factory(index)
+    _rest(backend, rig.settings, rig.sleep)
+    experiment = StepExperiment(float(from_v), float(to_v), at_s, duration_s, rig.settings.sample_time_s)
     realtime = getattr(backend, "name", "") != "sim"
-    return run_step_experiment(experiment, backend, log_path, realtime, settings.limits(),
-                               model=model if settings.follow_check else None)
+    rig.files.append(log_name)
+    return run_step_experiment(experiment, backend, rig.out / log_name, realtime, rig.settings.limits(),
+                               model=model if rig.settings.follow_check else None)
 
 
-def _identify_record(result, dead_time_max_s: float | None = None):
+def _identify_record(result, dead_time_max_s: float | None = None, from_s: float = -math.inf):
     from servotune.sysid.identify import identify
 
-    rows = result.control_rows()
-    return identify(result.t_s[rows], result.u_v[rows], result.y_v[rows], initial_state="settled",
+    t, u, y = (x[result.control_rows()] for x in (result.t_s, result.u_v, result.y_v))
+    keep = t >= from_s - 1e-9
+    return identify(t[keep], u[keep], y[keep], initial_state="settled",
                     check_second_lag=False, dead_time_max_s=dead_time_max_s)
 
 
-def _closed_loop_run(backend_factory, index: int, controller: Any, settings: AutotuneSettings,
-                     log_path: Path, sleep, model: FopdtModel | None = None):
+def _closed_loop_run(rig: _Rig, index: int, controller: Any, log_name: str, model: FopdtModel | None = None):
     from servotune.runtime.loop import LoopSettings, run
 
-    backend = backend_factory(index)
-    _rest(backend, settings, sleep)
+    settings = rig.settings
+    backend = rig.factory(index)
+    _rest(backend, settings, rig.sleep)
     reference = settings.profile().reference_v(settings.sample_time_s)
     realtime = getattr(backend, "name", "") != "sim"
+    rig.files.append(log_name)
     return run(controller, backend, reference, LoopSettings(settings.sample_time_s, realtime), settings.limits(),
-               log_path, model=model if settings.follow_check else None)
+               rig.out / log_name, model=model if settings.follow_check else None)
 
 
 @dataclass(frozen=True)
@@ -725,6 +816,581 @@ def run_metrics(signals: tuple, model: FopdtModel, settings: AutotuneSettings,
 
 
 # ---------------------------------------------------------------------------------------------
+# The steps of the autotune and the typed values passed between them
+
+
+@dataclass(frozen=True)
+class _Rig:
+    """What every rig step of one autotune shares; ``files`` and ``steps`` fill as the steps run."""
+
+    factory: Callable[[int], Any]
+    settings: AutotuneSettings
+    out: Path
+    sleep: Callable[[float], None]
+    say: Callable[[str], None]
+    files: list
+    steps: list
+
+
+@dataclass(frozen=True)
+class Probe:
+    """The probe: a short step from rest, identified roughly (nothing is known of the plant before it).
+
+    Attributes
+    ----------
+    model : FopdtModel
+        Its FOPDT (from rest: a dead band shows in it as a low K).
+    probe_v : float
+        Its input [V].
+    """
+
+    model: FopdtModel
+    probe_v: float
+
+
+@dataclass(frozen=True)
+class StepPlan:
+    """The step experiment: ``from_v`` [V] held from rest until settled, a step to ``to_v`` [V] at
+    ``at_s`` [s], ``duration_s`` [s] in all; identified from ``fit_from_s`` [s] on, where the plant
+    is settled at ``from_v``."""
+
+    from_v: float
+    to_v: float
+    at_s: float
+    duration_s: float
+    fit_from_s: float
+
+
+@dataclass(frozen=True)
+class StepModel:
+    """The step experiment's identification at the operating point.
+
+    Attributes
+    ----------
+    identification : servotune.sysid.identify.IdentificationResult
+        The FOPDT and its 95 % intervals.
+    plan : StepPlan
+        The experiment it was identified from.
+    structure : P2dModel or None
+        The P2D of the same record when its second lag is significant (a tacho filter, or a lag
+        the FOPDT folds into T and L): the verification and the prediction use it as well.
+    second_lag : dict
+        :func:`servotune.sysid.identify_p2d.second_lag_report` of that test (empty if not run).
+    """
+
+    identification: Any
+    plan: StepPlan
+    structure: P2dModel | None = None
+    second_lag: dict = field(default_factory=dict)
+
+    @property
+    def model(self) -> FopdtModel:
+        return self.identification.model
+
+    def to_dict(self) -> dict:
+        return {**self.identification.to_dict(), "step_experiment": dict(self.plan.__dict__),
+                "second_lag": dict(self.second_lag),
+                "structure": None if self.structure is None else self.structure.to_dict()}
+
+
+@dataclass(frozen=True)
+class ClosedLoopEstimate:
+    """A closed-loop run's re-identification (:func:`reidentify`); ``model`` None if the fit failed."""
+
+    model: FopdtModel | None
+    ci95: dict
+    fitted_y: np.ndarray | None = field(repr=False)
+    fit_percent: float | None
+    time_s: float
+
+
+@dataclass(frozen=True)
+class _Tuning:
+    """Where the tuning stands between its steps: the model set, the design to run next, what ran."""
+
+    box: ModelBox
+    current: Design | None
+    iterations: tuple = ()
+    best: Iteration | None = None
+    stopped: str = ""
+    signum: int | None = None
+    output_may_be_v: float | None = None
+    design_times_s: dict = field(default_factory=dict)
+
+
+# The probe's input at least this [V] (when stepping between moving levels): enough to break away
+# from any static friction of the issue's range (up to 0.52 V), whatever the set-point.
+PROBE_MIN_V = 1.0
+
+
+def probe_step(rig: _Rig) -> Probe:
+    """*Probe*: a step from rest to half the set-point's voltage (at least ``PROBE_MIN_V``), identified.
+
+    Parameters
+    ----------
+    rig : _Rig
+
+    Returns
+    -------
+    Probe
+
+    Raises
+    ------
+    RigStepFailed
+        It ended early, or its final 0 V write failed.
+    servotune.kernel.errors.InputError
+        K <= 0 (reversed wiring).
+    """
+    from servotune.kernel.errors import InputError
+
+    settings = rig.settings
+    probe_v = 0.5 * settings.setpoint_v
+    if settings.moving_step:
+        probe_v = max(probe_v, PROBE_MIN_V)
+    probe_v = min(probe_v, 0.5 * settings.u_limit_v)
+    rig.say(f"probe: 0 -> {probe_v:.3g} V for {settings.probe_s:g} s")
+    result = _open_loop(rig, 0, 0.0, probe_v, settings.step_at_s, settings.probe_s, "probe.csv")
+    if not check_rig_step("probe", "probe.csv", result, rig.steps) or result.ended != "completed":
+        raise RigStepFailed("probe", result, rig.steps)
+    model = _identify_record(result).model
+    if model.gain <= 0:
+        raise InputError(f"the probe gives K = {model.gain:.4g} <= 0: check the wiring (a reverse-acting "
+                         "plant is not autotuned)")
+    return Probe(model, probe_v)
+
+
+def plan_step(probe: Probe, settings: AutotuneSettings) -> StepPlan:
+    """The step experiment's schedule from the probe (pure).
+
+    Between moving levels (``settings.moving_step``): the lower level is the input of the
+    set-point or of the probe's own speed, whichever is faster, held for 8 (T + L) of the probe
+    model (at least 2 s); the step goes to twice that input (at most 90 % of the clamp) and is
+    watched for 10 (T + L) (at least 2 s). The probe's K is low by the dead band's share of its
+    input, so y/K overestimates the input of every speed above the probe's own: the lower level
+    is moving. The fit starts 2 (T + L) (at least 0.5 s) before the step. From rest: a step to the
+    set-point's input, as before.
+
+    Parameters
+    ----------
+    probe : Probe
+    settings : AutotuneSettings
+
+    Returns
+    -------
+    StepPlan
+
+    Raises
+    ------
+    servotune.kernel.errors.InputError
+        The levels do not fit within the clamp.
+    """
+    from servotune.kernel.errors import InputError
+
+    k = probe.model.gain
+    settle_s = probe.model.time_constant_s + probe.model.dead_time_s
+    watch_s = max(2.0, 10.0 * settle_s)
+    low_v = max(settings.setpoint_v, k * probe.probe_v if settings.moving_step else 0.0) / k
+    if abs(low_v) > 0.95 * settings.u_limit_v:
+        raise InputError(f"holding {settings.setpoint_rpm:g} RPM needs about {low_v:.3g} V (probe K = "
+                         f"{k:.3g}), beyond the clamp ±{settings.u_limit_v:g} V")
+    if not settings.moving_step:
+        return StepPlan(0.0, low_v, settings.step_at_s, settings.step_at_s + watch_s, 0.0)
+    high_v = min(2.0 * low_v, 0.9 * settings.u_limit_v)
+    if high_v < 1.2 * low_v:
+        raise InputError(f"no room within the clamp ±{settings.u_limit_v:g} V for a step above the {low_v:.3g} V "
+                         f"that holds {settings.setpoint_rpm:g} RPM (probe K = {k:.3g}): lower --setpoint")
+    hold_s = max(2.0, 8.0 * settle_s)
+    return StepPlan(low_v, high_v, hold_s, hold_s + watch_s, hold_s - max(0.5, 2.0 * settle_s))
+
+
+def step_experiment(rig: _Rig, probe: Probe, plan: StepPlan) -> Any:
+    """*Step*: run the planned step experiment (the follow check on the probe's model).
+
+    Parameters
+    ----------
+    rig : _Rig
+    probe : Probe
+    plan : StepPlan
+
+    Returns
+    -------
+    servotune.runtime.loop.RunResult
+
+    Raises
+    ------
+    RigStepFailed
+        It ended early, or its final 0 V write failed.
+    """
+    m = probe.model
+    rig.say(f"probe model K {m.gain:.4g}, T {m.time_constant_s:.4g} s, L {m.dead_time_s:.4g} s; step experiment "
+            f"{plan.from_v:.3g} -> {plan.to_v:.3g} V at {plan.at_s:.3g} s for {plan.duration_s:.3g} s")
+    result = _open_loop(rig, 1, plan.from_v, plan.to_v, plan.at_s, plan.duration_s, "step.csv", m)
+    if not check_rig_step("step experiment", "step.csv", result, rig.steps) or result.ended != "completed":
+        raise RigStepFailed("step experiment", result, rig.steps)
+    return result
+
+
+def identify_step(result: Any, plan: StepPlan, settings: AutotuneSettings) -> StepModel:
+    """*Identify*: the FOPDT of the step experiment's record from ``plan.fit_from_s`` on, with its 95 %
+    intervals, and (between moving levels) the P2D test of a second lag on the same record.
+
+    Parameters
+    ----------
+    result : servotune.runtime.loop.RunResult
+        The step experiment.
+    plan : StepPlan
+    settings : AutotuneSettings
+
+    Returns
+    -------
+    StepModel
+    """
+    lag_max_s = max(0.3 * (plan.duration_s - plan.fit_from_s), 5 * settings.sample_time_s)
+    ident = _identify_record(result, lag_max_s, plan.fit_from_s)
+    if not settings.moving_step:
+        return StepModel(ident, plan)
+    t, u, y = (x[result.control_rows()] for x in (result.t_s, result.u_v, result.y_v))
+    keep = t >= plan.fit_from_s - 1e-9
+    with np.errstate(all="ignore"):
+        fit = fit_p2d(t[keep], u[keep], y[keep], ident.model, lag_max_s, refine_all=False)
+    ssr = float(ident.residuals["rms_v"]) ** 2 * int(keep.sum())
+    report = second_lag_report(int(keep.sum()), ssr, settings.sample_time_s, fit)
+    return StepModel(ident, plan, fit.model if report["significant"] else None, report)
+
+
+def first_design(designer: Designer, step: StepModel, settings: AutotuneSettings, say: Callable[[str], None],
+                 progress: Progress) -> _Tuning:
+    """*Design* and *verify*: the robust design over the step model's intervals widened by ``first_margin``.
+
+    Parameters
+    ----------
+    designer : callable
+    step : StepModel
+    settings : AutotuneSettings
+    say, progress : callable
+        Progress lines of the autotune and of the design.
+
+    Returns
+    -------
+    _Tuning
+        Stopped if the design fails its verification or is interrupted.
+    """
+    box = widened_box(step.model, step.identification.ci95, settings.first_margin)
+    say("robust design over " + ", ".join(f"{p} [{lo:.4g}, {hi:.4g}]" for p, (lo, hi) in box.intervals.items())
+        + ("" if step.structure is None else f"; verified on the P2D too (T2 {step.structure.lag2_s:.3g} s)"))
+    try:  # nothing is driven while a design runs: an interrupt ends the tuning with what was done
+        design = _design(designer, step.model, box, True, settings, progress, "robust", step.structure)
+    except KeyboardInterrupt as exc:
+        return _Tuning(box, None, stopped="interrupted during the first design", signum=_interrupt_signal(exc))
+    stopped = "" if design.predicted["ok"] else "the first design failed its verification in simulation"
+    return _Tuning(box, design, stopped=stopped, design_times_s={"design_1_s": design.time_s})
+
+
+def reidentify(signals: tuple, design: Design, settings: AutotuneSettings) -> ClosedLoopEstimate:
+    """*Re-identify*: the indirect closed-loop fit of a run's log with its known controller.
+
+    Its intervals are widened by the residual's structure factor when that is clear
+    (:func:`_structure_widened`).
+
+    Parameters
+    ----------
+    signals : tuple of numpy.ndarray
+        (t, r, y, u) of the run's control rows.
+    design : Design
+        The design that ran (its controller, and its model as the fit's start).
+    settings : AutotuneSettings
+
+    Returns
+    -------
+    ClosedLoopEstimate
+        ``model`` None if the fit failed (its reason is not kept: the design model stays).
+    """
+    from servotune.sysid.closed_loop import fit_closed_loop
+
+    t0 = time.perf_counter()
+    try:
+        fit = fit_closed_loop(*signals[:3], design.controller, u_v=signals[3], start=design.model,
+                              noise_draws=settings.closed_loop_noise_draws)
+        ci = {k: (float(lo), float(hi)) for k, (lo, hi) in fit.ci95.items()}
+        ci = _structure_widened(ci, fit.model, fit.residual_v, signals[1], settings.sample_time_s)
+        if not (fit.model.gain > 0 and all(math.isfinite(v) for iv in ci.values() for v in iv)):
+            raise ValueError("no finite intervals")
+    except ValueError:
+        return ClosedLoopEstimate(None, {}, None, None, time.perf_counter() - t0)
+    return ClosedLoopEstimate(fit.model, ci, fit.fitted_v, fit.fit_percent, time.perf_counter() - t0)
+
+
+def judge(index: int, design: Design, signals: tuple, estimate: ClosedLoopEstimate, best: Iteration | None,
+          settings: AutotuneSettings, times_s: dict) -> tuple[Iteration, str]:
+    """*Run*'s verdict: the run's noise-separated metrics, and accepted, unsafe or no improvement.
+
+    Parameters
+    ----------
+    index : int
+        The run's number (1, 2, …).
+    design : Design
+        The design that ran.
+    signals : tuple of numpy.ndarray
+        (t, r, y, u) of its control rows.
+    estimate : ClosedLoopEstimate
+        Its re-identification.
+    best : Iteration or None
+        The best accepted run so far.
+    settings : AutotuneSettings
+    times_s : dict
+        The run's stage times.
+
+    Returns
+    -------
+    (Iteration, str)
+        The iteration, and why the tuning stops here ("" to go on).
+    """
+    limit_model = estimate.model or design.model
+    measured = run_metrics(signals, limit_model, settings, estimate.fitted_y)
+    # The ceiling is a safety limit: held on the logged peak as it is, noise included.
+    unsafe_os = measured.raw_overshoot_percent > settings.overshoot_ceiling_percent
+    stopped = ""
+    if unsafe_os or not math.isfinite(measured.worst_ratio):
+        outcome = ("unsafe: overshoot above the ceiling" if unsafe_os
+                   else "unsafe: a step did not settle") + (": rolled back" if best else "")
+        stopped = f"run {index}: {outcome}"
+    elif best is not None and measured.mean_ratio >= (1.0 - settings.improvement) * run_metrics(
+            best.signals, limit_model, settings, best.fitted_y).mean_ratio:
+        outcome = "no improvement: kept the previous controller"
+        stopped = f"run {index}: no improvement"
+    else:
+        outcome = "accepted"
+    it = Iteration(index, design, f"iter{index}_run.csv", "completed", "", estimate.model, estimate.ci95,
+                   measured.segments, measured.worst_ratio, measured.first_ratio, measured.overshoot_percent,
+                   outcome, times_s, signals, measured.mean_ratio, measured.raw_worst_ratio,
+                   measured.raw_overshoot_percent, measured.noise_rpm, estimate.fitted_y)
+    return it, stopped
+
+
+def _ended_early(tuning: _Tuning, index: int, result: Any, signals: tuple, times_s: dict, rig: _Rig) -> _Tuning:
+    """A run that did not end normally, or whose final 0 V write failed: not judged, not accepted."""
+    name, design, best = f"iter{index}_run.csv", tuning.current, tuning.best
+    signum = _signal_number(result)
+    if not check_rig_step(f"run {index}", name, result, rig.steps):
+        # Nothing more may run while the output may be driven.
+        driven = float(result.u_v[-1])
+        outcome = (f"the final 0 V write failed: the output may still be driven at {driven:g} V"
+                   + (": rolled back" if best else ""))
+        stopped = f"run {index}: {outcome}"
+    elif result.ended != "completed":
+        driven = None
+        outcome = ("stopped by a signal" if signum else f"failed ({result.ended})") + (": rolled back" if best else "")
+        stopped = f"run {index}: {result.reason}"
+    else:
+        return tuning
+    it = Iteration(index, design, name, result.ended, result.reason, None, {}, (), math.inf, None, math.nan,
+                   outcome, times_s, signals)
+    return replace(tuning, iterations=tuning.iterations + (it,), stopped=stopped, signum=signum,
+                   output_may_be_v=driven)
+
+
+def run_step(rig: _Rig, tuning: _Tuning, index: int) -> _Tuning:
+    """*Run* the current design over the profile, *re-identify* the plant from its log, and judge it.
+
+    Parameters
+    ----------
+    rig : _Rig
+    tuning : _Tuning
+        Its ``current`` design runs.
+    index : int
+        The run's number.
+
+    Returns
+    -------
+    _Tuning
+        With the new iteration; stopped when the run says so.
+    """
+    from servotune.kernel.controller_file import write_controller_file
+    from servotune.kernel.model_file import write_model_file
+
+    design, name = tuning.current, f"iter{index}"
+    write_controller_file(rig.out / f"{name}_controller.json", design.data)
+    rig.files.append(f"{name}_controller.json")
+    rig.say(f"closed-loop run {index} ({design.stage} design)")
+    t_run = time.perf_counter()
+    result = _closed_loop_run(rig, 1 + index, design.controller, f"{name}_run.csv", design.model)
+    times_s = {"run_s": time.perf_counter() - t_run, "design_s": design.time_s}
+    rows = result.control_rows()
+    signals = (result.t_s[rows], result.r_v[rows], result.y_v[rows], result.u_v[rows])
+    early = _ended_early(tuning, index, result, signals, times_s, rig)
+    if early is not tuning:
+        return early
+    estimate = reidentify(signals, design, rig.settings)
+    if estimate.model is None:
+        rig.say(f"closed-loop identification of run {index} failed; the design model is kept")
+    else:
+        write_model_file(rig.out / f"{name}_model.json",
+                         {**estimate.model.to_dict(), "ci95": {k: list(v) for k, v in estimate.ci95.items()},
+                          "method": "closed-loop indirect output-error (servotune.sysid.closed_loop)",
+                          "fit_percent": estimate.fit_percent, "source": {"file": f"{name}_run.csv"}})
+        rig.files.append(f"{name}_model.json")
+    it, stopped = judge(index, design, signals, estimate, tuning.best, rig.settings,
+                        {**times_s, "identify_s": estimate.time_s})
+    it = replace(it, ended=result.ended, reason=result.reason)
+    rig.say(f"run {index}: settling ratio mean {it.mean_ratio:.3g}, worst {it.settling_ratio:.3g}, overshoot "
+            f"{it.overshoot_percent:.3g} % (logged as is: worst ratio {it.raw_settling_ratio:.3g}, overshoot "
+            f"{it.raw_overshoot_percent:.3g} %): {it.outcome}")
+    return replace(tuning, iterations=tuning.iterations + (it,), best=it if it.outcome == "accepted" else tuning.best,
+                   stopped=stopped)
+
+
+def keep_structure_error(box: ModelBox, step: StepModel, fit_model: FopdtModel, fit_ci95: dict) -> ModelBox:
+    """The box, widened to hold the step experiment's estimate of each parameter it disagrees on.
+
+    Two experiments see the same FOPDT plant alike, within their intervals; a plant that is not an
+    FOPDT (a tacho filter, friction) is seen differently by an open-loop step and by a closed loop
+    (the closed-loop T of a tacho lag is biased high). A difference beyond the two 95 % half-widths
+    combined is model-structure error, and the box must not be narrowed below it.
+
+    Parameters
+    ----------
+    box : ModelBox
+        The narrowed box.
+    step : StepModel
+        The step experiment's identification.
+    fit_model : FopdtModel
+        The closed-loop estimate.
+    fit_ci95 : dict
+        Its 95 % intervals.
+
+    Returns
+    -------
+    ModelBox
+        ``box`` itself when they agree.
+    """
+    ol, ci = step.model, step.identification.ci95
+    out = dict(box.intervals)
+    for p, a, b in zip(PARAMETERS, (ol.gain, ol.time_constant_s, ol.dead_time_s),
+                       (fit_model.gain, fit_model.time_constant_s, fit_model.dead_time_s)):
+        if p not in ci or p not in fit_ci95:
+            continue
+        half_a, half_b = 0.5 * (ci[p][1] - ci[p][0]), 0.5 * (fit_ci95[p][1] - fit_ci95[p][0])
+        if abs(a - b) > math.hypot(half_a, half_b):
+            out[p] = (min(out[p][0], a), max(out[p][1], a))
+    return box if out == box.intervals else ModelBox(box.centre, out)
+
+
+def narrow(box: ModelBox, last: Iteration, step: StepModel, settings: AutotuneSettings,
+           say: Callable[[str], None]) -> ModelBox:
+    """*Narrow*: the box intersected with the last run's intervals widened by ``narrow_margin``, never
+    below the structure error (:func:`keep_structure_error`).
+
+    Parameters
+    ----------
+    box : ModelBox
+        The current design set.
+    last : Iteration
+        The last run; it has a closed-loop model.
+    step : StepModel
+    settings : AutotuneSettings
+    say : callable
+
+    Returns
+    -------
+    ModelBox
+    """
+    new, overlap = narrowed_box(box, widened_box(last.fit_model, last.fit_ci95, settings.narrow_margin))
+    if not overlap:
+        say("the closed-loop intervals do not overlap the previous set: the plant changed; the new set alone")
+    kept = keep_structure_error(new, step, last.fit_model, last.fit_ci95)
+    if kept is not new:
+        say("the step experiment and the closed loop disagree beyond their intervals (structure error): the set "
+            "keeps both, " + ", ".join(f"{p} [{lo:.4g}, {hi:.4g}]" for p, (lo, hi) in kept.intervals.items()))
+    return kept
+
+
+def redesign(designer: Designer, tuning: _Tuning, box: ModelBox, step: StepModel, settings: AutotuneSettings,
+             say: Callable[[str], None], progress: Progress, number: int) -> _Tuning:
+    """*Design* and *verify* again on the narrowed box: the nominal design for its centre, verified on
+    the box's nine models (and the structure model), else the robust design over the box.
+
+    Parameters
+    ----------
+    designer : callable
+    tuning : _Tuning
+    box : ModelBox
+        The narrowed set.
+    step : StepModel
+    settings : AutotuneSettings
+    say, progress : callable
+    number : int
+        The design's number (2 for the first redesign).
+
+    Returns
+    -------
+    _Tuning
+        With the new design as ``current``; stopped if it fails its verification or is interrupted.
+    """
+    try:
+        candidate = _design(designer, box.centre, box, False, settings, progress, "nominal", step.structure)
+        if not candidate.predicted["ok"]:
+            say("the nominal redesign fails its verification on the narrowed set: robust design over it")
+            robust = _design(designer, box.centre, box, True, settings, progress, "robust (nominal not verified)",
+                             step.structure)
+            candidate = replace(robust, time_s=robust.time_s + candidate.time_s)
+    except KeyboardInterrupt as exc:
+        return replace(tuning, box=box, signum=_interrupt_signal(exc), stopped=f"interrupted during redesign {number}")
+    times = {**tuning.design_times_s, f"design_{number}_s": candidate.time_s}
+    if not candidate.predicted["ok"]:
+        return replace(tuning, box=box, design_times_s=times,
+                       stopped=f"redesign {number} failed its verification in simulation")
+    return replace(tuning, box=box, current=candidate, design_times_s=times)
+
+
+def tune(rig: _Rig, designer: Designer, step: StepModel, tuning: _Tuning, progress: Progress) -> _Tuning:
+    """Run, re-identify, narrow and redesign while each run is better, at most ``max_iterations`` runs.
+
+    Parameters
+    ----------
+    rig : _Rig
+    designer : callable
+    step : StepModel
+    tuning : _Tuning
+        After the first design.
+    progress : callable
+
+    Returns
+    -------
+    _Tuning
+        Stopped, with the reason.
+    """
+    settings = rig.settings
+    for i in range(1, settings.max_iterations + 1):
+        if tuning.stopped:
+            break
+        tuning = run_step(rig, tuning, i)
+        if tuning.stopped or i == settings.max_iterations:
+            return replace(tuning, stopped=tuning.stopped or f"{settings.max_iterations} closed-loop runs (the most)")
+        if tuning.iterations[-1].fit_model is None:
+            return replace(tuning, stopped=f"run {i}: no closed-loop model to narrow the set with")
+        box = narrow(tuning.box, tuning.iterations[-1], step, settings, rig.say)
+        tuning = redesign(designer, tuning, box, step, settings, rig.say, progress, i + 1)
+    return tuning
+
+
+def _final_result(rig: _Rig, probe: Probe, step: StepModel, tuning: _Tuning, times: dict) -> AutotuneResult:
+    """Write the best run's controller as ``controller.json`` (if one ran safely); the result."""
+    from servotune.kernel.controller_file import write_controller_file
+
+    best, final_data = tuning.best, None
+    if best is not None:
+        final_data = {**best.design.data, "autotune": {**best.design.data["autotune"], "iteration": best.index,
+                                                       "measured_settling_ratio": _finite(best.settling_ratio),
+                                                       "measured_mean_ratio": _finite(best.mean_ratio),
+                                                       "measured_overshoot_percent": best.overshoot_percent}}
+        write_controller_file(rig.out / "controller.json", final_data)
+        rig.files.append("controller.json")
+    return AutotuneResult(rig.settings, probe.model, step.to_dict(), tuning.iterations,
+                          None if best is None else best.index, final_data, tuning.stopped, tuning.signum,
+                          times, tuple(rig.files), tuple(rig.steps), tuning.output_may_be_v)
+
+
+# ---------------------------------------------------------------------------------------------
 # The autotune
 
 
@@ -732,6 +1398,10 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
              designer: Designer | None = None, progress: Progress = None,
              sleep: Callable[[float], None] = time.sleep, rig_steps: list | None = None) -> AutotuneResult:
     """Tune a PIDNN on the plant behind ``backend_factory`` (see the module docstring).
+
+    The steps: :func:`probe_step`, :func:`plan_step` and :func:`step_experiment`,
+    :func:`identify_step`, :func:`first_design` (design and verify), then :func:`tune`
+    (:func:`run_step`: run, :func:`reidentify` and :func:`judge`; :func:`narrow`; :func:`redesign`).
 
     Parameters
     ----------
@@ -764,187 +1434,31 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
     servotune.kernel.errors.InputError
         The records give no usable model, or the set-point cannot be held within the clamp.
     """
-    from servotune.kernel.controller_file import write_controller_file
     from servotune.kernel.errors import InputError
     from servotune.kernel.model_file import write_model_file
     from servotune.runtime.safety import check_setpoints_holdable
-    from servotune.sysid.closed_loop import fit_closed_loop
 
-    designer = designer or design_pidnn
     say = progress or (lambda text: None)
-    out = Path(out_dir)
-    files: list[str] = []
-    times: dict[str, float] = {}
-    rig_steps = [] if rig_steps is None else rig_steps
-    output_may_be_v = None
-    ts = settings.sample_time_s
-    sp_v = settings.setpoint_v
-    if 2 * sp_v >= 10.0:
+    rig = _Rig(backend_factory, settings, Path(out_dir), sleep, say, [], [] if rig_steps is None else rig_steps)
+    if 2 * settings.setpoint_v >= 10.0:
         raise InputError(f"the profile's 2 × {settings.setpoint_rpm:g} RPM reaches the tacho's 10 V (2000 RPM) "
                          "full scale")
-
-    # 1. Probe: half the set-point's voltage (the gain is unknown), then the step experiment.
     t0 = time.perf_counter()
-    probe_v = min(0.5 * sp_v, 0.5 * settings.u_limit_v)
-    say(f"probe: 0 -> {probe_v:.3g} V for {settings.probe_s:g} s")
-    probe = _open_loop(backend_factory, 0, probe_v, settings.step_at_s, settings.probe_s, settings,
-                       out / "probe.csv", sleep)
-    files.append("probe.csv")
-    if not check_rig_step("probe", "probe.csv", probe, rig_steps) or probe.ended != "completed":
-        raise RigStepFailed("probe", probe, rig_steps)
-    probe_model = _identify_record(probe).model
-    if probe_model.gain <= 0:
-        raise InputError(f"the probe gives K = {probe_model.gain:.4g} <= 0: check the wiring (a reverse-acting "
-                         "plant is not autotuned)")
-    u_hold = sp_v / probe_model.gain
-    if abs(u_hold) > 0.95 * settings.u_limit_v:
-        raise InputError(f"holding {settings.setpoint_rpm:g} RPM needs about {u_hold:.3g} V (probe K = "
-                         f"{probe_model.gain:.3g}), beyond the clamp ±{settings.u_limit_v:g} V")
-    settle_s = probe_model.time_constant_s + probe_model.dead_time_s
-    step_s = settings.step_at_s + max(2.0, 10.0 * settle_s)
-    say(f"probe model K {probe_model.gain:.4g}, T {probe_model.time_constant_s:.4g} s, "
-        f"L {probe_model.dead_time_s:.4g} s; step experiment 0 -> {u_hold:.3g} V for {step_s:.3g} s")
-    step = _open_loop(backend_factory, 1, u_hold, settings.step_at_s, step_s, settings, out / "step.csv", sleep,
-                      probe_model)
-    files.append("step.csv")
-    if not check_rig_step("step experiment", "step.csv", step, rig_steps) or step.ended != "completed":
-        raise RigStepFailed("step experiment", step, rig_steps)
-    ident = _identify_record(step, dead_time_max_s=max(0.3 * step_s, 5 * ts))
-    write_model_file(out / "model_step.json", ident.to_dict())
-    files.append("model_step.json")
-    model = ident.model
-    times["experiments_s"] = time.perf_counter() - t0
-    say(f"identified K {model.gain:.4g}, T {model.time_constant_s:.4g} s, L {model.dead_time_s:.4g} s")
+    probe = probe_step(rig)
+    plan = plan_step(probe, settings)
+    step = identify_step(step_experiment(rig, probe, plan), plan, settings)
+    write_model_file(rig.out / "model_step.json", step.identification.to_dict())
+    rig.files.append("model_step.json")
+    times = {"experiments_s": time.perf_counter() - t0}
+    m = step.model
+    say(f"identified K {m.gain:.4g}, T {m.time_constant_s:.4g} s, L {m.dead_time_s:.4g} s"
+        + ("" if step.structure is None else f"; a second lag T2 {step.structure.lag2_s:.3g} s is significant"))
     try:
-        check_setpoints_holdable(settings.profile().reference_v(ts), model.gain, -settings.u_limit_v,
-                                 settings.u_limit_v)
+        check_setpoints_holdable(settings.profile().reference_v(settings.sample_time_s), m.gain,
+                                 -settings.u_limit_v, settings.u_limit_v)
     except ValueError as exc:
         raise InputError(f"the identified plant: {exc}") from None
-
-    # 2. Robust design over the widened intervals, verified in simulation.
-    box = widened_box(model, ident.ci95, settings.first_margin)
-    say("robust design over " + ", ".join(f"{p} [{lo:.4g}, {hi:.4g}]" for p, (lo, hi) in box.intervals.items()))
-    iterations: list[Iteration] = []
-    best: Iteration | None = None
-    stopped, signum = "", None
-    try:  # nothing is driven while a design runs: an interrupt ends the tuning with what was done
-        current = _design(designer, model, box, True, settings, progress, "robust")
-        times["design_1_s"] = current.time_s
-        if not current.predicted["ok"]:
-            stopped = "the first design failed its verification in simulation"
-    except KeyboardInterrupt as exc:
-        signum, stopped = _interrupt_signal(exc), "interrupted during the first design"
-    # 3-4. Closed-loop runs, re-identification, narrowing, redesign.
-    for i in range(1, settings.max_iterations + 1):
-        if stopped:
-            break
-        name = f"iter{i}"
-        write_controller_file(out / f"{name}_controller.json", current.data)
-        files.append(f"{name}_controller.json")
-        say(f"closed-loop run {i} ({current.stage} design)")
-        t_run = time.perf_counter()
-        result = _closed_loop_run(backend_factory, 1 + i, current.controller, settings, out / f"{name}_run.csv",
-                                  sleep, current.model)
-        files.append(f"{name}_run.csv")
-        stage_times = {"run_s": time.perf_counter() - t_run, "design_s": current.time_s}
-        rows = result.control_rows()
-        signals = (result.t_s[rows], result.r_v[rows], result.y_v[rows], result.u_v[rows])
-        if not check_rig_step(f"run {i}", f"{name}_run.csv", result, rig_steps):
-            # Not judged, not accepted: nothing more may run while the output may be driven.
-            output_may_be_v = float(result.u_v[-1])
-            signum = _signal_number(result)
-            outcome = (f"the final 0 V write failed: the output may still be driven at {output_may_be_v:g} V"
-                       + (": rolled back" if best else ""))
-            iterations.append(Iteration(i, current, f"{name}_run.csv", result.ended, result.reason, None, {}, (),
-                                        math.inf, None, math.nan, outcome, stage_times, signals))
-            stopped = f"run {i}: {outcome}"
-            break
-        if result.ended != "completed":
-            signum = _signal_number(result)
-            outcome = ("stopped by a signal" if signum else f"failed ({result.ended})") + (
-                ": rolled back" if best else "")
-            iterations.append(Iteration(i, current, f"{name}_run.csv", result.ended, result.reason, None, {}, (),
-                                        math.inf, None, math.nan, outcome, stage_times, signals))
-            stopped = f"run {i}: {result.reason}"
-            break
-        t_fit = time.perf_counter()
-        try:
-            fit = fit_closed_loop(*signals[:3], current.controller, u_v=signals[3], start=current.model,
-                                  noise_draws=settings.closed_loop_noise_draws)
-            fit_model = fit.model
-            fit_ci = {k: (float(lo), float(hi)) for k, (lo, hi) in fit.ci95.items()}
-            fit_ci = _structure_widened(fit_ci, fit.model, fit.residual_v, signals[1], settings.sample_time_s)
-            if not (fit_model.gain > 0 and all(math.isfinite(v) for iv in fit_ci.values() for v in iv)):
-                raise ValueError("no finite intervals")
-        except ValueError as exc:
-            fit_model, fit_ci = None, {}
-            say(f"closed-loop identification of run {i} failed ({exc}); the design model is kept")
-        fitted_y = None if fit_model is None else fit.fitted_v
-        stage_times["identify_s"] = time.perf_counter() - t_fit
-        if fit_model is not None:
-            write_model_file(out / f"{name}_model.json",
-                             {**fit_model.to_dict(), "ci95": {k: list(v) for k, v in fit_ci.items()},
-                              "method": "closed-loop indirect output-error (servotune.sysid.closed_loop)",
-                              "fit_percent": fit.fit_percent, "source": {"file": f"{name}_run.csv"}})
-            files.append(f"{name}_model.json")
-        limit_model = fit_model or current.model
-        measured = run_metrics(signals, limit_model, settings, fitted_y)
-        overshoot = measured.overshoot_percent
-        # The ceiling is a safety limit: held on the logged peak as it is, noise included.
-        unsafe_os = measured.raw_overshoot_percent > settings.overshoot_ceiling_percent
-        if unsafe_os or not math.isfinite(measured.worst_ratio):
-            outcome = ("unsafe: overshoot above the ceiling" if unsafe_os
-                       else "unsafe: a step did not settle") + (": rolled back" if best else "")
-            stopped = f"run {i}: {outcome}"
-        elif best is not None and measured.mean_ratio >= (1.0 - settings.improvement) * run_metrics(
-                best.signals, limit_model, settings, best.fitted_y).mean_ratio:
-            outcome = "no improvement: kept the previous controller"
-            stopped = f"run {i}: no improvement"
-        else:
-            outcome = "accepted"
-        it = Iteration(i, current, f"{name}_run.csv", result.ended, result.reason, fit_model, fit_ci,
-                       measured.segments, measured.worst_ratio, measured.first_ratio, overshoot, outcome,
-                       stage_times, signals, measured.mean_ratio, measured.raw_worst_ratio,
-                       measured.raw_overshoot_percent, measured.noise_rpm, fitted_y)
-        iterations.append(it)
-        if outcome == "accepted":
-            best = it
-        say(f"run {i}: settling ratio mean {measured.mean_ratio:.3g}, worst {measured.worst_ratio:.3g}, overshoot "
-            f"{overshoot:.3g} % (logged as is: worst ratio {measured.raw_worst_ratio:.3g}, overshoot "
-            f"{measured.raw_overshoot_percent:.3g} %): {outcome}")
-        if stopped or i == settings.max_iterations:
-            stopped = stopped or f"{settings.max_iterations} closed-loop runs (the most)"
-            break
-        if fit_model is None:
-            stopped = f"run {i}: no closed-loop model to narrow the set with"
-            break
-        box, overlap = narrowed_box(box, widened_box(fit_model, fit_ci, settings.narrow_margin))
-        if not overlap:
-            say("the closed-loop intervals do not overlap the previous set: the plant changed; the new set alone")
-        try:
-            candidate = _design(designer, box.centre, box, False, settings, progress, "nominal")
-            if not candidate.predicted["ok"]:
-                say("the nominal redesign fails its verification on the narrowed set: robust design over it")
-                robust = _design(designer, box.centre, box, True, settings, progress,
-                                 "robust (nominal not verified)")
-                candidate = replace(robust, time_s=robust.time_s + candidate.time_s)
-        except KeyboardInterrupt as exc:
-            signum, stopped = _interrupt_signal(exc), f"interrupted during redesign {i + 1}"
-            break
-        times[f"design_{i + 1}_s"] = candidate.time_s
-        if not candidate.predicted["ok"]:
-            stopped = f"redesign {i + 1} failed its verification in simulation"
-            break
-        current = candidate
-    times["total_s"] = time.perf_counter() - t0
-    final_data = None
-    if best is not None:
-        final_data = {**best.design.data, "autotune": {**best.design.data["autotune"], "iteration": best.index,
-                                                       "measured_settling_ratio": _finite(best.settling_ratio),
-                                                       "measured_mean_ratio": _finite(best.mean_ratio),
-                                                       "measured_overshoot_percent": best.overshoot_percent}}
-        write_controller_file(out / "controller.json", final_data)
-        files.append("controller.json")
-    return AutotuneResult(settings, probe_model, ident.to_dict(), tuple(iterations),
-                          None if best is None else best.index, final_data, stopped, signum, times, tuple(files),
-                          tuple(rig_steps), output_may_be_v)
+    tuning = first_design(designer or design_pidnn, step, settings, say, progress)
+    tuning = tune(rig, designer or design_pidnn, step, tuning, progress)
+    times.update(tuning.design_times_s, total_s=time.perf_counter() - t0)
+    return _final_result(rig, probe, step, tuning, times)

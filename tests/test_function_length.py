@@ -22,7 +22,6 @@ MERGED = ("grew past 80 lines with the units, rig and validate work of issue 22 
 # (file, function) -> reason
 EXCEPTIONS = {
     ("runtime/loop.py", "run_loop"): DEFERRED,
-    ("servotune/autotune.py", "autotune"): DEFERRED,
     ("servotune/pipeline.py", "build_pipeline"): DEFERRED,
     ("runtime/learning.py", "step"): DEFERRED,
     ("runtime/controllers.py", "step"): DEFERRED,

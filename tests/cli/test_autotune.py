@@ -203,9 +203,15 @@ def test_autotune_improves_then_stops_and_every_run_ends_at_zero(tmp_path):
     its = result.iterations
     assert 2 <= len(its) <= FAST.max_iterations
     assert its[0].design.stage == "robust" and all(it.design.stage == "nominal" for it in its[1:])
-    # The step experiment holds the set-point: its input is set-point / K of the probe.
+    # The step experiment steps between two moving levels: settled at (at least) the set-point, then at
+    # twice the input; the fit starts shortly before the step, from the settled lower level.
     step = read_step_record(tmp_path / "step.csv", time="t", input="u", output="y")
-    assert abs(step.y_v[-5:].mean() - FAST.setpoint_v) < 0.03 * FAST.setpoint_v
+    plan = result.step_identification["step_experiment"]
+    before = (step.t_s >= plan["fit_from_s"]) & (step.t_s < plan["at_s"])
+    low = step.y_v[before].mean()
+    assert low >= 0.97 * FAST.setpoint_v and np.ptp(step.y_v[before]) < 0.03 * low
+    assert plan["to_v"] == pytest.approx(2 * plan["from_v"])
+    assert abs(step.y_v[-5:].mean() - 2 * low) < 0.03 * low
     ident = json.loads((tmp_path / "model_step.json").read_text())
     for p, v, tol in zip("KTL", (truth.gain, truth.time_constant_s, truth.dead_time_s), (0.01, 0.02, 0.05)):
         assert ident[p] == pytest.approx(v, rel=tol)
