@@ -65,6 +65,7 @@ from servotune.design.envelope import (
     simulate_steps,
 )
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
+from servotune.runtime.experiment import StaircaseExperiment, StepExperiment
 from servotune.sysid.identify_p2d import second_lag_report
 from servotune.sysid.p2d import fit_p2d
 
@@ -121,6 +122,10 @@ class AutotuneSettings:
     follow_check : bool
         Check each rig step's reading against its model (the step experiment: the probe's; a
         closed-loop run: its design model; ``servotune.runtime.follow``).
+    structure_overshoot_percent : float
+        With a structure model (a significant second lag of the step experiment), a design is
+        verified only if its predicted overshoot on it, over the profile and the envelope, is at
+        most this [%]: the designs' 2 % target plus the prediction's own error.
     moving_step : bool
         The step experiment steps between two moving levels (the operating point, the default):
         it holds the input of the set-point (or of the probe's speed, if higher) until settled, then
@@ -149,6 +154,7 @@ class AutotuneSettings:
     closed_loop_noise_draws: int = 32
     envelope: bool = False
     follow_check: bool = True
+    structure_overshoot_percent: float = 2.5
     moving_step: bool = True
 
     def __post_init__(self) -> None:
@@ -160,7 +166,7 @@ class AutotuneSettings:
 
         for name, hi in (("setpoint_rpm", 1000.0), ("band_percent", 20.0), ("sample_time_s", 1.0),
                          ("u_limit_v", 10.0), ("overshoot_ceiling_percent", 100.0), ("probe_s", 600.0),
-                         ("segment_s", 600.0), ("step_at_s", 600.0)):
+                         ("segment_s", 600.0), ("step_at_s", 600.0), ("structure_overshoot_percent", 100.0)):
             positive(name, hi)
         if self.slew_v_per_s is not None:
             positive("slew_v_per_s")
@@ -541,7 +547,8 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
 
     With ``structure`` (the P2D the step experiment found when its second lag is significant: a
     plant the FOPDT box cannot hold, such as a tacho filter), the profile is also simulated on it:
-    every step must settle and stay within the ceiling there, and the *predicted* overshoot
+    every step must settle and stay within ``structure_overshoot_percent`` there (over the
+    envelope's steps too, with ``settings.envelope``), and the *predicted* overshoot
     (``predicted_overshoot_percent``, what the autotune reports) is the structure model's, not the
     FOPDT centre's (the closed-loop FOPDT of such a plant has a T biased high and predicts too
     little overshoot for the faster redesigns).
@@ -583,9 +590,8 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
         steps = _profile_overshoots(controller, [structure], [box.centre], settings)[0]
         s_os = max((s.overshoot_percent or 0.0) for s in steps)
         settled = all(s.settling_ratio is not None for s in steps)
-        ok = ok and settled and s_os <= ceiling
+        ok = ok and settled and s_os <= min(ceiling, settings.structure_overshoot_percent)
         out.update(structure=structure.to_dict(), structure_overshoot_percent=s_os, predicted_overshoot_percent=s_os)
-    out["ok"] = bool(ok)
     if settings.envelope:
         # The whole envelope on the box's centre at the nominal targets: what the written
         # controller promises beyond the run's own profile (reported; the profile decides ok).
@@ -593,7 +599,10 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
         check = check_envelope(controller, box.centre, env)
         out["envelope"] = {"ok": check.ok, **check.worst()}
         if structure is not None:
+            # On the structure model the envelope is required too: nothing else sees that plant.
             out["structure_envelope"] = structure_envelope(controller, box.centre, structure, env)
+            ok = ok and out["structure_envelope"]["overshoot_percent"] <= settings.structure_overshoot_percent
+    out["ok"] = bool(ok)
     return out
 
 
@@ -663,13 +672,11 @@ def _rest(backend: Any, settings: AutotuneSettings, sleep: Callable[[float], Non
         sleep(settings.rest_s)  # the output is at 0 V: let the motor stop, so the record starts from rest
 
 
-def _open_loop(rig: _Rig, index: int, from_v: float, to_v: float, at_s: float, duration_s: float,
-               log_name: str, model: FopdtModel | None = None):
-    from servotune.runtime.experiment import StepExperiment, run_step_experiment
+def _open_loop(rig: _Rig, index: int, experiment: Any, log_name: str, model: FopdtModel | None = None):
+    from servotune.runtime.experiment import run_step_experiment
 
     backend = rig.factory(index)
     _rest(backend, rig.settings, rig.sleep)
-    experiment = StepExperiment(float(from_v), float(to_v), at_s, duration_s, rig.settings.sample_time_s)
     realtime = getattr(backend, "name", "") != "sim"
     rig.files.append(log_name)
     return run_step_experiment(experiment, backend, rig.out / log_name, realtime, rig.settings.limits(),
@@ -852,13 +859,22 @@ class Probe:
 class StepPlan:
     """The step experiment: ``from_v`` [V] held from rest until settled, a step to ``to_v`` [V] at
     ``at_s`` [s], ``duration_s`` [s] in all; identified from ``fit_from_s`` [s] on, where the plant
-    is settled at ``from_v``."""
+    is settled at ``from_v``. With ``steps`` > 1 the input goes back and forth between the two
+    levels, each held ``at_s``, for that many steps."""
 
     from_v: float
     to_v: float
     at_s: float
     duration_s: float
     fit_from_s: float
+    steps: int = 1
+
+    def experiment(self, sample_time_s: float) -> Any:
+        """The open-loop schedule (``servotune.runtime.experiment``)."""
+        if self.steps == 1:
+            return StepExperiment(self.from_v, self.to_v, self.at_s, self.duration_s, sample_time_s)
+        levels = tuple(self.to_v if i % 2 else self.from_v for i in range(self.steps + 1))
+        return StaircaseExperiment(levels, self.at_s, sample_time_s)
 
 
 @dataclass(frozen=True)
@@ -918,6 +934,9 @@ class _Tuning:
     design_times_s: dict = field(default_factory=dict)
 
 
+# Steps of the experiment between moving levels, up and down: one step of a CE110 at 0.5 RPM of
+# noise does not show a 17 ms tacho filter as a significant second lag; five do.
+MOVING_STEPS = 5
 # The probe's input at least this [V] (when stepping between moving levels): enough to break away
 # from any static friction of the issue's range (up to 0.52 V), whatever the set-point.
 PROBE_MIN_V = 1.0
@@ -949,7 +968,8 @@ def probe_step(rig: _Rig) -> Probe:
         probe_v = max(probe_v, PROBE_MIN_V)
     probe_v = min(probe_v, 0.5 * settings.u_limit_v)
     rig.say(f"probe: 0 -> {probe_v:.3g} V for {settings.probe_s:g} s")
-    result = _open_loop(rig, 0, 0.0, probe_v, settings.step_at_s, settings.probe_s, "probe.csv")
+    result = _open_loop(rig, 0, StepExperiment(0.0, probe_v, settings.step_at_s, settings.probe_s,
+                                               settings.sample_time_s), "probe.csv")
     if not check_rig_step("probe", "probe.csv", result, rig.steps) or result.ended != "completed":
         raise RigStepFailed("probe", result, rig.steps)
     model = _identify_record(result).model
@@ -999,8 +1019,9 @@ def plan_step(probe: Probe, settings: AutotuneSettings) -> StepPlan:
     if high_v < 1.2 * low_v:
         raise InputError(f"no room within the clamp ±{settings.u_limit_v:g} V for a step above the {low_v:.3g} V "
                          f"that holds {settings.setpoint_rpm:g} RPM (probe K = {k:.3g}): lower --setpoint")
-    hold_s = max(2.0, 8.0 * settle_s)
-    return StepPlan(low_v, high_v, hold_s, hold_s + watch_s, hold_s - max(0.5, 2.0 * settle_s))
+    hold_s = max(2.0, 6.0 * settle_s)
+    steps = MOVING_STEPS
+    return StepPlan(low_v, high_v, hold_s, (steps + 1) * hold_s, hold_s - max(0.5, 2.0 * settle_s), steps)
 
 
 def step_experiment(rig: _Rig, probe: Probe, plan: StepPlan) -> Any:
@@ -1024,7 +1045,7 @@ def step_experiment(rig: _Rig, probe: Probe, plan: StepPlan) -> Any:
     m = probe.model
     rig.say(f"probe model K {m.gain:.4g}, T {m.time_constant_s:.4g} s, L {m.dead_time_s:.4g} s; step experiment "
             f"{plan.from_v:.3g} -> {plan.to_v:.3g} V at {plan.at_s:.3g} s for {plan.duration_s:.3g} s")
-    result = _open_loop(rig, 1, plan.from_v, plan.to_v, plan.at_s, plan.duration_s, "step.csv", m)
+    result = _open_loop(rig, 1, plan.experiment(rig.settings.sample_time_s), "step.csv", m)
     if not check_rig_step("step experiment", "step.csv", result, rig.steps) or result.ended != "completed":
         raise RigStepFailed("step experiment", result, rig.steps)
     return result
@@ -1052,7 +1073,7 @@ def identify_step(result: Any, plan: StepPlan, settings: AutotuneSettings) -> St
     t, u, y = (x[result.control_rows()] for x in (result.t_s, result.u_v, result.y_v))
     keep = t >= plan.fit_from_s - 1e-9
     with np.errstate(all="ignore"):
-        fit = fit_p2d(t[keep], u[keep], y[keep], ident.model, lag_max_s, refine_all=False)
+        fit = fit_p2d(t[keep], u[keep], y[keep], ident.model, lag_max_s)
     ssr = float(ident.residuals["rms_v"]) ** 2 * int(keep.sum())
     report = second_lag_report(int(keep.sum()), ssr, settings.sample_time_s, fit)
     return StepModel(ident, plan, fit.model if report["significant"] else None, report)
@@ -1301,7 +1322,33 @@ def narrow(box: ModelBox, last: Iteration, step: StepModel, settings: AutotuneSe
     if kept is not new:
         say("the step experiment and the closed loop disagree beyond their intervals (structure error): the set "
             "keeps both, " + ", ".join(f"{p} [{lo:.4g}, {hi:.4g}]" for p, (lo, hi) in kept.intervals.items()))
-    return kept
+    return structure_centred(kept, step)
+
+
+def structure_centred(box: ModelBox, step: StepModel) -> ModelBox:
+    """With a structure model, the box recentred on the FOPDT that puts its second lag into the dead time.
+
+    The closed-loop FOPDT of a plant with a second lag has a T biased high (the lag is read as
+    slowness), and a nominal design for it overshoots on the plant. The FOPDT (K of the box's
+    centre, the closed loop's; T1; L + T2 of the structure model) is what the open-loop fit of
+    such a plant gives, and a design for it is the cautious one. The box is widened to hold it.
+
+    Parameters
+    ----------
+    box : ModelBox
+    step : StepModel
+
+    Returns
+    -------
+    ModelBox
+        ``box`` itself without a structure model.
+    """
+    s = step.structure
+    if s is None:
+        return box
+    centre = FopdtModel(box.centre.gain, s.lag1_s, s.dead_time_s + s.lag2_s)
+    values = dict(zip(PARAMETERS, (centre.gain, centre.time_constant_s, centre.dead_time_s)))
+    return ModelBox(centre, {p: (min(lo, values[p]), max(hi, values[p])) for p, (lo, hi) in box.intervals.items()})
 
 
 def redesign(designer: Designer, tuning: _Tuning, box: ModelBox, step: StepModel, settings: AutotuneSettings,
