@@ -4,6 +4,7 @@ Run from the repository root::
 
     python3 bench/autotune.py            # the 8 corner plants and 3 seeded random plants
     python3 bench/autotune.py --quick    # two corners, one random plant, no robust baseline
+    python3 bench/autotune.py --setpoints 50,200,400,800 [--corners 0,7]   # the envelope at any set-point
 
 Plants: the 8 corners of K ±20 %, T ±20 %, L ±30 % around the paper's model (K 0.946,
 T 0.4425 s, L 0.0325 s), and seeded random plants (K 0.5–2, T 0.1–1 s, L 0.005–0.1 s, seed 14).
@@ -39,6 +40,8 @@ import time
 import numpy as np
 
 from servotune.autotune import AutotuneSettings, autotune, run_metrics
+from servotune.design.envelope import Envelope, check_envelope
+from servotune.kernel.controller_file import controller_from_dict
 from servotune.kernel.model import PAPER_MODEL, FopdtModel
 from servotune.runtime.backends import SimBackend
 
@@ -121,7 +124,16 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--noise", type=float, default=0.5, help="tacho noise std [RPM] (default 0.5)")
     parser.add_argument("--random", type=int, default=3, help="seeded random plants (default 3)")
+    parser.add_argument("--setpoints", default=None, metavar="RPM,...",
+                        help="autotune at each set-point (e.g. 50,200,400,800) as 'servotune autotune' does (envelope "
+                             "designs) on the corner plants, and check the envelope on each plant")
+    parser.add_argument("--corners", default=None, metavar="I,...",
+                        help="with --setpoints: only these corners (0-7, in the order K-T-L- … K+T+L+)")
     args = parser.parse_args()
+    if args.setpoints:
+        setpoint_envelopes([float(v) for v in args.setpoints.split(",")], args.noise,
+                           None if args.corners is None else [int(v) for v in args.corners.split(",")])
+        return
     settings = AutotuneSettings()
     plants = corner_plants()
     plants = plants[:1] + plants[-1:] if args.quick else plants
@@ -202,6 +214,46 @@ def main() -> None:
     n_cov = sum(r["cover"][0] for r in rows)
     n_fit = sum(r["cover"][1] for r in rows)
     print(f"closed-loop 95 % intervals holding the truth (K, T and L at once): {n_cov}/{n_fit}")
+
+
+def setpoint_envelopes(setpoints: list[float], noise_rpm: float, corners: list[int] | None) -> None:
+    """Autotune each corner plant at each set-point with the envelope designs of ``servotune autotune``:
+    whether a controller is written, and whether it holds its design's envelope on the true plant."""
+    plants = corner_plants()
+    chosen = [plants[i] for i in corners] if corners is not None else plants
+    print(f"set-points {', '.join(f'{v:g}' for v in setpoints)} RPM on {len(chosen)} corner plant(s), sim noise "
+          f"{noise_rpm:g} RPM; envelope designs (AutotuneSettings.envelope), the check on each true plant "
+          "(servotune.design.envelope.check_envelope at the nominal targets)\n", flush=True)
+    written = held = total = 0
+    for sp in setpoints:
+        settings = AutotuneSettings(setpoint_rpm=sp, envelope=True)
+        for j, (name, truth) in enumerate(chosen):
+            total += 1
+            with tempfile.TemporaryDirectory() as folder:
+                t0 = time.perf_counter()
+                base = int(1000 * (j + 1) + sp)
+                result = autotune(lambda i, m=truth, b=base: SimBackend(m, 0.01, noise_rpm=noise_rpm, seed=b + i),
+                                  settings, folder)
+                wall = time.perf_counter() - t0
+            design_s = sum(v for k, v in result.times_s.items() if k.startswith("design_"))
+            if result.final_index is None:
+                print(f"  {sp:5g} RPM {name}: no controller ({result.stopped}); {wall:.0f} s "
+                      f"(designs {design_s:.0f} s)", flush=True)
+                continue
+            written += 1
+            data = result.final_data
+            controller = controller_from_dict(data)
+            env = Envelope.from_dict(data["envelope"])
+            check = check_envelope(controller, truth, env)
+            worst = check.worst()
+            held += check.ok
+            print(f"  {sp:5g} RPM {name}: controller written (run {result.final_index} of {len(result.iterations)}); "
+                  f"envelope 0-{env.setpoint_max_rpm:g} RPM on the true plant: {'holds' if check.ok else 'misses'} "
+                  f"({worst['misses']} of {worst['steps']} steps miss; worst overshoot "
+                  f"{worst['overshoot_percent']:.2f} %, settling/allowed {worst['settle_over_allowed']:.2f}, "
+                  f"sse/allowed {worst['sse_over_allowed']:.2f}); "
+                  f"{wall:.0f} s (designs {design_s:.0f} s)", flush=True)
+    print(f"\ncontroller written: {written} of {total}; the envelope held on its own plant: {held} of {total}")
 
 
 if __name__ == "__main__":

@@ -3,38 +3,49 @@
 The application layer above ``sysid``, ``design`` and ``runtime``: it sees the plant only through
 the logs of the runs it makes (a simulated plant's truth stays inside its backend).
 
-Steps of :func:`autotune` (each rig step through :func:`servotune.runtime.loop.run`, the safe run path of
-``servotune run``: the loop's safety guard, 0 V at the end of every run, SIGINT, SIGTERM, SIGHUP and
-SIGQUIT end the run at 0 V and the autotune with it). Every rig step's final 0 V write is checked
+:func:`autotune` is a short function of named steps with typed values between them (issue 23).
+Each rig step runs through :func:`servotune.runtime.loop.run`, the safe run path of ``servotune
+run``: the loop's safety guard, 0 V at the end of every run, SIGINT, SIGTERM, SIGHUP and SIGQUIT
+end the run at 0 V and the autotune with it. Every rig step's final 0 V write is checked
 (:func:`check_rig_step`): if it failed, the output may still be driven, nothing more is run (no
 rest, no experiment that would start from a motor that is not at rest) and the result says so
-(``AutotuneResult.output_may_be_v``, or ``RigStepFailed`` for the open-loop steps):
+(``AutotuneResult.output_may_be_v``, or ``RigStepFailed`` for the open-loop steps).
 
-1. *probe*: a short open-loop step of half the set-point's voltage (the gain is not known yet),
-   identified roughly; from it the *step experiment*: a step from rest to the input that holds
-   the set-point, long enough for 10 (T + L) of the probe model, within the clamp. Identified by
-   the output-error fit of :func:`servotune.sysid.identify.identify`, with its 95 % intervals.
-2. *robust design* over the interval box widened by ``first_margin`` (unmodelled change: a rig
-   drifts more than one record's intervals say): the PIDNN optimised for the worst case over the
-   box's eight corners and its centre (:func:`servotune.design.optimise.optimise_pidnn` with a model set),
-   *verified* by simulating the run's profile on those nine models (:func:`predicted_metrics`:
-   every step settles, the first step within the overshoot ceiling on every model and the whole
-   profile on the centre).
-3. *closed-loop run* of the verified controller over the profile (set-point, 2 × set-point,
-   set-point), logged; its metrics against the physical limit (:mod:`servotune.design.bounds`) of the plant
-   identified from that very log by the indirect closed-loop method of
-   :func:`servotune.sysid.closed_loop.fit_closed_loop` (the known controller simulated in the loop with the
-   candidate model from the recorded set-point alone, fitting y and u; consistent because the
-   set-point does not depend on the noise, see that module). The settling and overshoot are
-   separated from the sensor noise by that fit (:func:`run_metrics`): a tacho's noise peaks read
-   as overshoot and late band exits in the raw log, by more than a 1 % ceiling at 1 RPM. The
-   overshoot ceiling, a safety limit, is held on the raw peak.
-4. *narrow*: the new box is the previous one intersected with the new intervals widened by
-   ``narrow_margin`` (if they do not overlap, the plant has changed: the new box alone). The
-   redesign is the nominal design for the closed-loop estimate (``optimise_pidnn`` on one model:
-   overshoot target 0.5 %), verified on the narrowed box's nine models; if that verification
-   fails, the robust design over the narrowed box. Steps 3–4 repeat while the measured settling
-   ratio (the mean over the profile's steps) improves by ``improvement`` and every run ends
+1. *probe* (:func:`probe_step` → :class:`Probe`): a short open-loop step from rest to half the
+   set-point's voltage, at least ``PROBE_MIN_V`` (enough to break away from static friction),
+   identified roughly.
+2. *step* (:func:`plan_step` → :class:`StepPlan`, :func:`step_experiment`): at the operating point,
+   between two moving levels (``AutotuneSettings.moving_step``, the default): the input of the
+   set-point (or of the probe's speed, if faster) held until settled, then ``MOVING_STEPS`` steps
+   between it and twice it. A dead band or a drive offset then shows as an output offset, not as
+   a low K (a step from rest of the issue's motor gives K 10-25 % low).
+3. *identify* (:func:`identify_step` → :class:`StepModel`): the output-error FOPDT of the record
+   from shortly before the first step (:func:`servotune.sysid.identify.identify`), with its 95 %
+   intervals, and the P2D test of a second lag on the same record
+   (:func:`servotune.sysid.p2d.fit_p2d`): when significant, the P2D is the *structure model*.
+4. *design* and *verify* (:func:`first_design`): the robust PIDNN over the intervals widened by
+   ``first_margin`` (box centre and 8 corners, :func:`servotune.design.optimise.optimise_pidnn`),
+   verified by simulating the run's profile on those nine models (:func:`predicted_metrics`): every
+   step settles, the first step within the overshoot ceiling on every model and the whole profile
+   on the centre; with a structure model, also every step on it within
+   ``structure_overshoot_percent`` (over the envelope too), and the reported prediction is the
+   structure model's.
+5. *run* (:func:`run_step`): the verified controller over the profile (set-point, 2 × set-point,
+   set-point), logged; *re-identify* (:func:`reidentify`): the indirect closed-loop fit of
+   :func:`servotune.sysid.closed_loop.fit_closed_loop` (the known controller simulated in the loop
+   with the candidate model from the recorded set-point alone, fitting y and u, with an input offset
+   for a dead band), its intervals widened by the residual's structure factor; *judge*
+   (:func:`judge`): the settling and overshoot separated from the sensor noise by that fit
+   (:func:`run_metrics`, the noise σ with the tacho's ripple removed), the overshoot ceiling held on
+   the raw peak.
+6. *narrow* (:func:`narrow`): the box intersected with the new intervals widened by
+   ``narrow_margin`` (if they do not overlap, the plant has changed: the new box alone), but never
+   below the structure error: where the step experiment and the closed loop disagree beyond their
+   intervals, the box keeps both (:func:`keep_structure_error`), and with a structure model it is
+   recentred on the FOPDT that puts the second lag into the dead time (:func:`structure_centred`).
+   *redesign* (:func:`redesign`): the nominal design for the box's centre, verified on the box's nine
+   models; if that fails, the robust design over the box. Steps 5-6 repeat (:func:`tune`) while the
+   mean settling ratio over the profile's steps improves by ``improvement`` and every run ends
    normally within the ceiling, at most ``max_iterations`` closed-loop runs.
 
 Roll-back: a run that faults, is stopped, leaves a step unsettled or overshoots past the ceiling
@@ -672,7 +683,7 @@ def _rest(backend: Any, settings: AutotuneSettings, sleep: Callable[[float], Non
         sleep(settings.rest_s)  # the output is at 0 V: let the motor stop, so the record starts from rest
 
 
-def _open_loop(rig: _Rig, index: int, experiment: Any, log_name: str, model: FopdtModel | None = None):
+def _open_loop(rig: RigSession, index: int, experiment: Any, log_name: str, model: FopdtModel | None = None):
     from servotune.runtime.experiment import run_step_experiment
 
     backend = rig.factory(index)
@@ -692,7 +703,7 @@ def _identify_record(result, dead_time_max_s: float | None = None, from_s: float
                     check_second_lag=False, dead_time_max_s=dead_time_max_s)
 
 
-def _closed_loop_run(rig: _Rig, index: int, controller: Any, log_name: str, model: FopdtModel | None = None):
+def _closed_loop_run(rig: RigSession, index: int, controller: Any, log_name: str, model: FopdtModel | None = None):
     from servotune.runtime.loop import LoopSettings, run
 
     settings = rig.settings
@@ -827,8 +838,21 @@ def run_metrics(signals: tuple, model: FopdtModel, settings: AutotuneSettings,
 
 
 @dataclass(frozen=True)
-class _Rig:
-    """What every rig step of one autotune shares; ``files`` and ``steps`` fill as the steps run."""
+class RigSession:
+    """What every rig step of one autotune shares; ``files`` and ``steps`` fill as the steps run.
+
+    Attributes
+    ----------
+    factory : callable
+        ``factory(i)``: a fresh backend for the i-th rig step.
+    settings : AutotuneSettings
+    out : Path
+        The output folder.
+    sleep, say : callable
+        The rest between rig steps, and the progress lines.
+    files, steps : list
+        The files written, and the ``rig_step_record`` of each rig step.
+    """
 
     factory: Callable[[int], Any]
     settings: AutotuneSettings
@@ -921,8 +945,12 @@ class ClosedLoopEstimate:
 
 
 @dataclass(frozen=True)
-class _Tuning:
-    """Where the tuning stands between its steps: the model set, the design to run next, what ran."""
+class Tuning:
+    """Where the tuning stands between its steps: the model set, the design to run next, what ran.
+
+    ``stopped`` is empty while the tuning goes on, else why it stopped; ``best`` the best run
+    accepted so far (the final controller's).
+    """
 
     box: ModelBox
     current: Design | None
@@ -942,12 +970,12 @@ MOVING_STEPS = 5
 PROBE_MIN_V = 1.0
 
 
-def probe_step(rig: _Rig) -> Probe:
+def probe_step(rig: RigSession) -> Probe:
     """*Probe*: a step from rest to half the set-point's voltage (at least ``PROBE_MIN_V``), identified.
 
     Parameters
     ----------
-    rig : _Rig
+    rig : RigSession
 
     Returns
     -------
@@ -1024,12 +1052,12 @@ def plan_step(probe: Probe, settings: AutotuneSettings) -> StepPlan:
     return StepPlan(low_v, high_v, hold_s, (steps + 1) * hold_s, hold_s - max(0.5, 2.0 * settle_s), steps)
 
 
-def step_experiment(rig: _Rig, probe: Probe, plan: StepPlan) -> Any:
+def step_experiment(rig: RigSession, probe: Probe, plan: StepPlan) -> Any:
     """*Step*: run the planned step experiment (the follow check on the probe's model).
 
     Parameters
     ----------
-    rig : _Rig
+    rig : RigSession
     probe : Probe
     plan : StepPlan
 
@@ -1080,7 +1108,7 @@ def identify_step(result: Any, plan: StepPlan, settings: AutotuneSettings) -> St
 
 
 def first_design(designer: Designer, step: StepModel, settings: AutotuneSettings, say: Callable[[str], None],
-                 progress: Progress) -> _Tuning:
+                 progress: Progress) -> Tuning:
     """*Design* and *verify*: the robust design over the step model's intervals widened by ``first_margin``.
 
     Parameters
@@ -1093,7 +1121,7 @@ def first_design(designer: Designer, step: StepModel, settings: AutotuneSettings
 
     Returns
     -------
-    _Tuning
+    Tuning
         Stopped if the design fails its verification or is interrupted.
     """
     box = widened_box(step.model, step.identification.ci95, settings.first_margin)
@@ -1102,9 +1130,9 @@ def first_design(designer: Designer, step: StepModel, settings: AutotuneSettings
     try:  # nothing is driven while a design runs: an interrupt ends the tuning with what was done
         design = _design(designer, step.model, box, True, settings, progress, "robust", step.structure)
     except KeyboardInterrupt as exc:
-        return _Tuning(box, None, stopped="interrupted during the first design", signum=_interrupt_signal(exc))
+        return Tuning(box, None, stopped="interrupted during the first design", signum=_interrupt_signal(exc))
     stopped = "" if design.predicted["ok"] else "the first design failed its verification in simulation"
-    return _Tuning(box, design, stopped=stopped, design_times_s={"design_1_s": design.time_s})
+    return Tuning(box, design, stopped=stopped, design_times_s={"design_1_s": design.time_s})
 
 
 def reidentify(signals: tuple, design: Design, settings: AutotuneSettings) -> ClosedLoopEstimate:
@@ -1188,7 +1216,7 @@ def judge(index: int, design: Design, signals: tuple, estimate: ClosedLoopEstima
     return it, stopped
 
 
-def _ended_early(tuning: _Tuning, index: int, result: Any, signals: tuple, times_s: dict, rig: _Rig) -> _Tuning:
+def _ended_early(tuning: Tuning, index: int, result: Any, signals: tuple, times_s: dict, rig: RigSession) -> Tuning:
     """A run that did not end normally, or whose final 0 V write failed: not judged, not accepted."""
     name, design, best = f"iter{index}_run.csv", tuning.current, tuning.best
     signum = _signal_number(result)
@@ -1210,20 +1238,20 @@ def _ended_early(tuning: _Tuning, index: int, result: Any, signals: tuple, times
                    output_may_be_v=driven)
 
 
-def run_step(rig: _Rig, tuning: _Tuning, index: int) -> _Tuning:
+def run_step(rig: RigSession, tuning: Tuning, index: int) -> Tuning:
     """*Run* the current design over the profile, *re-identify* the plant from its log, and judge it.
 
     Parameters
     ----------
-    rig : _Rig
-    tuning : _Tuning
+    rig : RigSession
+    tuning : Tuning
         Its ``current`` design runs.
     index : int
         The run's number.
 
     Returns
     -------
-    _Tuning
+    Tuning
         With the new iteration; stopped when the run says so.
     """
     from servotune.kernel.controller_file import write_controller_file
@@ -1351,15 +1379,15 @@ def structure_centred(box: ModelBox, step: StepModel) -> ModelBox:
     return ModelBox(centre, {p: (min(lo, values[p]), max(hi, values[p])) for p, (lo, hi) in box.intervals.items()})
 
 
-def redesign(designer: Designer, tuning: _Tuning, box: ModelBox, step: StepModel, settings: AutotuneSettings,
-             say: Callable[[str], None], progress: Progress, number: int) -> _Tuning:
+def redesign(designer: Designer, tuning: Tuning, box: ModelBox, step: StepModel, settings: AutotuneSettings,
+             say: Callable[[str], None], progress: Progress, number: int) -> Tuning:
     """*Design* and *verify* again on the narrowed box: the nominal design for its centre, verified on
     the box's nine models (and the structure model), else the robust design over the box.
 
     Parameters
     ----------
     designer : callable
-    tuning : _Tuning
+    tuning : Tuning
     box : ModelBox
         The narrowed set.
     step : StepModel
@@ -1370,7 +1398,7 @@ def redesign(designer: Designer, tuning: _Tuning, box: ModelBox, step: StepModel
 
     Returns
     -------
-    _Tuning
+    Tuning
         With the new design as ``current``; stopped if it fails its verification or is interrupted.
     """
     try:
@@ -1389,21 +1417,21 @@ def redesign(designer: Designer, tuning: _Tuning, box: ModelBox, step: StepModel
     return replace(tuning, box=box, current=candidate, design_times_s=times)
 
 
-def tune(rig: _Rig, designer: Designer, step: StepModel, tuning: _Tuning, progress: Progress) -> _Tuning:
+def tune(rig: RigSession, designer: Designer, step: StepModel, tuning: Tuning, progress: Progress) -> Tuning:
     """Run, re-identify, narrow and redesign while each run is better, at most ``max_iterations`` runs.
 
     Parameters
     ----------
-    rig : _Rig
+    rig : RigSession
     designer : callable
     step : StepModel
-    tuning : _Tuning
+    tuning : Tuning
         After the first design.
     progress : callable
 
     Returns
     -------
-    _Tuning
+    Tuning
         Stopped, with the reason.
     """
     settings = rig.settings
@@ -1420,7 +1448,7 @@ def tune(rig: _Rig, designer: Designer, step: StepModel, tuning: _Tuning, progre
     return tuning
 
 
-def _final_result(rig: _Rig, probe: Probe, step: StepModel, tuning: _Tuning, times: dict) -> AutotuneResult:
+def _final_result(rig: RigSession, probe: Probe, step: StepModel, tuning: Tuning, times: dict) -> AutotuneResult:
     """Write the best run's controller as ``controller.json`` (if one ran safely); the result."""
     from servotune.kernel.controller_file import write_controller_file
 
@@ -1486,7 +1514,7 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
     from servotune.runtime.safety import check_setpoints_holdable
 
     say = progress or (lambda text: None)
-    rig = _Rig(backend_factory, settings, Path(out_dir), sleep, say, [], [] if rig_steps is None else rig_steps)
+    rig = RigSession(backend_factory, settings, Path(out_dir), sleep, say, [], [] if rig_steps is None else rig_steps)
     if 2 * settings.setpoint_v >= 10.0:
         raise InputError(f"the profile's 2 × {settings.setpoint_rpm:g} RPM reaches the tacho's 10 V (2000 RPM) "
                          "full scale")
