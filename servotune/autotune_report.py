@@ -46,6 +46,16 @@ def report_text(result: AutotuneResult) -> str:
     for p in PARAMETERS:
         ci = (ident.get("ci95") or {}).get(p)
         lines.append(f"| {p} | {ident[p]:.5g} | {_interval(ci) if ci else '–'} |")
+    plan, structure = ident.get("step_experiment"), ident.get("structure")
+    if plan:
+        lines += ["", f"The step experiment: {plan['from_v']:.4g} V held from rest, then {plan['steps']} step(s) "
+                  f"between it and {plan['to_v']:.4g} V, {plan['at_s']:.3g} s each; identified from "
+                  f"{plan['fit_from_s']:.3g} s."]
+    if structure:
+        lines += [f"A second lag is significant (likelihood-ratio statistic {ident['second_lag']['statistic']:.0f}): "
+                  f"the structure model P2D K {structure['K']:.4g}, T1 {structure['T1']:.4g} s, T2 "
+                  f"{structure['T2']:.4g} s, L {structure['L']:.4g} s verifies every design and predicts its "
+                  "overshoot."]
     lines += [
         "",
         "## Iterations",
@@ -55,15 +65,16 @@ def report_text(result: AutotuneResult) -> str:
         "with the known controller). Ratio = settling time / limit over the set-point steps (the mean is "
         "what the autotune compares from run to run); "
         "'predicted' is the verification in simulation over the design's model set (its centre and "
-        "eight corners). Overshoot and ratios are noise-separated (`servotune.autotune.run_metrics`: the "
+        "eight corners); 'predicted overshoot' the centre's, or the structure model's when there is one. "
+        "Overshoot and ratios are noise-separated (`servotune.autotune.run_metrics`: the "
         "closed-loop fit's output, never below what the log shows beyond 4.5 σ of its residual); 'raw' is "
         "the log as it is, noise included, and σ the residual's noise. The overshoot ceiling is held on "
         "the raw peak.",
         "",
-        "| run | design | design set (K; T s; L s) | predicted worst overshoot % / ratio | closed-loop K, T s, "
-        "L s (95 %) | measured overshoot % | first-step ratio | mean ratio | worst ratio | raw overshoot % / "
-        "worst ratio | σ RPM | outcome |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| run | design | design set (K; T s; L s) | predicted worst overshoot % / ratio | predicted overshoot % "
+        "| closed-loop K, T s, L s (95 %) | measured overshoot % | first-step ratio | mean ratio | worst ratio | "
+        "raw overshoot % / worst ratio | σ RPM | outcome |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for it in result.iterations:
         box = "; ".join(_interval(it.design.box.intervals[p]) for p in PARAMETERS)
@@ -72,7 +83,8 @@ def report_text(result: AutotuneResult) -> str:
             f"{v:.4g} {_interval(it.fit_ci95[p])}" for p, v in
             zip(PARAMETERS, (it.fit_model.gain, it.fit_model.time_constant_s, it.fit_model.dead_time_s)))
         lines.append(f"| {it.index} | {it.design.stage} | {box} | {_fmt(pred['worst_overshoot_percent'], 3)} / "
-                     f"{_fmt(pred['worst_settling_ratio'], 3)} | {fit} | {_fmt(it.overshoot_percent, 3)} | "
+                     f"{_fmt(pred['worst_settling_ratio'], 3)} | {_fmt(pred.get('predicted_overshoot_percent'), 3)} | "
+                     f"{fit} | {_fmt(it.overshoot_percent, 3)} | "
                      f"{_fmt(it.step_ratio, 3)} | {_fmt(it.mean_ratio, 3)} | {_fmt(it.settling_ratio, 3)} | "
                      f"{_fmt(it.raw_overshoot_percent, 3)} / {_fmt(it.raw_settling_ratio, 3)} | "
                      f"{_fmt(it.noise_rpm, 2)} | {it.outcome} |")

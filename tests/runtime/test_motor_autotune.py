@@ -13,10 +13,12 @@ TS = 0.01
 
 
 @pytest.mark.slow
-def test_autotune_on_a_random_motor_meets_the_issues_targets(tmp_path):
-    motor = random_motor(4)  # 0.38 V of friction, +48 mV offset, 2 ms filter, 1.2 % ripple
+@pytest.mark.parametrize("seed", [1, 4], ids=["motor1-28ms-filter", "motor4-0.38V-friction"])
+def test_autotune_on_a_random_motor_meets_the_issues_targets(tmp_path, seed):
+    # 1: 0.2 V of friction, a 28 ms tacho filter (a second lag); 4: 0.38 V, +48 mV offset, 2 ms, 1.2 % ripple
+    motor = random_motor(seed)
     settings = AutotuneSettings(setpoint_rpm=200.0)
-    result = autotune(lambda i: SimBackend(motor, TS, noise_rpm=0.5, seed=400 + i), settings, tmp_path)
+    result = autotune(lambda i: SimBackend(motor, TS, noise_rpm=0.5, seed=100 * seed + i), settings, tmp_path)
     assert result.final_index is not None
     final = result.iterations[result.final_index - 1]
     # the closed-loop fit's input offset takes the dead band: K is the moving gain
@@ -27,6 +29,9 @@ def test_autotune_on_a_random_motor_meets_the_issues_targets(tmp_path):
              if m.kind == "setpoint"]
     true_os = max(m.overshoot_percent or 0.0 for m in steps)
     assert true_os <= 3.0
-    assert abs(final.design.predicted["centre_overshoot_percent"] - true_os) <= 1.5
+    # The prediction is the structure model's when the step experiment found a second lag.
+    if motor.tacho_filter_s > 0.015:
+        assert final.design.predicted.get("structure") is not None
+    assert abs(final.design.predicted["predicted_overshoot_percent"] - true_os) <= 1.5
     for m in steps:
         assert abs(m.steady_state_error_rpm) <= 0.01 * abs(m.to_rpm) + 2.0
