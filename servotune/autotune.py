@@ -74,7 +74,9 @@ from servotune.design.envelope import (
     default_envelope,
     envelope_steps,
     simulate_steps,
+    top_speed_rpm,
 )
+from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
 from servotune.runtime.experiment import StaircaseExperiment, StepExperiment
 from servotune.sysid.identify_p2d import second_lag_report
@@ -137,6 +139,10 @@ class AutotuneSettings:
         With a structure model (a significant second lag of the step experiment), a design is
         verified only if its predicted overshoot on it, over the profile and the envelope, is at
         most this [%]: the designs' 2 % target plus the prediction's own error.
+    profile_top_rpm : float or None
+        The profile's middle set-point [RPM] (None: twice ``setpoint_rpm``). The autotune lowers
+        it to the top speed the first design set holds with the envelope's headroom
+        (:func:`fit_profile`), so that a high set-point is tuned on a profile the plant can run.
     moving_step : bool
         The step experiment steps between two moving levels (the operating point, the default):
         it holds the input of the set-point (or of the probe's speed, if higher) until settled, then
@@ -167,6 +173,7 @@ class AutotuneSettings:
     follow_check: bool = True
     structure_overshoot_percent: float = 2.5
     moving_step: bool = True
+    profile_top_rpm: float | None = None
 
     def __post_init__(self) -> None:
         def positive(name: str, hi: float | None = None) -> None:
@@ -191,6 +198,9 @@ class AutotuneSettings:
             raise ValueError(f"improvement must be in [0, 1), got {self.improvement!r}")
         if not (math.isfinite(self.rest_s) and self.rest_s >= 0.0):
             raise ValueError(f"rest_s must be >= 0, got {self.rest_s!r}")
+        top = self.profile_top_rpm
+        if top is not None and not (isinstance(top, (int, float)) and self.setpoint_rpm < top <= 2 * self.setpoint_rpm):
+            raise ValueError(f"profile_top_rpm must be in (setpoint_rpm, 2 × setpoint_rpm], got {top!r}")
         if self.segment_s < 20 * self.sample_time_s or self.probe_s <= self.step_at_s + 10 * self.sample_time_s:
             raise ValueError("segment_s must hold 20 samples, and probe_s must end well after step_at_s")
 
@@ -203,11 +213,12 @@ class AutotuneSettings:
         return self.band_percent / 100.0
 
     def profile(self):
-        """The closed-loop profile: set-point, 2 × set-point, set-point, ``segment_s`` each."""
+        """The closed-loop profile: set-point, 2 × set-point (or ``profile_top_rpm``), set-point, ``segment_s`` each."""
         from servotune.kernel.scenarios import Scenario
 
         sp, d = self.setpoint_rpm, self.segment_s
-        return Scenario("autotune", 3 * d, ((0.0, sp), (d, 2 * sp), (2 * d, sp)))
+        top = 2 * sp if self.profile_top_rpm is None else self.profile_top_rpm
+        return Scenario("autotune", 3 * d, ((0.0, sp), (d, top), (2 * d, sp)))
 
     def limits(self):
         """The runs' :class:`servotune.runtime.safety.SafetyLimits`."""
@@ -988,8 +999,6 @@ def probe_step(rig: RigSession) -> Probe:
     servotune.kernel.errors.InputError
         K <= 0 (reversed wiring).
     """
-    from servotune.kernel.errors import InputError
-
     settings = rig.settings
     probe_v = 0.5 * settings.setpoint_v
     if settings.moving_step:
@@ -1032,8 +1041,6 @@ def plan_step(probe: Probe, settings: AutotuneSettings) -> StepPlan:
     servotune.kernel.errors.InputError
         The levels do not fit within the clamp.
     """
-    from servotune.kernel.errors import InputError
-
     k = probe.model.gain
     settle_s = probe.model.time_constant_s + probe.model.dead_time_s
     watch_s = max(2.0, 10.0 * settle_s)
@@ -1105,6 +1112,34 @@ def identify_step(result: Any, plan: StepPlan, settings: AutotuneSettings) -> St
     ssr = float(ident.residuals["rms_v"]) ** 2 * int(keep.sum())
     report = second_lag_report(int(keep.sum()), ssr, settings.sample_time_s, fit)
     return StepModel(ident, plan, fit.model if report["significant"] else None, report)
+
+
+def fit_profile(settings: AutotuneSettings, step: StepModel) -> AutotuneSettings:
+    """The settings with the profile's middle set-point lowered to what the first design set holds.
+
+    The top is :func:`servotune.design.envelope.top_speed_rpm` of the first box's models (10 % of
+    the clamp free under the envelope's largest load); the profile keeps twice the set-point when
+    that is lower, and is left alone when the top is within 10 % of the set-point itself (the
+    holdable check that follows says whether it can run).
+
+    Parameters
+    ----------
+    settings : AutotuneSettings
+    step : StepModel
+
+    Returns
+    -------
+    AutotuneSettings
+    """
+    box = widened_box(step.model, step.identification.ci95, settings.first_margin)
+    try:
+        top = top_speed_rpm(box.models(), settings.u_limit_v)
+    except InputError:
+        return settings
+    sp = settings.setpoint_rpm
+    if top >= 2 * sp or top <= 1.1 * sp:
+        return settings
+    return replace(settings, profile_top_rpm=float(top))
 
 
 def first_design(designer: Designer, step: StepModel, settings: AutotuneSettings, say: Callable[[str], None],
@@ -1509,7 +1544,6 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
     servotune.kernel.errors.InputError
         The records give no usable model, or the set-point cannot be held within the clamp.
     """
-    from servotune.kernel.errors import InputError
     from servotune.kernel.model_file import write_model_file
     from servotune.runtime.safety import check_setpoints_holdable
 
@@ -1528,6 +1562,10 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
     m = step.model
     say(f"identified K {m.gain:.4g}, T {m.time_constant_s:.4g} s, L {m.dead_time_s:.4g} s"
         + ("" if step.structure is None else f"; a second lag T2 {step.structure.lag2_s:.3g} s is significant"))
+    settings = fit_profile(settings, step)
+    if settings.profile_top_rpm is not None:
+        say(f"the profile's middle set-point is {settings.profile_top_rpm:g} RPM: what the model set holds")
+        rig = replace(rig, settings=settings)
     try:
         check_setpoints_holdable(settings.profile().reference_v(settings.sample_time_s), m.gain,
                                  -settings.u_limit_v, settings.u_limit_v)
