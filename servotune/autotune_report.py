@@ -23,22 +23,10 @@ def _interval(lo_hi) -> str:
     return f"[{lo_hi[0]:.4g}, {lo_hi[1]:.4g}]"
 
 
-def report_text(result: AutotuneResult) -> str:
-    """The Markdown report (every number from ``result``)."""
-    s = result.settings
+def _open_loop_lines(result: AutotuneResult) -> list[str]:
+    """The report's open-loop identification: the probe, the step experiment and its model."""
     ident = result.step_identification
-    lines = ["# servotune autotune", "",
-             f"Set-point {s.setpoint_rpm:g} RPM (profile {s.setpoint_rpm:g} → {2 * s.setpoint_rpm:g} → "
-             f"{s.setpoint_rpm:g} RPM, {s.segment_s:g} s each), band ±{s.band_percent:g} %, clamp "
-             f"±{s.u_limit_v:g} V, overshoot ceiling {s.overshoot_ceiling_percent:g} %, at most "
-             f"{s.max_iterations} closed-loop runs.", "",
-             f"**Stopped:** {result.stopped or '–'}. ",
-             *([f"**The output may still be driven at {result.output_may_be_v:g} V: a final 0 V write failed. "
-                "Switch the CE110 drive off and run `servotune zero --backend daq`.**", ""]
-               if result.output_may_be_v is not None else []),
-             (f"**Final controller:** iteration {result.final_index} (`controller.json`)." if result.final_index
-              else "**No controller ran safely: no `controller.json` was written.**"), "",
-             "## Open-loop identification", "",
+    lines = ["## Open-loop identification", "",
              f"Probe (`probe.csv`): K {result.probe_model.gain:.4g}, T {result.probe_model.time_constant_s:.4g} s, "
              f"L {result.probe_model.dead_time_s:.4g} s. Step experiment (`step.csv`, `model_step.json`): "
              f"fit {_fmt(ident.get('fit_percent'), 3)} %.", "",
@@ -56,6 +44,25 @@ def report_text(result: AutotuneResult) -> str:
                   f"the structure model P2D K {structure['K']:.4g}, T1 {structure['T1']:.4g} s, T2 "
                   f"{structure['T2']:.4g} s, L {structure['L']:.4g} s verifies every design and predicts its "
                   "overshoot."]
+    return lines
+
+
+def report_text(result: AutotuneResult) -> str:
+    """The Markdown report (every number from ``result``)."""
+    s = result.settings
+    top = 2 * s.setpoint_rpm if s.profile_top_rpm is None else s.profile_top_rpm
+    lines = ["# servotune autotune", "",
+             f"Set-point {s.setpoint_rpm:g} RPM (profile {s.setpoint_rpm:g} → {top:g} → "
+             f"{s.setpoint_rpm:g} RPM, {s.segment_s:g} s each), band ±{s.band_percent:g} %, clamp "
+             f"±{s.u_limit_v:g} V, overshoot ceiling {s.overshoot_ceiling_percent:g} %, at most "
+             f"{s.max_iterations} closed-loop runs.", "",
+             f"**Stopped:** {result.stopped or '–'}. ",
+             *([f"**The output may still be driven at {result.output_may_be_v:g} V: a final 0 V write failed. "
+                "Switch the CE110 drive off and run `servotune zero --backend daq`.**", ""]
+               if result.output_may_be_v is not None else []),
+             (f"**Final controller:** iteration {result.final_index} (`controller.json`)." if result.final_index
+              else "**No controller ran safely: no `controller.json` was written.**"), "",
+             *_open_loop_lines(result)]
     lines += [
         "",
         "## Iterations",
