@@ -18,12 +18,18 @@ For each motor, in the same run:
   included: the baseline) and ``record_ripple``'s σ with the ripple removed, against the true
   0.5 RPM. The ratio is baseline error / ripple-removed error.
 
-With ``--autotune M`` the first M motors are also tuned by ``autotune`` (the sim backend with the
-motor as its plant, set-point 200 RPM, 0.5 RPM noise), and the final controller is run on the
-motor without noise: its true overshoot and steady-state error on each step of the profile
-(200, 400, 200 RPM), against the autotune's predicted overshoot (its design's, on the centre of
-its model box) and its measured one. The issue's targets: true overshoot <= 3 %, |predicted −
-true| <= 1.5 points, steady-state error <= 1 % + 2 RPM.
+With ``--autotune M`` motors ``--first`` .. ``--first`` + M − 1 are also tuned by ``autotune`` as
+``servotune autotune --backend sim`` does (the motor as the sim backend's plant, envelope designs,
+set-point ``--setpoint``, 0.5 RPM noise), and judged on the truth (the noise- and ripple-free
+tacho): the final controller re-simulated over the profile and over every step of its design's
+envelope (from the steady state before each step), against the autotune's predicted overshoot
+(the structure model's when a second lag was found, else the box centre's); the run the autotune
+judged, on the true output the backend kept, against its measured overshoot; the worst
+steady-state error excess over 1 % of the set-point. The issue's targets: true overshoot <= 3 %,
+|predicted − true| <= 1.5 points, steady-state error <= 1 % + 2 RPM. Where the worst envelope
+step is a small one at a speed where the ripple folds (sampled at 100 Hz) to a few Hz, the loop
+follows the folded ripple: the line says at which frequency, and the worst of the steps of
+50 RPM or more.
 """
 
 from __future__ import annotations
@@ -43,7 +49,7 @@ from servotune.kernel.simulate import simulate_closed_loop, simulate_open_loop
 from servotune.runtime.backends import SimBackend
 from servotune.runtime.experiment import StaircaseExperiment
 from servotune.sysid.identify import identify
-from servotune.sysid.ripple import record_ripple
+from servotune.sysid.ripple import apparent_frequency_hz, record_ripple
 from servotune.sysid.static_curve import fit_static_curve
 
 TS = 0.01
@@ -62,6 +68,7 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--autotune", type=int, default=0, metavar="M", help="also autotune the first M motors")
     parser.add_argument("--setpoint", type=float, default=200.0, metavar="RPM", help="the autotune's set-point")
+    parser.add_argument("--first", type=int, default=1, metavar="SEED", help="the first motor --autotune tunes")
     args = parser.parse_args()
     stairs = StaircaseExperiment()
     u_s = stairs.input_v()
@@ -107,11 +114,12 @@ def main() -> int:
     print(f"pulses per revolution named:           {sum(r['pulses_named'] for r in rows)} of {n}, "
           f"{sum(not r['pulses_ok'] for r in rows)} wrong")
     if args.autotune:
-        print(f"\nautotune on motors 1..{args.autotune} (sim backend, {NOISE_RPM} RPM noise, set-point "
+        print(f"\nautotune on motors {args.first}..{args.first + args.autotune - 1} (sim backend, {NOISE_RPM} RPM "
+              f"noise, set-point "
               f"{args.setpoint:g} RPM, envelope designs as 'servotune autotune'); targets: true overshoot <= 3 % on "
               "the profile and on every envelope step, |predicted - true| <= 1.5 points, sse <= 1 % + 2 RPM")
     rows = []
-    for seed in range(1, args.autotune + 1):
+    for seed in range(args.first, args.first + args.autotune):
         rows.append(autotune_motor(seed, args.setpoint))
         print_autotune(rows[-1])
     if rows:
@@ -140,7 +148,13 @@ def true_envelope(controller, data: dict, motor) -> dict:
     pairs = [(s.from_rpm, s.to_rpm) for s in envelope_steps(env)]
     rows = simulate_steps(controller, small_signal_fopdt(motor), pairs, plant=motor)
     worst = max(rows, key=lambda r: r.overshoot_percent)
+    large = [r for r in rows if abs(r.to_rpm - r.from_rpm) >= 50.0]
+    speed = max(abs(worst.from_rpm), abs(worst.to_rpm))
     return {"os": worst.overshoot_percent, "step": (worst.from_rpm, worst.to_rpm), "steps": len(rows),
+            "os_50": max(r.overshoot_percent for r in large),
+            # Where the ripple (p per revolution) folds to a low frequency, the loop follows it.
+            "alias_hz": (apparent_frequency_hz(speed, motor.ripple_pulses_per_rev, TS) if motor.ripple_fraction
+                         else None),
             "sse": max(abs(r.steady_state_error_rpm) - 0.01 * abs(r.to_rpm) for r in rows)}
 
 
@@ -180,6 +194,7 @@ def autotune_motor(seed: int, setpoint_rpm: float = 200.0) -> dict:
                predicted_os=predicted["predicted_overshoot_percent"],
                run_true_os=max(m.overshoot_percent or 0.0 for m in run_steps), measured_os=final.overshoot_percent,
                env_os=env["os"], env_step=env["step"], env_steps=env["steps"], env_predicted=env_predicted,
+               env_os_50=env["os_50"], alias_hz=env["alias_hz"],
                sse=max(env["sse"], max(abs(m.steady_state_error_rpm or 0.0) - 0.01 * abs(m.to_rpm) for m in sim_steps)),
                structure=result.step_identification.get("structure") is not None, k=final.fit_model.gain,
                k_true=motor.moving_gain)
@@ -196,7 +211,9 @@ def print_autotune(row: dict) -> None:
     a, b = row["env_step"]
     print(f"motor {row['seed']:2d}: controller written y (run {row['final']} of {row['runs']}); profile true "
           f"{row['true_os']:.2f} % predicted {row['predicted_os']:.2f} % | envelope ({row['env_steps']} steps) true "
-          f"{row['env_os']:.2f} % predicted {row['env_predicted']:.2f} %, worst step {a:g} -> {b:g} RPM | "
+          f"{row['env_os']:.2f} % predicted {row['env_predicted']:.2f} %, worst step {a:g} -> {b:g} RPM (ripple "
+          f"folded to {'-' if row['alias_hz'] is None else format(row['alias_hz'], '.1f')} Hz there; worst of the "
+          f"steps >= 50 RPM {row['env_os_50']:.2f} %) | "
           f"the judged run: true {row['run_true_os']:.2f} % measured {row['measured_os']:.2f} % | sse excess "
           f"{row['sse']:+.2f} RPM | P2D {'y' if row['structure'] else 'n'} | K {row['k']:.4f} ({row['k_true']:.4f}) | "
           f"{'pass' if row['ok'] else 'FAIL'} | {row['took_s']:.0f} s", flush=True)
