@@ -354,8 +354,9 @@ def plant_file(tmp_path):
     (["--setpoint", "200", "--margin", "10,10"], "--margin"),
     (["--setpoint", "200", "--max-iterations", "0"], "--max-iterations"),
     (["--setpoint", "200", "--u-limit", "20"], "--u-limit"),
-    # Found after the experiments: 1200 RPM needs 6.3 V with the identified K, beyond the 5 V clamp.
-    (["--setpoint", "600", "--u-limit", "5"], "clamp"),
+    # Found after the probe: holding 900 RPM needs 4.8 V with the probe's K, beyond 95 % of the 5 V clamp
+    # (600 RPM is tuned there: its profile's middle set-point is lowered to what the model set holds).
+    (["--setpoint", "900", "--u-limit", "5"], "clamp"),
 ], ids=["negative", "full-scale", "band", "margin", "iterations", "u-limit", "unholdable"])
 def test_bad_input_is_one_error_line(tmp_path, plant_file, capsys, extra, text):
     out = tmp_path / "out"
