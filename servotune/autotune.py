@@ -1193,7 +1193,8 @@ def reidentify(signals: tuple, design: Design, settings: AutotuneSettings) -> Cl
 
     t0 = time.perf_counter()
     try:
-        fit = fit_closed_loop(*signals[:3], design.controller, u_v=signals[3], start=design.model,
+        t, r, y, u = signals
+        fit = fit_closed_loop(t, r, y, design.controller, u_v=u, start=design.model,
                               noise_draws=settings.closed_loop_noise_draws)
         ci = {k: (float(lo), float(hi)) for k, (lo, hi) in fit.ci95.items()}
         ci = _structure_widened(ci, fit.model, fit.residual_v, signals[1], settings.sample_time_s)
@@ -1251,9 +1252,16 @@ def judge(index: int, design: Design, signals: tuple, estimate: ClosedLoopEstima
     return it, stopped
 
 
+def _current(tuning: Tuning) -> Design:
+    """The design to run next; a tuning without one has stopped, and nothing runs then."""
+    if tuning.current is None:
+        raise RuntimeError(f"no design to run: the tuning stopped ({tuning.stopped})")
+    return tuning.current
+
+
 def _ended_early(tuning: Tuning, index: int, result: Any, signals: tuple, times_s: dict, rig: RigSession) -> Tuning:
     """A run that did not end normally, or whose final 0 V write failed: not judged, not accepted."""
-    name, design, best = f"iter{index}_run.csv", tuning.current, tuning.best
+    name, design, best = f"iter{index}_run.csv", _current(tuning), tuning.best
     signum = _signal_number(result)
     if not check_rig_step(f"run {index}", name, result, rig.steps):
         # Nothing more may run while the output may be driven.
@@ -1292,7 +1300,7 @@ def run_step(rig: RigSession, tuning: Tuning, index: int) -> Tuning:
     from servotune.kernel.controller_file import write_controller_file
     from servotune.kernel.model_file import write_model_file
 
-    design, name = tuning.current, f"iter{index}"
+    design, name = _current(tuning), f"iter{index}"
     write_controller_file(rig.out / f"{name}_controller.json", design.data)
     rig.files.append(f"{name}_controller.json")
     rig.say(f"closed-loop run {index} ({design.stage} design)")
@@ -1378,6 +1386,8 @@ def narrow(box: ModelBox, last: Iteration, step: StepModel, settings: AutotuneSe
     -------
     ModelBox
     """
+    if last.fit_model is None:  # nothing to narrow with (tune stops before this)
+        return box
     new, overlap = narrowed_box(box, widened_box(last.fit_model, last.fit_ci95, settings.narrow_margin))
     if not overlap:
         say("the closed-loop intervals do not overlap the previous set: the plant changed; the new set alone")
