@@ -23,12 +23,36 @@ def _interval(lo_hi) -> str:
     return f"[{lo_hi[0]:.4g}, {lo_hi[1]:.4g}]"
 
 
+def _open_loop_lines(result: AutotuneResult) -> list[str]:
+    """The report's open-loop identification: the probe, the step experiment and its model."""
+    ident = result.step_identification
+    lines = ["## Open-loop identification", "",
+             f"Probe (`probe.csv`): K {result.probe_model.gain:.4g}, T {result.probe_model.time_constant_s:.4g} s, "
+             f"L {result.probe_model.dead_time_s:.4g} s. Step experiment (`step.csv`, `model_step.json`): "
+             f"fit {_fmt(ident.get('fit_percent'), 3)} %.", "",
+             "| | estimate | 95 % interval |", "|---|---|---|"]
+    for p in PARAMETERS:
+        ci = (ident.get("ci95") or {}).get(p)
+        lines.append(f"| {p} | {ident[p]:.5g} | {_interval(ci) if ci else '–'} |")
+    plan, structure = ident.get("step_experiment"), ident.get("structure")
+    if plan:
+        lines += ["", f"The step experiment: {plan['from_v']:.4g} V held from rest, then {plan['steps']} step(s) "
+                  f"between it and {plan['to_v']:.4g} V, {plan['at_s']:.3g} s each; identified from "
+                  f"{plan['fit_from_s']:.3g} s."]
+    if structure:
+        lines += [f"A second lag is significant (likelihood-ratio statistic {ident['second_lag']['statistic']:.0f}): "
+                  f"the structure model P2D K {structure['K']:.4g}, T1 {structure['T1']:.4g} s, T2 "
+                  f"{structure['T2']:.4g} s, L {structure['L']:.4g} s verifies every design and predicts its "
+                  "overshoot."]
+    return lines
+
+
 def report_text(result: AutotuneResult) -> str:
     """The Markdown report (every number from ``result``)."""
     s = result.settings
-    ident = result.step_identification
+    top = 2 * s.setpoint_rpm if s.profile_top_rpm is None else s.profile_top_rpm
     lines = ["# servotune autotune", "",
-             f"Set-point {s.setpoint_rpm:g} RPM (profile {s.setpoint_rpm:g} → {2 * s.setpoint_rpm:g} → "
+             f"Set-point {s.setpoint_rpm:g} RPM (profile {s.setpoint_rpm:g} → {top:g} → "
              f"{s.setpoint_rpm:g} RPM, {s.segment_s:g} s each), band ±{s.band_percent:g} %, clamp "
              f"±{s.u_limit_v:g} V, overshoot ceiling {s.overshoot_ceiling_percent:g} %, at most "
              f"{s.max_iterations} closed-loop runs.", "",
@@ -38,14 +62,7 @@ def report_text(result: AutotuneResult) -> str:
                if result.output_may_be_v is not None else []),
              (f"**Final controller:** iteration {result.final_index} (`controller.json`)." if result.final_index
               else "**No controller ran safely: no `controller.json` was written.**"), "",
-             "## Open-loop identification", "",
-             f"Probe (`probe.csv`): K {result.probe_model.gain:.4g}, T {result.probe_model.time_constant_s:.4g} s, "
-             f"L {result.probe_model.dead_time_s:.4g} s. Step experiment (`step.csv`, `model_step.json`): "
-             f"fit {_fmt(ident.get('fit_percent'), 3)} %.", "",
-             "| | estimate | 95 % interval |", "|---|---|---|"]
-    for p in PARAMETERS:
-        ci = (ident.get("ci95") or {}).get(p)
-        lines.append(f"| {p} | {ident[p]:.5g} | {_interval(ci) if ci else '–'} |")
+             *_open_loop_lines(result)]
     lines += [
         "",
         "## Iterations",
@@ -55,15 +72,16 @@ def report_text(result: AutotuneResult) -> str:
         "with the known controller). Ratio = settling time / limit over the set-point steps (the mean is "
         "what the autotune compares from run to run); "
         "'predicted' is the verification in simulation over the design's model set (its centre and "
-        "eight corners). Overshoot and ratios are noise-separated (`servotune.autotune.run_metrics`: the "
+        "eight corners); 'predicted overshoot' the centre's, or the structure model's when there is one. "
+        "Overshoot and ratios are noise-separated (`servotune.autotune.run_metrics`: the "
         "closed-loop fit's output, never below what the log shows beyond 4.5 σ of its residual); 'raw' is "
         "the log as it is, noise included, and σ the residual's noise. The overshoot ceiling is held on "
         "the raw peak.",
         "",
-        "| run | design | design set (K; T s; L s) | predicted worst overshoot % / ratio | closed-loop K, T s, "
-        "L s (95 %) | measured overshoot % | first-step ratio | mean ratio | worst ratio | raw overshoot % / "
-        "worst ratio | σ RPM | outcome |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| run | design | design set (K; T s; L s) | predicted worst overshoot % / ratio | predicted overshoot % "
+        "| closed-loop K, T s, L s (95 %) | measured overshoot % | first-step ratio | mean ratio | worst ratio | "
+        "raw overshoot % / worst ratio | σ RPM | outcome |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for it in result.iterations:
         box = "; ".join(_interval(it.design.box.intervals[p]) for p in PARAMETERS)
@@ -72,7 +90,8 @@ def report_text(result: AutotuneResult) -> str:
             f"{v:.4g} {_interval(it.fit_ci95[p])}" for p, v in
             zip(PARAMETERS, (it.fit_model.gain, it.fit_model.time_constant_s, it.fit_model.dead_time_s)))
         lines.append(f"| {it.index} | {it.design.stage} | {box} | {_fmt(pred['worst_overshoot_percent'], 3)} / "
-                     f"{_fmt(pred['worst_settling_ratio'], 3)} | {fit} | {_fmt(it.overshoot_percent, 3)} | "
+                     f"{_fmt(pred['worst_settling_ratio'], 3)} | {_fmt(pred.get('predicted_overshoot_percent'), 3)} | "
+                     f"{fit} | {_fmt(it.overshoot_percent, 3)} | "
                      f"{_fmt(it.step_ratio, 3)} | {_fmt(it.mean_ratio, 3)} | {_fmt(it.settling_ratio, 3)} | "
                      f"{_fmt(it.raw_overshoot_percent, 3)} / {_fmt(it.raw_settling_ratio, 3)} | "
                      f"{_fmt(it.noise_rpm, 2)} | {it.outcome} |")

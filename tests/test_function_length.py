@@ -15,14 +15,9 @@ ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("servotune", "sysid", "design", "runtime")
 LIMIT = 80
 
-DEFERRED = ("the orchestration refactor of issue 23 (short functions of named steps), deferred: it "
-            "would conflict with the parallel work on the runtime, the design, sysid and the rig")
 LONG_DOC = "a long numpydoc docstring; its body alone is under 80 lines"
-MERGED = ("grew past 80 lines with the units, rig and validate work of issue 22 (and the motor's plant "
-          "loading), merged in parallel with this rule: to be split with the deferred refactor")
 # (file, function) -> reason
 EXCEPTIONS = {
-    ("servotune/autotune.py", "autotune"): DEFERRED,
     ("servotune/kernel/simulate.py", "simulate_closed_loop"): LONG_DOC,
     ("sysid/columns.py", "resolve_columns"): LONG_DOC,
 }

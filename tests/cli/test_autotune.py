@@ -203,9 +203,15 @@ def test_autotune_improves_then_stops_and_every_run_ends_at_zero(tmp_path):
     its = result.iterations
     assert 2 <= len(its) <= FAST.max_iterations
     assert its[0].design.stage == "robust" and all(it.design.stage == "nominal" for it in its[1:])
-    # The step experiment holds the set-point: its input is set-point / K of the probe.
+    # The step experiment steps between two moving levels: settled at (at least) the set-point, then at
+    # twice the input; the fit starts shortly before the step, from the settled lower level.
     step = read_step_record(tmp_path / "step.csv", time="t", input="u", output="y")
-    assert abs(step.y_v[-5:].mean() - FAST.setpoint_v) < 0.03 * FAST.setpoint_v
+    plan = result.step_identification["step_experiment"]
+    before = (step.t_s >= plan["fit_from_s"]) & (step.t_s < plan["at_s"])
+    low = step.y_v[before].mean()
+    assert low >= 0.97 * FAST.setpoint_v and np.ptp(step.y_v[before]) < 0.03 * low
+    assert plan["to_v"] == pytest.approx(2 * plan["from_v"])
+    assert abs(step.y_v[-5:].mean() - 2 * low) < 0.03 * low
     ident = json.loads((tmp_path / "model_step.json").read_text())
     for p, v, tol in zip("KTL", (truth.gain, truth.time_constant_s, truth.dead_time_s), (0.01, 0.02, 0.05)):
         assert ident[p] == pytest.approx(v, rel=tol)
@@ -348,8 +354,9 @@ def plant_file(tmp_path):
     (["--setpoint", "200", "--margin", "10,10"], "--margin"),
     (["--setpoint", "200", "--max-iterations", "0"], "--max-iterations"),
     (["--setpoint", "200", "--u-limit", "20"], "--u-limit"),
-    # Found after the experiments: 1200 RPM needs 6.3 V with the identified K, beyond the 5 V clamp.
-    (["--setpoint", "600", "--u-limit", "5"], "clamp"),
+    # Found after the probe: holding 900 RPM needs 4.8 V with the probe's K, beyond 95 % of the 5 V clamp
+    # (600 RPM is tuned there: its profile's middle set-point is lowered to what the model set holds).
+    (["--setpoint", "900", "--u-limit", "5"], "clamp"),
 ], ids=["negative", "full-scale", "band", "margin", "iterations", "u-limit", "unholdable"])
 def test_bad_input_is_one_error_line(tmp_path, plant_file, capsys, extra, text):
     out = tmp_path / "out"
