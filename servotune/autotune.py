@@ -79,8 +79,7 @@ from servotune.design.envelope import (
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
 from servotune.runtime.experiment import StaircaseExperiment, StepExperiment
-from servotune.sysid.identify_p2d import second_lag_report
-from servotune.sysid.p2d import fit_p2d
+from servotune.sysid.p2d import fit_p2d, second_lag_report
 
 AUTOTUNE_SCHEMA = "servotune.autotune/1"
 PARAMETERS = ("K", "T", "L")
@@ -926,7 +925,7 @@ class StepModel:
         The P2D of the same record when its second lag is significant (a tacho filter, or a lag
         the FOPDT folds into T and L): the verification and the prediction use it as well.
     second_lag : dict
-        :func:`servotune.sysid.identify_p2d.second_lag_report` of that test (empty if not run).
+        :func:`servotune.sysid.p2d.second_lag_report` of that test (empty if not run).
     """
 
     identification: Any

@@ -1,4 +1,4 @@
-"""Every numeric column of a CSV file as a ``servotune.sysid.records.Table`` (for records with more roles
+"""Every numeric column of a CSV file as a ``servotune.sysid.table.Table`` (for records with more roles
 than a step record's three: ``servotune validate`` needs time, set-point, command and speed).
 
 The text rules are those of ``servotune.sysid.csvload`` (comments, separators, decimal comma, header and
@@ -16,7 +16,7 @@ import numpy as np
 
 from servotune.kernel.errors import InputError
 from servotune.sysid.csvload import _clean_lines, _detect_format, _to_float, read_csv_text
-from servotune.sysid.records import Table
+from servotune.sysid.table import Table
 
 
 def read_csv_table(path: str | os.PathLike) -> Table:

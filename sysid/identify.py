@@ -25,6 +25,9 @@ from servotune.kernel.model import FopdtModel
 from servotune.kernel.model_file import load_model_file, write_model_file
 from servotune.kernel.rig import ACTUATOR_LIMIT, CE110, Rig, rig_for_record, with_step_from_model
 from servotune.sysid import diagnostics
+from servotune.sysid.classical import METHODS as CLASSICAL
+from servotune.sysid.fit import fit_fopdt
+from servotune.sysid.p2d import fit_p2d, second_lag_report, second_lag_warning
 from servotune.sysid.response import fopdt_response
 from servotune.sysid.ripple import residual_ripple
 from servotune.sysid.static_curve import dead_band_start
@@ -176,7 +179,6 @@ def _interval(value: float, std: float | None, lower: float | None = None) -> tu
 
 
 def _classical(method: str, t, u, y, seed: int):
-    from servotune.sysid.classical import METHODS as CLASSICAL
 
     estimate = CLASSICAL[method](t, u, y)
     p = np.array([estimate.gain, estimate.time_constant_s, estimate.dead_time_s, estimate.offset_v])
@@ -208,7 +210,6 @@ def _classical(method: str, t, u, y, seed: int):
 
 
 def _lsq(t, u, y, dead_time_max_s, initial_state):
-    from servotune.sysid.fit import fit_fopdt
 
     bounds = None if dead_time_max_s is None else (0.0, float(dead_time_max_s))
     fit = fit_fopdt(t, u, y, dead_time_bounds_s=bounds, initial_state=initial_state)
@@ -231,8 +232,6 @@ def _lsq(t, u, y, dead_time_max_s, initial_state):
 
 
 def _second_lag(t, u, y, model, residuals, extra, dead_time_max_s) -> str | None:
-    from servotune.sysid.identify_p2d import second_lag_report, second_lag_warning
-    from servotune.sysid.p2d import fit_p2d
 
     with np.errstate(all="ignore"):
         fit = fit_p2d(t, u, y, model, dead_time_max_s, refine_all=False)

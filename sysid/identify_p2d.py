@@ -16,35 +16,11 @@ import numpy as np
 from servotune.kernel.errors import InputError
 from servotune.sysid import diagnostics
 from servotune.sysid.identify import fit_percent, identify, residual_stats
-from servotune.sysid.p2d import SECOND_LAG_EVIDENCE, P2dFit, fit_p2d, second_lag_statistic
+from servotune.sysid.p2d import fit_p2d, second_lag_report
 
 _Z95 = 1.959963984540054
 HALF_RULE = ("FOPDT equivalent by Skogestad's half rule: T = T1 + T2/2, L = L + T2/2 (keeps K and "
              "Kuhn's TΣ = T1 + T2 + L)")
-
-
-def second_lag_report(n_samples: int, ssr_fopdt: float, sample_time_s: float, fit: P2dFit) -> dict:
-    """How much better the P2D explains the record than the FOPDT, and whether that is significant.
-
-    Significant: likelihood-ratio statistic above ``SECOND_LAG_EVIDENCE``, squared residuals at
-    least 10 % lower, and a second lag of at least half a sample (a shorter one is delay).
-    """
-    stat = second_lag_statistic(n_samples, ssr_fopdt, fit.ssr)
-    reduction = 1.0 - fit.ssr / ssr_fopdt if ssr_fopdt > 0 else 0.0
-    significant = bool(stat > SECOND_LAG_EVIDENCE and reduction >= 0.1 and fit.model.lag2_s >= 0.5 * sample_time_s)
-    return {"statistic": stat, "ssr_reduction": reduction, "significant": significant,
-            "threshold": SECOND_LAG_EVIDENCE, "equal_lags": fit.equal_lags, "split_statistic": fit.split_statistic}
-
-
-def second_lag_warning(report: dict, fit: P2dFit) -> str | None:
-    """The warning an FOPDT fit carries when a second lag is significant."""
-    if not report["significant"]:
-        return None
-    m = fit.model
-    return (f"the residuals show a second lag: a P2D model (T1 = {m.lag1_s:.4g} s, T2 = {m.lag2_s:.4g} s, "
-            f"L = {1000 * m.dead_time_s:.3g} ms) lowers the squared residuals by {100 * report['ssr_reduction']:.0f} % "
-            f"(likelihood-ratio statistic {report['statistic']:.0f} > {report['threshold']:g}); identify with "
-            "--structure p2d")
 
 
 def identify_p2d(t_s, u_v, y_v, converter_range_v: float = 10.0, dead_time_max_s: float | None = None,

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from servotune.kernel.errors import InputError
-from servotune.sysid.records import Table, merge_equal_time_columns
+from servotune.sysid.table import Table, merge_equal_time_columns
 
 MAX_MATRIX_COLUMNS = 16
 _OBJECT_ADVICE = ("in MATLAB save its time and data as plain variables, e.g. t = ts.Time; y = ts.Data; "

@@ -12,7 +12,6 @@ module.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,36 +19,12 @@ import numpy as np
 from servotune.kernel.errors import InputError
 from servotune.sysid.columns import resolve_columns
 from servotune.sysid.csvload import StepRecord, _text_unit, checked_step_record, read_step_csv
+from servotune.sysid.csvtable import read_csv_table
+from servotune.sysid.matload import read_mat_table
+from servotune.sysid.table import Table
+from servotune.sysid.tdmsload import read_tdms_table
 
 FORMATS = ("csv", "mat", "tdms")
-
-
-@dataclass(frozen=True)
-class Table:
-    """Named numeric columns of one record (they may differ in length until selected).
-
-    Attributes
-    ----------
-    source : str
-        The file, for messages.
-    names : tuple of str
-        What the user types to choose a column (``t``, ``speed.signals.values``, ``group/channel``).
-    detect_names : tuple of str
-        The names compared with the role synonyms (``speed`` for ``speed.signals.values``).
-    columns : tuple of numpy.ndarray
-        The values, float64.
-    units : tuple of str
-        Unit text of each column when the file has one (``""`` otherwise).
-    notes : tuple of str
-        What the reader decided that a user should know.
-    """
-
-    source: str
-    names: tuple
-    detect_names: tuple
-    columns: tuple
-    units: tuple
-    notes: tuple = ()
 
 
 def file_format(path: str | os.PathLike) -> str:
@@ -87,15 +62,9 @@ def read_table(path: str | os.PathLike) -> Table:
         raise InputError(f"{path}: a MATLAB v7.3 (HDF5) .mat file, which is not read; in MATLAB save it "
                          "as version 7: save('file.mat', ..., '-v7')")
     if kind == "mat":
-        from servotune.sysid.matload import read_mat_table
-
         return read_mat_table(path)
     if kind == "tdms":
-        from servotune.sysid.tdmsload import read_tdms_table
-
         return read_tdms_table(path)
-    from servotune.sysid.csvtable import read_csv_table
-
     return read_csv_table(path)
 
 
@@ -174,19 +143,3 @@ def read_step_record(path: str | os.PathLike, time: str | None = None, input: st
     guessed = tuple(role for role in values if any(f"{role} = column" in n for n in notes))
     return checked_step_record(source, t, values["input"], y, label, rpm_per_volt,
                                False, notes, y_unit=y_unit, u_unit=u_unit, keep_units=keep_units, guessed=guessed)
-
-
-def merge_equal_time_columns(names: list, detect: list, columns: list, units: list) -> None:
-    """Keep one of several time vectors that hold the same values (two To Workspace blocks, two
-    TDMS groups on one waveform base), so detection by name does not find them ambiguous."""
-    seen: list[int] = []
-    k = 0
-    while k < len(names):
-        if detect[k] == "time":
-            twin = next((j for j in seen if np.array_equal(columns[j], columns[k])), None)
-            if twin is not None:
-                for lst in (names, detect, columns, units):
-                    del lst[k]
-                continue
-            seen.append(k)
-        k += 1

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from servotune.kernel.errors import InputError
-from servotune.sysid.records import Table, merge_equal_time_columns
+from servotune.sysid.table import Table, merge_equal_time_columns
 
 
 def read_tdms_table(path: str | os.PathLike) -> Table:

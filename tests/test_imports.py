@@ -30,7 +30,6 @@ APP = ("the application library behind a command (pipeline, autotune, reproducti
        "that could move to the top; left for the orchestration refactor of issue 23")
 LAYER = ("a light module of the same or a lower layer: could move to the top; left while the layer's "
          "owners change these files (issue 23 hygiene, next step)")
-CYCLE = "hides an import cycle (KNOWN_CYCLES): the shared names need a module of their own first"
 PLATFORM = "platform-specific (ctypes, os scheduling, signals): only on the path that needs it"
 LAZY_PACKAGE = "the layer package's lazy __all__ table, imported from a module of that package"
 
@@ -126,11 +125,7 @@ EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
     "servotune.runtime.safety": (PLATFORM, frozenset({"ctypes"})),
     "servotune.runtime.timing": (PLATFORM, frozenset({"ctypes"})),
     "servotune.sysid.closed_loop": (LAYER, frozenset({"servotune.sysid.fit"})),
-    "servotune.sysid.identify": (CYCLE, frozenset({"servotune.sysid.classical", "servotune.sysid.fit",
-                                                   "servotune.sysid.identify_p2d", "servotune.sysid.p2d"})),
     "servotune.sysid.p2d": (LAYER, frozenset({"servotune.sysid.fit"})),
-    "servotune.sysid.records": (CYCLE, frozenset({"servotune.sysid.csvtable", "servotune.sysid.matload",
-                                                  "servotune.sysid.tdmsload"})),
     "servotune.commands.motor": (COMMAND, frozenset({"dataclasses", "servotune.kernel.errors",
     "servotune.kernel.model_file", "servotune.kernel.motor", "servotune.outputs"})),
     "servotune.commands.rig_options": (COMMAND, frozenset({"servotune.kernel.errors"})),
@@ -138,11 +133,9 @@ EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
     "servotune.cli": (PLATFORM, frozenset({"os"})),
 }
 
-# Cycles through imports inside functions (there is none through top-level imports alone).
-KNOWN_CYCLES = [
-    {"servotune.sysid.identify", "servotune.sysid.identify_p2d"},
-    {"servotune.sysid.csvtable", "servotune.sysid.matload", "servotune.sysid.records", "servotune.sysid.tdmsload"},
-]
+# Cycles through imports inside functions (there is none through top-level imports alone): none
+# left; a new one fails test_no_new_import_cycles.
+KNOWN_CYCLES: list[set[str]] = []
 
 
 def _modules() -> dict[str, Path]:
@@ -206,7 +199,7 @@ def test_the_scan_sees_the_project():
     assert len(MODULES) > 80
     assert "casadi" in IMPORTS["servotune.design._casadi"][0]
     assert _heavy_at_top("servotune.design._casadi") and not _heavy_at_top("servotune.kernel.plant")
-    assert "servotune.sysid.identify_p2d" in IMPORTS["servotune.sysid.identify"][1]
+    assert "servotune.design.optimise" in IMPORTS["servotune.autotune"][1]
 
 
 def test_imports_inside_functions_are_for_heavy_dependencies():
