@@ -360,7 +360,10 @@ def test_controller_faults_on_the_card_end_at_zero_volts(fake_rig, kuhn_pidnn, t
     assert max(_ao_writes(card)) > 0.5  # it had been driving the motor
 
 
-@pytest.mark.parametrize("latency_ms, offset_ms", [(0.0, 0.0), (0.3, 0.7), (0.7, 0.3), (0.7, 0.7)])
+# Each case runs 56 real stalls (25 s): the default suite runs the first, -m slow the other three.
+@pytest.mark.parametrize("latency_ms, offset_ms", [(0.0, 0.0), pytest.param(0.3, 0.7, marks=pytest.mark.slow),
+                                                   pytest.param(0.7, 0.3, marks=pytest.mark.slow),
+                                                   pytest.param(0.7, 0.7, marks=pytest.mark.slow)])
 def test_no_stall_from_5_to_60_ms_loses_the_sample_clock_and_each_counts_its_missed_samples(fake_rig, kuhn_pidnn,
                                                                                           latency_ms, offset_ms):
     """Issue 21: a 29.3 ms stall with the next read 0.3–0.7 ms from an edge left the edge estimate one
