@@ -164,9 +164,19 @@ class SimcOptions(RuleOptions):
         _check_seconds("tau_c_s", self.tau_c_s)
 
 
+# The 2-DOF PID's search without the paper-grid level descent: for an envelope design the descent
+# finds no lower level (bench/envelope_level.py shows why) and costs a third of the time.
+PID_ENVELOPE_STAGES = ("presearch", "cma", "polish")
+# Its pre-search, and how many of its best (distinct) candidates start a CMA-ES each: the
+# feasible set is thin (bench/envelope_level.py), and one start may end a sample short.
+PID_ENVELOPE_CANDIDATES = 4000
+PID_ENVELOPE_STARTS = 4
+
+
 @dataclass(frozen=True)
-class PidnnOptOptions:
-    """The PIDNN with optimised weights (``pidnn-opt``; ``servotune.design.optimise.optimise_pidnn``).
+class PidOptOptions:
+    """The 2-DOF PID with optimised gains (``pid-opt``; ``servotune.design.optimise.optimise_pid``),
+    and what every optimised design shares (:class:`PidnnOptOptions` adds the network's own).
 
     Attributes
     ----------
@@ -177,13 +187,12 @@ class PidnnOptOptions:
     model_set : tuple of FopdtModel or None
         The models of the worst case (the nominal model is added when missing).
     settings : SearchSettings or None
-        Budgets and stages of the search (``servotune.design.search``); None: the defaults.
+        Budgets and stages of the search (``servotune.design.search``); None: the defaults (a
+        pid-opt envelope design: ``PID_ENVELOPE_STAGES``, ``_CANDIDATES``, ``_STARTS``).
     envelope : Envelope or None
-        Also hold this operating envelope's steps and steady states; None: the paper's scenarios only.
-    tracking_gain : float
-        > 0: the network with the I neuron's back-calculation anti-windup of this gain; 0: the paper's.
-    initial : PidnnController or None
-        An extra start of the search (e.g. the nominal envelope design for the robust one).
+        Also hold this operating envelope's steps and steady states; None: the paper's scenarios
+        only. For pid-opt: the back-calculation PID with b, c, Kt and a set-point filter
+        searched; None: conditional integration, c = 0.
     """
 
     robust: bool = False
@@ -191,22 +200,37 @@ class PidnnOptOptions:
     model_set: tuple[FopdtModel, ...] | None = None
     settings: SearchSettings | None = None
     envelope: Envelope | None = None
-    tracking_gain: float = 0.0
-    initial: Any = None
 
     def __post_init__(self) -> None:
         if self.model_set is not None:
             object.__setattr__(self, "model_set", tuple(self.model_set))
 
-    def mirrored(self) -> PidnnOptOptions:
+    def mirrored(self) -> Any:
         """The options for the mirrored plant of a reverse-acting design: K's interval and the
-        model set mirrored.
+        model set mirrored (the same class).
 
         Returns
         -------
-        PidnnOptOptions
+        PidOptOptions or PidnnOptOptions
         """
         return _mirrored_set(self)
+
+
+@dataclass(frozen=True)
+class PidnnOptOptions(PidOptOptions):
+    """The PIDNN with optimised weights (``pidnn-opt``; ``servotune.design.optimise.optimise_pidnn``):
+    the fields of :class:`PidOptOptions`, and
+
+    Attributes
+    ----------
+    tracking_gain : float
+        > 0: the network with the I neuron's back-calculation anti-windup of this gain; 0: the paper's.
+    initial : PidnnController or None
+        An extra start of the search (e.g. the nominal envelope design for the robust one).
+    """
+
+    tracking_gain: float = 0.0
+    initial: Any = None
 
 
 def _mirrored_set(options: Any) -> Any:
@@ -219,53 +243,6 @@ def _mirrored_set(options: Any) -> Any:
     return replace(options, ci95=ci, model_set=ms)
 
 
-# The 2-DOF PID's search without the paper-grid level descent: for an envelope design the descent
-# finds no lower level (bench/envelope.py --level-descent shows why) and costs a third of the time.
-PID_ENVELOPE_STAGES = ("presearch", "cma", "polish")
-# Its pre-search, and how many of its best (distinct) candidates start a CMA-ES each: the
-# feasible set is thin (bench/envelope_level.py), and one start may end a sample short.
-PID_ENVELOPE_CANDIDATES = 4000
-PID_ENVELOPE_STARTS = 4
-
-
-@dataclass(frozen=True)
-class PidOptOptions:
-    """The 2-DOF PID with optimised gains (``pid-opt``; ``servotune.design.optimise.optimise_pid``).
-
-    Attributes
-    ----------
-    robust : bool
-        Optimise the worst case over a model set (``model_set``, else the default grid or ``ci95``).
-    ci95 : mapping or None
-        With ``robust`` and no ``model_set``: the model file's 95 % intervals of K, T, L.
-    model_set : tuple of FopdtModel or None
-        The models of the worst case (the nominal model is added when missing).
-    settings : SearchSettings or None
-        Budgets and stages of the search; None: the defaults (with an envelope,
-        ``PID_ENVELOPE_STAGES``).
-    envelope : Envelope or None
-        Hold this operating envelope: the back-calculation PID with set-point weights b, c and
-        tracking gain Kt searched; None: the paper's scenarios, conditional integration, c = 0.
-    """
-
-    robust: bool = False
-    ci95: Mapping[str, Sequence[float]] | None = None
-    model_set: tuple[FopdtModel, ...] | None = None
-    settings: SearchSettings | None = None
-    envelope: Envelope | None = None
-
-    def __post_init__(self) -> None:
-        if self.model_set is not None:
-            object.__setattr__(self, "model_set", tuple(self.model_set))
-
-    def mirrored(self) -> PidOptOptions:
-        """The options for the mirrored plant of a reverse-acting design (as :class:`PidnnOptOptions`).
-
-        Returns
-        -------
-        PidOptOptions
-        """
-        return _mirrored_set(self)
 
 
 # The options of some method of the registry (each method names its own class).
