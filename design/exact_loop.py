@@ -80,57 +80,26 @@ def pidnn_batch(weights: np.ndarray, win: WindowSpec, limits: tuple, n_samples: 
     return y_out, u_out, feasible
 
 
-def pid_batch(gains: np.ndarray, win: WindowSpec, limits: tuple, sample_time_s: float,
-              n_samples: int | None = None):
-    """y, u of the 2-DOF PID: the kernel's ``pid_law`` over gains.
+def pid_batch(gains: np.ndarray, win: WindowSpec, limits: tuple, sample_time_s: float):
+    """y, u of the 2-DOF PID over one window, and which candidates can rest at its start: the
+    one-window case of :func:`pid_batch_many`.
 
     Rows of ``gains`` are (Kp, Ki, Kd, b): c = 0 and conditional integration (the comparison
     family); or (Kp, Ki, Kd, b, c, Kt, Tf, a): back-calculation at Kt [1/s] behind the lead-lag
     set-point filter (Tf [s], a) (the envelope family, :data:`servotune.design.search.PID_BC_SPACE`).
     """
-    _, _, u_min, u_max = limits[:4]
-    g = np.asarray(gains, dtype=float)
-    kp, ki, kd, b = g[:, 0], g[:, 1], g[:, 2], g[:, 3]
-    back = g.shape[1] >= 6
-    c, kt = (g[:, 4], g[:, 5]) if back else (0.0, 0.0)
-    filtered = g.shape[1] >= 8
-    lag = np.full(g.shape[0], win.event.r0_v)
-    scheme = "back-calculation" if back else "conditional"
-    ev = win.event
-    n = win.n_samples if n_samples is None else n_samples
-    plant = win.plant
-    n_cand = g.shape[0]
-    u_in0 = ev.r0_v / win.gain
-    u0 = u_in0 - ev.load0_v
-    r0 = np.full(n_cand, ev.r0_v)
-    state = pid_start(kp, ki, b, c, sample_time_s, u_min, u_max, scheme, r0, r0, u0)
-    # The integral's clamp may leave it short of the rest command: such a start is no steady state.
-    feasible = np.abs(u0 - kp * (b - 1.0) * ev.r0_v - state.integral_v) < 1e-9
-    y = np.full(n_cand, ev.r0_v)
-    hist = [np.full(n_cand, u_in0) for _ in range(plant.buffer_length)]
-    y_out = np.empty((n_cand, n))
-    u_out = np.empty((n_cand, n))
-    for k in range(n):
-        y_out[:, k] = y
-        r = ev.r1_v
-        if filtered:
-            lag, r = setpoint_filter(g[:, 6], g[:, 7], sample_time_s, lag, r)
-        u, *parts = pid_law(kp, ki, kd, b, c, sample_time_s, 0.0, u_min, u_max, scheme, state, r, y,
-                            tracking_gain_per_s=kt)
-        state = PidState(*parts)
-        u_out[:, k] = u
-        hist = hist[1:] + [u + ev.load1_v]
-        y = fopdt_next(plant.a, plant.b_new, plant.b_old, y, *delayed_inputs(hist, plant.delay_samples))
-    return y_out, u_out, feasible
+    return pid_batch_many(gains, [win], limits, sample_time_s)[0]
 
 
 def pid_batch_many(gains: np.ndarray, windows: Sequence[WindowSpec], limits: tuple, sample_time_s: float,
                    chunk_rows: int = 200_000) -> list:
-    """:func:`pid_batch` over many windows at once: the (window, candidate) pairs are the rows of
-    one loop of max(n_samples) steps, each row with its own plant, delay and step (the per-step
-    cost of numpy is the call, not the row: one loop instead of one per window).
+    """The kernel's PID law (``pid_law``) over candidates and many windows at once: the (window,
+    candidate) pairs are the rows of one loop of max(n_samples) steps, each row with its own
+    plant, delay and step (the per-step cost of numpy is the call, not the row: one loop instead
+    of one per window). Rows of ``gains`` as :func:`pid_batch`.
 
-    Returns, per window, (y, None, feasible) as :func:`pid_batch` does (without u).
+    Returns, per window, (y, u, feasible): outputs and commands (n_cand, n_samples) and which
+    candidates can rest at the window's start (the integral's clamp may leave it short).
     """
     _, _, u_min, u_max = limits[:4]
     g = np.asarray(gains, dtype=float)
@@ -146,8 +115,8 @@ def pid_batch_many(gains: np.ndarray, windows: Sequence[WindowSpec], limits: tup
     if n_cand > per_chunk:  # bounded memory: y is (rows, samples)
         parts = [pid_batch_many(g[i:i + per_chunk], windows, limits, sample_time_s, chunk_rows)
                  for i in range(0, n_cand, per_chunk)]
-        return [(np.vstack([p[j][0] for p in parts]), None, np.concatenate([p[j][2] for p in parts]))
-                for j in range(n_win)]
+        return [(np.vstack([p[j][0] for p in parts]), np.vstack([p[j][1] for p in parts]),
+                 np.concatenate([p[j][2] for p in parts])) for j in range(n_win)]
     col = lambda k: np.tile(g[:, k], n_win)  # noqa: E731 (row = window-major, candidate-minor)
     per_win = lambda f: np.repeat(np.array([f(w) for w in windows], dtype=float), n_cand)  # noqa: E731
     kp, ki, kd, b = col(0), col(1), col(2), col(3)
@@ -173,6 +142,7 @@ def pid_batch_many(gains: np.ndarray, windows: Sequence[WindowSpec], limits: tup
     y = r0.copy()
     lag = r0.copy()
     y_out = np.empty((r0.size, n))
+    u_out = np.empty((r0.size, n))
     for k in range(n):
         y_out[:, k] = y
         r = r1
@@ -181,6 +151,7 @@ def pid_batch_many(gains: np.ndarray, windows: Sequence[WindowSpec], limits: tup
         u, *parts = pid_law(kp, ki, kd, b, c, sample_time_s, 0.0, u_min, u_max, scheme, state, r, y,
                             tracking_gain_per_s=kt)
         state = PidState(*parts)
+        u_out[:, k] = u
         head = (head + 1) % h
         buf[head] = u + load1
         y_next = np.empty_like(y)
@@ -191,7 +162,7 @@ def pid_batch_many(gains: np.ndarray, windows: Sequence[WindowSpec], limits: tup
     out = []
     for j, w in enumerate(windows):
         sl = slice(j * n_cand, (j + 1) * n_cand)
-        out.append((y_out[sl, :w.n_samples], None, feasible[sl]))
+        out.append((y_out[sl, :w.n_samples], u_out[sl, :w.n_samples], feasible[sl]))
     return out
 
 

@@ -15,7 +15,6 @@ from servotune.design import cmaes
 from servotune.design.kuhn import kuhn_pid
 from servotune.design.rules import amigo_pid
 from servotune.kernel.model import FopdtModel
-from servotune.kernel.pid import PidController
 from servotune.kernel.pidnn import PidnnController, integral_need, rest_nets
 
 CMA_POPSIZE = 32  # a batch of 32 costs the vectorised loop little more than the textbook 10
@@ -145,23 +144,6 @@ def envelope_starts(model: FopdtModel, sample_time_s: float, limits: tuple) -> n
     one = np.ones(b.size)
     return _interpretable_to_weights(kp * one, b, 2.0 * span * one, ki * one, 2.0 * span * one, kd * one, c,
                                      span * one, limits, sample_time_s)
-
-
-def network_of_pid(pid: PidController, limits: tuple, span_factor: float = 4.0) -> np.ndarray:
-    """The nine weights of the network that runs ``pid`` (a 2-DOF PID) wherever no neuron saturates.
-
-    P and I paths span ``span_factor`` × the actuator range, so that neither saturates where the
-    PID's own terms would not (with b < 1 the integral holds u + Kp·(1 − b)·r, beyond the
-    actuator range at the top speed); the D path spans half that. With the I neuron's
-    back-calculation at beta = Kt·Ts the network is the PID up to where, within the sample, the
-    tracking acts (:func:`servotune.kernel.pidnn.pidnn_forward`).
-    """
-    span = span_factor * (limits[3] - limits[2])
-    one = np.ones(1)
-    w = _interpretable_to_weights(pid.kp * one, pid.setpoint_weight_p * one, span * one, pid.ki_per_s * one,
-                                  span * one, pid.kd_s * one, pid.setpoint_weight_d * one, 0.5 * span * one,
-                                  limits, pid.sample_time_s)
-    return w[0]
 
 
 def _random_pidnn(model: FopdtModel, n: int, sample_time_s: float, limits: tuple,
