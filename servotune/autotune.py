@@ -534,6 +534,34 @@ def design_pidnn(model: FopdtModel, box: ModelBox, robust: bool, settings: Autot
     return ctrl, data
 
 
+def design_pid(model: FopdtModel, box: ModelBox, robust: bool, settings: AutotuneSettings,
+               progress: Progress = None) -> tuple:
+    """The envelope designer (the default with ``settings.envelope``): the pipeline's recommended
+    2-DOF PID (``pid-opt``: back-calculation, set-point weights and filter), over the envelope of
+    the design set; robust over ``box.models()``, else nominal on ``model``.
+
+    Without ``settings.envelope`` it is :func:`design_pidnn` (the paper's scenarios are the
+    network's design; the PID's search then has nothing beyond them to hold).
+
+    Returns
+    -------
+    (controller, data) : PidController, dict
+        The controller and its controller-file object (``servotune design``'s schema).
+    """
+    if not settings.envelope:
+        return design_pidnn(model, box, robust, settings, progress)
+    from servotune.design.methods import DesignLoop, PidOptOptions, design_controller_file
+    from servotune.kernel.controller_file import controller_from_dict
+
+    u = settings.u_limit_v
+    models = box.models() if robust else [model]
+    env = default_envelope(models, u)
+    options = PidOptOptions(robust=robust, model_set=tuple(models) if robust else None, envelope=env)
+    loop = DesignLoop(sample_time_s=settings.sample_time_s, u_min_v=-u, u_max_v=u)
+    data = design_controller_file(model, "pid-opt", loop, options, progress=progress)
+    return controller_from_dict(data, "the autotune's design"), data
+
+
 def _profile_overshoots(controller: Any, plants: Sequence[Any], fopdt: Sequence[FopdtModel],
                         settings: AutotuneSettings) -> list[list[Any]]:
     """The set-point steps' metrics (``SegmentMetrics``) of the profile on each plant, judged against
@@ -1532,7 +1560,8 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
         An existing folder; every log and the per-iteration controller and model files go there.
     designer : callable, optional
         ``designer(model, box, robust, settings, progress) -> (controller, data)``; default
-        :func:`design_pidnn`.
+        :func:`design_pid` (the 2-DOF PID over the envelope; :func:`design_pidnn` without
+        ``settings.envelope``).
     progress : callable, optional
         Receives one-line progress messages.
     sleep : callable
@@ -1580,7 +1609,8 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
                                  -settings.u_limit_v, settings.u_limit_v)
     except ValueError as exc:
         raise InputError(f"the identified plant: {exc}") from None
-    tuning = first_design(designer or design_pidnn, step, settings, say, progress)
-    tuning = tune(rig, designer or design_pidnn, step, tuning, progress)
+    designer = designer or design_pid
+    tuning = first_design(designer, step, settings, say, progress)
+    tuning = tune(rig, designer, step, tuning, progress)
     times.update(tuning.design_times_s, total_s=time.perf_counter() - t0)
     return _final_result(rig, probe, step, tuning, times)
