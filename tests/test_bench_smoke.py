@@ -35,6 +35,8 @@ RUNS = {
     "envelope": (["--nominal", "--random-steps", "2"], "pipeline time: baseline", 1800, True),
     "envelope_level": (["--levels", "5", "--candidates", "300", "--starts", "1", "--generations", "3"],
                        "linear regime on the grid model", 600, True),
+    "envelope_bound": (["--grid", "2", "--refine", "1", "--iterations", "3", "--bisect", "1"],
+                       "the smallest R any set-point path reaches", 600, True),
 }
 
 

@@ -36,7 +36,8 @@ LAZY_PACKAGE = "the layer package's lazy __all__ table, imported from a module o
 # module -> (reason, the modules it imports inside functions that the rule does not allow).
 EXCEPTIONS: dict[str, tuple[str, frozenset[str]]] = {
     "servotune.autotune": (APP, frozenset({"servotune.sysid.ripple",
-        "servotune.design.metrics", "servotune.design.optimise", "servotune.design.search", "servotune.interrupts",
+        "servotune.design.methods", "servotune.design.metrics", "servotune.design.optimise",
+        "servotune.design.search", "servotune.interrupts",
         "servotune.kernel.controller_file", "servotune.kernel.model_file",
         "servotune.kernel.scenarios", "servotune.kernel.simulate", "servotune.runtime.experiment",
         "servotune.runtime.loop", "servotune.runtime.safety", "servotune.sysid.closed_loop",
