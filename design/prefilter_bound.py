@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from servotune.design.envelope import EnvelopeTargets, held_input_limit_s
-from servotune.kernel.model import FopdtModel
+from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.pid import PidController
 from servotune.kernel.scenarios import Scenario
 from servotune.kernel.simulate import simulate_closed_loop
@@ -147,7 +147,8 @@ def feedback_responses(gains: Sequence[float], models: Sequence[FopdtModel], n: 
     kp, ki, kd = (float(v) for v in gains)
     if not kp > 0.0:
         raise ValueError(f"Kp must be > 0 (the set-point path is read through b), got {kp!r}")
-    scenario = Scenario("unit step", n * sample_time_s, ((0.0, 1.0),))
+    # The scenario's levels are in RPM: a 1 V step is RPM_PER_VOLT of them.
+    scenario = Scenario("unit step", n * sample_time_s, ((0.0, RPM_PER_VOLT),))
     ys, us = [], []
     for b in (0.0, 1.0):
         # b = 1 adds Kp·r to the command: the difference of the two runs is Kp times the unit path.

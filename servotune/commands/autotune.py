@@ -30,7 +30,7 @@ from servotune.commands.run import add_rig_arguments, check_rig_arguments, daq_b
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("autotune", help="tune a PIDNN on the rig or a simulated plant: experiment, "
+    p = subparsers.add_parser("autotune", help="tune a controller on the rig or a simulated plant: experiment, "
                                                "identify, robust design, verified runs that narrow the model",
                               description=__doc__.splitlines()[0])
     p.add_argument("--backend", choices=("sim", "daq"), required=True)
@@ -50,6 +50,9 @@ def register(subparsers) -> None:
     p.add_argument("--margin", default=None, metavar="K,T,L",
                    help="widening of the step experiment's 95%% intervals for the first robust design, %% of "
                         "each estimate (default 10,10,20: unmodelled change)")
+    p.add_argument("--design", choices=("pid", "pidnn"), default="pid",
+                   help="what is designed over the envelope: the 2-DOF PID the pipeline recommends (default) or "
+                        "the PIDNN with the I neuron's anti-windup")
     p.add_argument("--json", action="store_true", help="print autotune.json on stdout")
     add_rig_arguments(p)
     p.set_defaults(func=run)
@@ -159,6 +162,12 @@ def run(args) -> int:
         lock.release()
 
 
+def _designer(name: str):
+    from servotune.autotune import design_pid, design_pidnn
+
+    return {"pid": design_pid, "pidnn": design_pidnn}[name]
+
+
 def _driven_line(what: str, value: float) -> str:
     what = " ".join(what.split())  # one line, whatever the driver's message held
     return (f"error: {what}: the output may still be driven at {value:g} V. Switch off the CE110 drive now, then "
@@ -177,7 +186,8 @@ def _tune(args, factory, settings, out: Path, priority) -> int:
     steps: list = []
     try:
         with priority, WindowsTimerResolution():
-            result = autotune(factory, settings, out, progress=progress, rig_steps=steps)
+            result = autotune(factory, settings, out, designer=_designer(args.design), progress=progress,
+                              rig_steps=steps)
     except KeyboardInterrupt as exc:  # between rig steps (a run or a design stops on its own)
         from servotune.interrupts import interrupt_signal
 

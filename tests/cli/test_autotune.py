@@ -590,3 +590,27 @@ def test_a_second_autotune_into_the_same_folder_is_refused(tmp_path, plant_file,
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("error:") and "another servotune run is writing" in err, err
     assert not out.exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("setpoint, signs", [(50.0, (1, -1, 1)), (800.0, (-1, 1, 1))])
+def test_the_command_tunes_the_envelope_pid_at_any_setpoint(tmp_path, setpoint, signs):
+    """Issue 19: `servotune autotune` (the envelope and the 2-DOF PID designer by default) at a low and
+    a high set-point on a corner plant: a controller is written, and it holds the envelope on the true
+    plant (the nominal targets; bench/autotune.py --setpoints runs all 8 corners at 4 set-points)."""
+    from servotune.design.envelope import Envelope, check_envelope
+    from servotune.kernel.controller_file import controller_from_dict
+    from servotune.kernel.pid import PidController
+
+    truth = FopdtModel(PAPER_MODEL.gain * (1 + 0.2 * signs[0]), PAPER_MODEL.time_constant_s * (1 + 0.2 * signs[1]),
+                       PAPER_MODEL.dead_time_s * (1 + 0.3 * signs[2]))
+    plant = tmp_path / "plant.json"
+    write_model_file(plant, truth.to_dict())
+    out = tmp_path / "tune"
+    assert main(["autotune", "--backend", "sim", "--model", str(plant), "--setpoint", f"{setpoint:g}",
+                 "-o", str(out)]) == 0
+    data = json.loads((out / "controller.json").read_text())
+    ctrl = controller_from_dict(data)
+    assert isinstance(ctrl, PidController) and ctrl.anti_windup == "back-calculation"
+    check = check_envelope(ctrl, truth, Envelope.from_dict(data["envelope"]))
+    assert check.ok, check.worst()

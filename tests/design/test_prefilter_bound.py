@@ -14,7 +14,7 @@ from servotune.design.prefilter_bound import (
     path_response,
     prefilter_lp,
 )
-from servotune.kernel.model import FopdtModel
+from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.pid import PidController
 from servotune.kernel.scenarios import Scenario
 from servotune.kernel.simulate import simulate_closed_loop
@@ -55,8 +55,9 @@ def test_a_2dof_pid_is_the_feedback_plus_its_path_on_random_plants(seed):
     taps = _path_taps(ctrl, n)
     for model in _plants(seed):
         y, u = path_response(taps, (ctrl.kp, ctrl.ki_per_s, ctrl.kd_s), model, TS)
-        sim = simulate_closed_loop(ctrl, model, Scenario("unit step", n * TS, ((0.0, 1.0),)), u_min_v=-1e9,
-                                   u_max_v=1e9)
+        sim = simulate_closed_loop(ctrl, model, Scenario("1 V step", n * TS, ((0.0, RPM_PER_VOLT),)),
+                                   u_min_v=-1e9, u_max_v=1e9)
+        assert np.asarray(sim.y_v)[n - 1] == pytest.approx(1.0, abs=0.3)  # per volt: the step is 1 V
         np.testing.assert_allclose(y, np.asarray(sim.y_v)[:n], atol=1e-9)
         np.testing.assert_allclose(u, np.asarray(sim.u_v)[:n], atol=1e-8)
 
