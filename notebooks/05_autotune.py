@@ -14,8 +14,10 @@
 # %% [markdown]
 # # 5 · Autotune on a simulated corner plant
 #
-# `servotune autotune` tunes the PIDNN on a rig it knows only through the logs of the runs it
-# makes (`servotune.autotune`):
+# The autotune (`servotune.autotune`) tunes a controller on a rig it knows only through the logs of
+# the runs it makes. This notebook runs the library's default, the paper's scenarios and the PIDNN;
+# `servotune autotune` designs for the whole operating envelope (`AutotuneSettings(envelope=True)`)
+# and, by default, the 2-DOF PID the pipeline recommends (`--design pidnn` keeps the network):
 #
 # 1. a short **probe** step, then a **step experiment** from rest to the input that holds the
 #    set-point, identified with 95 % intervals;
