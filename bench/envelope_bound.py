@@ -158,16 +158,17 @@ def main(argv=None) -> int:
     nominal, models, ni, corner_idx = _setup()
     reqs = requirements_for(models, ni, corner_idx, args.level, TS)
     print(f"model K {nominal.gain:.4g}, T {nominal.time_constant_s:.4g} s, L {nominal.dead_time_s:.4g} s; R = "
-          f"{args.level:g}; {len(reqs)} requirements; LP horizon {LP['horizon_s']:g} s (every sample to "
-          f"{LP['thin_after_s']:g} s, then every {LP['thin_every']}th)\n", flush=True)
+          f"{args.level:g}; {len(reqs)} requirements; LP horizon {LP['horizon_s']:g} s, the command within "
+          f"±{LP['command_limit_v']:g} V on the paper step; the search's LPs judge every sample to "
+          f"{LP['thin_after_s']:g} s, then every {LP['thin_every']}th; the answers printed, every sample\n", flush=True)
     if args.gains:
         for text in args.gains:
             _judge_given(tuple(float(v) for v in text.split(",")), models, ni, corner_idx, reqs, args)
         return 0
     t0 = time.perf_counter()
     best, count = _search(models, ni, corner_idx, reqs, args)
-    _line(f"feedback with the design's Ms bounds (≤ {MS_MAX_NOMINAL:g} nominal, ≤ {MS_MAX_CORNER:g} corners)", best,
-          models, ni, corner_idx, count, time.perf_counter() - t0)
+    label = f"search LPs, the design's Ms bounds (≤ {MS_MAX_NOMINAL:g} nominal, ≤ {MS_MAX_CORNER:g} corners)"
+    _line(label, best, models, ni, corner_idx, count, time.perf_counter() - t0)
     t0 = time.perf_counter()
     full = prefilter_lp(best.gains, models, reqs, sample_time_s=TS, **FULL)
     _line("  the same feedback, every sample of the horizon judged", full, models, ni, corner_idx, 1,
