@@ -169,7 +169,8 @@ def _toeplitz(g: np.ndarray) -> np.ndarray:
 
 def prefilter_lp(gains: Sequence[float], models: Sequence[FopdtModel], requirements: Sequence[StepRequirement],
                  horizon_s: float = 3.0, sample_time_s: float = 0.01, thin_after_s: float = 1.5,
-                 thin_every: int = 5, command_limit_v: float | None = None) -> PrefilterBound:
+                 thin_every: int = 5, command_limit_v: float | None = None,
+                 path_length_s: float | None = None) -> PrefilterBound:
     """ε*, the smallest common violation of ``requirements`` over every set-point path (an LP).
 
     Parameters
@@ -188,6 +189,10 @@ def prefilter_lp(gains: Sequence[float], models: Sequence[FopdtModel], requireme
     command_limit_v : float, optional
         Also keep the command of every requirement without an overshoot target (the paper step)
         within ±this [V]: the LP then covers exactly the controllers that do not saturate there.
+    path_length_s : float, optional
+        Only the path's first taps over this time may be non-zero (its step response is constant
+        after): a path a controller can hold, judged over the whole horizon. This restricts the
+        family, so the answer is then a design, not a bound.
 
     Returns
     -------
@@ -199,6 +204,7 @@ def prefilter_lp(gains: Sequence[float], models: Sequence[FopdtModel], requireme
     y_i, g, u_i, g_u = feedback_responses(gains, models, n, sample_time_s)
     if not (np.all(np.isfinite(y_i)) and np.all(np.isfinite(g))) or np.max(np.abs(g[:, -n // 4:])) > 1e3:
         return PrefilterBound(tuple(float(v) for v in gains), math.inf, ("unstable",), None)
+    m = n if path_length_s is None else min(n, max(1, int(round(path_length_s / sample_time_s))))
     k = np.arange(n)
     judged = (k * sample_time_s <= thin_after_s + 1e-9) | (k % thin_every == 0)
     rows: list[np.ndarray] = []
@@ -212,7 +218,7 @@ def prefilter_lp(gains: Sequence[float], models: Sequence[FopdtModel], requireme
         labels.extend([label] * a_rows.shape[0])
 
     for req in requirements:
-        big = _toeplitz(g[req.model_index])
+        big = _toeplitz(g[req.model_index])[:, :m]
         y0 = y_i[req.model_index]
         first = int(math.floor(req.settle_by_s / sample_time_s + 1e-9))
         band = judged & (k >= first)
@@ -221,20 +227,22 @@ def prefilter_lp(gains: Sequence[float], models: Sequence[FopdtModel], requireme
         if req.overshoot_fraction is not None:
             add(big[judged], 1.0 + req.overshoot_fraction - y0[judged], req.label)
         elif command_limit_v is not None:
-            big_u = _toeplitz(g_u[req.model_index])
+            big_u = _toeplitz(g_u[req.model_index])[:, :m]
             add(big_u, command_limit_v - u_i[req.model_index], req.label + " command", slack=False)
             add(-big_u, command_limit_v + u_i[req.model_index], req.label + " command", slack=False)
     a, b = np.vstack(rows), np.concatenate(rhs)
-    cost = np.zeros(n + 1)
+    cost = np.zeros(m + 1)
     cost[-1] = 1.0
-    res = linprog(cost, A_ub=a, b_ub=b, bounds=[(-1e4, 1e4)] * n + [(-1.0, None)], method="highs")
+    res = linprog(cost, A_ub=a, b_ub=b, bounds=[(-1e4, 1e4)] * m + [(-1.0, None)], method="highs")
     if res.status == 2:  # only the hard command rows can make it infeasible
         return PrefilterBound(tuple(float(v) for v in gains), math.inf, ("command limit",), None)
     if res.status != 0:
         raise RuntimeError(f"the prefilter LP did not solve: {res.message}")
     slack_left = b - a @ res.x
     active = sorted({lab for lab, sl in zip(labels, slack_left, strict=True) if sl <= 1e-7})
-    return PrefilterBound(tuple(float(v) for v in gains), float(res.x[-1]), tuple(active), res.x[:-1])
+    taps = np.zeros(n)
+    taps[:m] = res.x[:-1]
+    return PrefilterBound(tuple(float(v) for v in gains), float(res.x[-1]), tuple(active), taps)
 
 
 def path_response(taps: np.ndarray, gains: Sequence[float], model: FopdtModel,

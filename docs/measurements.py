@@ -46,6 +46,8 @@ BENCHES: dict[str, tuple[str, list[str]]] = {
     "envelope_bound": ("Operating envelope: the LP bound on the 27-grid level for any set-point path",
                        ["bench/envelope_bound.py", "--gains", "8.26,16.7,0.0822", "--gains", "8.36,48.8,0.14",
                         "--bisect", "5"]),
+    "envelope_path": ("Operating envelope: an LP-designed set-point path on the whole envelope",
+                      ["bench/envelope_path.py"]),
     "autotune_setpoints": ("Autotune at 50, 200, 400 and 800 RPM on the 8 corner plants",
                            ["bench/autotune.py", "--setpoints", "50,200,400,800"]),
     "motor": ("The physical motor: identification, staircase, ripple on 20 random motors", ["bench/motor.py"]),

@@ -37,6 +37,7 @@ RUNS = {
                        "linear regime on the grid model", 600, True),
     "envelope_bound": (["--grid", "2", "--refine", "1", "--iterations", "3", "--bisect", "1"],
                        "the smallest R any set-point path reaches", 600, True),
+    "envelope_path": (["--path-s", "0.3", "--kt", "5"], "27-grid paper step worst ratio", 900, True),
 }
 
 
