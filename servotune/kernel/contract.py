@@ -16,17 +16,36 @@ Monte-Carlo); the rules are elementwise. States are NamedTuples: cheap to build,
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeAlias, TypeVar, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+FloatOrArray: TypeAlias = float | npt.NDArray[np.float64]
+"""A signal of the step contract: a float (one plant; the rig's per-sample path) or a numpy array
+of one shape (many plants or candidates at once, elementwise)."""
+
+Symbolic: TypeAlias = Any
+"""A value of the control-law parts written once for floats, numpy arrays and CasADi symbols (the
+saturations, the PID law, the PIDNN's forward pass; the NLP passes CasADi's ``SX`` through them).
+``Any``: the kernel never imports casadi, so its symbol types cannot be named here, and
+:data:`FloatOrArray` would reject them."""
+
+State = TypeVar("State")
 
 
 @runtime_checkable
-class Controller(Protocol):
-    """Anything with ``initial_state`` and ``step`` as described in this module."""
+class Controller(Protocol[State]):
+    """Anything with ``initial_state`` and ``step`` as described in this module.
+
+    ``State`` is the controller's own state type (a NamedTuple: :class:`~servotune.kernel.pid.PidState`,
+    :class:`~servotune.kernel.pidnn.PidnnState`, ...); a bare ``Controller`` accepts any.
+    """
 
     @property
     def sample_time_s(self) -> float: ...  # read-only, so that frozen dataclasses follow the protocol
 
-    def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> Any:
+    def initial_state(self, r: FloatOrArray = 0.0, y: FloatOrArray = 0.0, u: FloatOrArray = 0.0) -> State:
         """The state from which the first ``step`` returns ``u``: a bumpless start.
 
         Parameters
@@ -45,7 +64,7 @@ class Controller(Protocol):
         """
         ...
 
-    def step(self, state: Any, r: Any, y: Any) -> tuple[Any, Any]:
+    def step(self, state: State, r: FloatOrArray, y: FloatOrArray) -> tuple[FloatOrArray, State]:
         """One sample of the control law.
 
         Parameters
@@ -68,7 +87,7 @@ class Controller(Protocol):
 
 
 @runtime_checkable
-class RangedController(Controller, Protocol):
+class RangedController(Controller[State], Protocol[State]):
     """A controller that also states its actuator range, as every kind of a controller file does."""
 
     @property

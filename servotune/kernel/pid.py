@@ -19,10 +19,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
+from servotune.kernel.contract import FloatOrArray
 from servotune.kernel.saturation import clip
 
 ANTI_WINDUP = ("conditional", "clamp", "back-calculation", "none")
@@ -38,10 +39,10 @@ class PidState(NamedTuple):
     """Integral term [V], previous derivative error [V], previous derivative term [V], and the
     set-point filter's lag state [V] (None without a set-point filter)."""
 
-    integral_v: Any
-    e_d_prev_v: Any
-    d_prev_v: Any
-    setpoint_lag_v: Any = None
+    integral_v: FloatOrArray
+    e_d_prev_v: FloatOrArray
+    d_prev_v: FloatOrArray
+    setpoint_lag_v: FloatOrArray | None = None
 
 
 @dataclass(frozen=True)
@@ -163,7 +164,7 @@ class PidController:
             return 0.0
         return abs(self.kd_s / (self.kp * self.derivative_filter_n))
 
-    def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> PidState:
+    def initial_state(self, r: FloatOrArray = 0.0, y: FloatOrArray = 0.0, u: FloatOrArray = 0.0) -> PidState:
         """State whose first step at (r, y) outputs ``u``: a bumpless start (:func:`pid_start`).
 
         Parameters
@@ -186,7 +187,7 @@ class PidController:
         # The filter starts at rest at r: the first sample's filtered set-point is r itself.
         return PidState(_scalar(integral), _scalar(e_d), _scalar(zero), _scalar(r))
 
-    def step(self, state: PidState, r: Any, y: Any) -> tuple[Any, PidState]:
+    def step(self, state: PidState, r: FloatOrArray, y: FloatOrArray) -> tuple[FloatOrArray, PidState]:
         """One sample of the control law (:func:`pid_law`); see the module docstring.
 
         Parameters
@@ -214,7 +215,8 @@ class PidController:
         return _scalar(u), PidState(_scalar(integral), e_d, d, lag)
 
 
-def setpoint_filter(filter_time_s: Any, lead: Any, sample_time_s: float, lag_v: Any, r: Any) -> tuple:
+def setpoint_filter(filter_time_s: FloatOrArray, lead: FloatOrArray, sample_time_s: float, lag_v: FloatOrArray,
+                    r: FloatOrArray) -> tuple:
     """One sample of the lead-lag set-point filter (1 + a·Tf·s)/(1 + Tf·s), backward Euler.
 
     Written as a + (1 − a)/(1 + Tf·s): the lag state moves towards r by Ts/(Tf + Ts) of the
@@ -238,8 +240,9 @@ def setpoint_filter(filter_time_s: Any, lead: Any, sample_time_s: float, lag_v: 
     return lag, lead * r + (1.0 - lead) * lag
 
 
-def pid_start(kp: Any, ki_per_s: Any, weight_p: Any, weight_d: Any, sample_time_s: float, u_min_v: float,
-              u_max_v: float, anti_windup: str, r: Any, y: Any, u: Any) -> PidState:
+def pid_start(kp: FloatOrArray, ki_per_s: FloatOrArray, weight_p: FloatOrArray, weight_d: FloatOrArray,
+              sample_time_s: float, u_min_v: float, u_max_v: float, anti_windup: str, r: FloatOrArray,
+              y: FloatOrArray, u: FloatOrArray) -> PidState:
     """The state whose first :func:`pid_law` sample at (r, y) outputs ``u`` (bumpless start).
 
     The derivative starts at rest (its previous error is this sample's, its filter at zero), so
@@ -274,9 +277,10 @@ def pid_start(kp: Any, ki_per_s: Any, weight_p: Any, weight_d: Any, sample_time_
     return PidState(integral, e_d, np.zeros_like(e))
 
 
-def pid_law(kp: Any, ki_per_s: Any, kd_s: Any, weight_p: Any, weight_d: Any, sample_time_s: float,
-            filter_time_s: float, u_min_v: float, u_max_v: float, anti_windup: str, state: PidState,
-            r: Any, y: Any, tracking_gain_per_s: Any = 0.0) -> tuple:
+def pid_law(kp: FloatOrArray, ki_per_s: FloatOrArray, kd_s: FloatOrArray, weight_p: FloatOrArray,
+            weight_d: FloatOrArray, sample_time_s: float, filter_time_s: float, u_min_v: float, u_max_v: float,
+            anti_windup: str, state: PidState, r: FloatOrArray, y: FloatOrArray,
+            tracking_gain_per_s: FloatOrArray = 0.0) -> tuple[FloatOrArray, FloatOrArray, FloatOrArray, FloatOrArray]:
     """One sample of the discrete PID, the one definition :class:`PidController` and the design's
     vectorised PID loop both run (elementwise: gains, state and signals may be arrays).
 
@@ -333,7 +337,7 @@ def pid_law(kp: Any, ki_per_s: Any, kd_s: Any, weight_p: Any, weight_d: Any, sam
     return u, integral, e_d, d
 
 
-def _scalar(x: Any) -> Any:
+def _scalar(x: FloatOrArray) -> FloatOrArray:
     # Keep floats as floats on the rig path (a 0-d array would leak into logs and JSON).
     if type(x) is float:
         return x

@@ -24,10 +24,11 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
+from servotune.kernel.contract import FloatOrArray, Symbolic
 from servotune.kernel.saturation import FLOATS, NUMPY, Ops, clip, sat
 
 # The I neuron's anti-windup: "clamp", the paper's network (the neuron's own saturation is its
@@ -35,7 +36,7 @@ from servotune.kernel.saturation import FLOATS, NUMPY, Ops, clip, sat
 ANTI_WINDUP = ("clamp", "back-calculation")
 
 # The nine weights w_rP, w_yP, w_rI, w_yI, w_rD, w_yD, w_P, w_I, w_D: floats, CasADi symbols or an array.
-Weights = Sequence[Any] | np.ndarray
+Weights = Sequence[Symbolic] | np.ndarray
 
 NEURONS = ("P", "I", "D")
 
@@ -43,8 +44,8 @@ NEURONS = ("P", "I", "D")
 class PidnnState(NamedTuple):
     """I-neuron output and D-neuron net input of the previous sample (normalised)."""
 
-    x_i: Any
-    net_d_prev: Any
+    x_i: Symbolic  # CasADi symbols too: the NLP's rest state (:func:`state_before`)
+    net_d_prev: Symbolic
 
 
 class PidnnSignals(NamedTuple):
@@ -57,7 +58,7 @@ class PidnnSignals(NamedTuple):
     u: float  # actuator command [V]
 
 
-def pidnn_nets(w: Weights, r_n: Any, y_n: Any) -> tuple:
+def pidnn_nets(w: Weights, r_n: Symbolic, y_n: Symbolic) -> tuple:
     """The net inputs (net_P, net_I, net_D) of the hidden neurons: net_j = W[j, 0]·r_n + W[j, 1]·y_n.
 
     Parameters
@@ -76,8 +77,8 @@ def pidnn_nets(w: Weights, r_n: Any, y_n: Any) -> tuple:
     return w[0] * r_n + w[1] * y_n, w[2] * r_n + w[3] * y_n, w[4] * r_n + w[5] * y_n
 
 
-def pidnn_forward(w: Weights, r_n: Any, y_n: Any, x_i_prev: Any, net_d_prev: Any, eps: Any = None,
-                  ops: Ops = NUMPY, tracking: tuple | None = None) -> tuple:
+def pidnn_forward(w: Weights, r_n: Symbolic, y_n: Symbolic, x_i_prev: Symbolic, net_d_prev: Symbolic,
+                  eps: Symbolic = None, ops: Ops = NUMPY, tracking: tuple | None = None) -> tuple:
     """The PIDNN forward pass, the one definition every evaluator of the network uses.
 
     x_P = sat(net_P), x_I = sat(x_I[k−1] + net_I), x_D = sat(net_D − net_D[k−1]),
@@ -122,7 +123,7 @@ def pidnn_forward(w: Weights, r_n: Any, y_n: Any, x_i_prev: Any, net_d_prev: Any
     return (net_p, net_i, net_d), (x_p, x_i, x_d), v
 
 
-def rest_nets(w: Weights, r_v: Any, y_scale_v: float) -> tuple:
+def rest_nets(w: Weights, r_v: Symbolic, y_scale_v: float) -> tuple:
     """The net inputs at a rest point r = y = ``r_v``: net_j = (W[j, 0] + W[j, 1])·r_n.
 
     The P neuron's is formed as (W[0, 0] + W[0, 1])·r_v / y_scale (scaled after the sum, as the
@@ -148,7 +149,7 @@ def rest_nets(w: Weights, r_v: Any, y_scale_v: float) -> tuple:
     return (w[0] + w[1]) * r_v / y_scale_v, (w[2] + w[3]) * r_n, (w[4] + w[5]) * r_n
 
 
-def integral_need(w: Weights, net_p: Any, v: Any, eps: Any = None, ops: Ops = NUMPY) -> Any:
+def integral_need(w: Weights, net_p: Symbolic, v: Symbolic, eps: Symbolic = None, ops: Ops = NUMPY) -> Symbolic:
     """The rest-state formula: what w_I·x_I must supply for the network to output ``v``.
 
     v − w_P·sat(net_P) (at a steady state the D neuron contributes nothing), so the I neuron
@@ -175,7 +176,7 @@ def integral_need(w: Weights, net_p: Any, v: Any, eps: Any = None, ops: Ops = NU
     return v - w[6] * sat(net_p, eps, ops)
 
 
-def state_before(nets: Sequence, x_i: Any) -> PidnnState:
+def state_before(nets: Sequence, x_i: Symbolic) -> PidnnState:
     """The state whose forward pass with net inputs ``nets`` gives the I output ``x_i`` and no D step.
 
     Parameters
@@ -321,7 +322,7 @@ class PidnnController:
         return PidnnController(tuple(map(tuple, w[:6].reshape(3, 2))), tuple(w[6:]), self.sample_time_s, self.y_scale_v,
                                self.u_scale_v, self.u_min_v, self.u_max_v, self.anti_windup, self.tracking_gain)
 
-    def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> PidnnState:
+    def initial_state(self, r: FloatOrArray = 0.0, y: FloatOrArray = 0.0, u: FloatOrArray = 0.0) -> PidnnState:
         """State whose first step at (r, y) outputs ``u`` where the network can (bumpless start).
 
         The I neuron is preloaded (:func:`integral_need`, :func:`state_before`); if its output
@@ -349,7 +350,7 @@ class PidnnController:
         start = state_before(nets, x_i_now)
         return PidnnState(_scalar(start.x_i), _scalar(start.net_d_prev))
 
-    def forward(self, state: PidnnState, r: Any, y: Any) -> tuple[PidnnSignals, PidnnState]:
+    def forward(self, state: PidnnState, r: float, y: float) -> tuple[PidnnSignals, PidnnState]:
         """One forward pass (:func:`pidnn_forward`), returning every intermediate signal.
 
         Parameters
@@ -372,7 +373,7 @@ class PidnnController:
         signals = PidnnSignals(np.array([r_n, y_n]), np.array(net), np.array(hidden), float(v), float(u))
         return signals, PidnnState(float(hidden[1]), float(net[2]))
 
-    def step(self, state: PidnnState, r: Any, y: Any) -> tuple[Any, PidnnState]:
+    def step(self, state: PidnnState, r: FloatOrArray, y: FloatOrArray) -> tuple[FloatOrArray, PidnnState]:
         """One sample of the network (:func:`pidnn_forward`, elementwise over arrays).
 
         Parameters
@@ -394,7 +395,7 @@ class PidnnController:
         return _scalar(u), PidnnState(_scalar(hidden[1]), _scalar(net[2]))
 
 
-def _scalar(x: Any) -> Any:
+def _scalar(x: FloatOrArray) -> FloatOrArray:
     if type(x) is float:  # the per-sample path; np.ndim costs more than the step's arithmetic
         return x
     return float(x) if np.ndim(x) == 0 else x

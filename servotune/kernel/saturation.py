@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
+
+from servotune.kernel.contract import Symbolic
 
 
 class Ops(NamedTuple):
@@ -36,7 +38,7 @@ NUMPY = Ops(np.minimum, np.maximum, np.sqrt)
 FLOATS = Ops(min, max, math.sqrt)
 
 
-def sat(x: Any, eps: Any = None, ops: Ops = NUMPY) -> Any:
+def sat(x: Symbolic, eps: Symbolic = None, ops: Ops = NUMPY) -> Symbolic:
     """A neuron's saturation: clip to [−1, 1], or its smoothing of width ``eps``.
 
     Parameters
@@ -62,7 +64,7 @@ def sat(x: Any, eps: Any = None, ops: Ops = NUMPY) -> Any:
     return 0.5 * (ops.sqrt((x + 1.0) ** 2 + eps) - ops.sqrt((x - 1.0) ** 2 + eps))
 
 
-def clip(x: Any, lo: Any, hi: Any, eps: Any = None, ops: Ops = NUMPY) -> Any:
+def clip(x: Symbolic, lo: Symbolic, hi: Symbolic, eps: Symbolic = None, ops: Ops = NUMPY) -> Symbolic:
     """Saturation to [``lo``, ``hi``] (the actuator): :func:`sat` mapped onto the range.
 
     Parameters
