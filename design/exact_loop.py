@@ -148,9 +148,9 @@ def pid_batch_many(gains: np.ndarray, windows: Sequence[WindowSpec], limits: tup
         r = r1
         if filtered:
             lag, r = setpoint_filter(tf, lead, sample_time_s, lag, r1)
-        u, *parts = pid_law(kp, ki, kd, b, c, sample_time_s, 0.0, u_min, u_max, scheme, state, r, y,
-                            tracking_gain_per_s=kt)
-        state = PidState(*parts)
+        u, integral, e_d, d_term = pid_law(kp, ki, kd, b, c, sample_time_s, 0.0, u_min, u_max, scheme, state, r, y,
+                                           tracking_gain_per_s=kt)
+        state = PidState(integral, e_d, d_term)
         u_out[:, k] = u
         head = (head + 1) % h
         buf[head] = u + load1

@@ -11,14 +11,15 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Any, NamedTuple, cast
+from typing import NamedTuple, cast
 
 import numpy as np
 
-from servotune.kernel.contract import Controller, RangedController
+from servotune.kernel.contract import Controller, RangedController, State
 from servotune.kernel.controller_file import load_controller_file
 from servotune.kernel.errors import InputError
 from servotune.kernel.kinds import is_learnable
+from servotune.kernel.model import FopdtModel
 from servotune.kernel.pidnn import PidnnController, PidnnState, pidnn_forward
 from servotune.kernel.saturation import FLOATS, clip
 
@@ -41,7 +42,7 @@ def load_controller(path: str | os.PathLike) -> tuple[RangedController, dict]:
     return load_controller_file(path)
 
 
-def bumpless_state(controller: Any, y0_v: float, u0_v: float = 0.0) -> Any:
+def bumpless_state(controller: Controller[State], y0_v: float, u0_v: float = 0.0) -> State:
     """State for taking over a plant that reads ``y0_v`` while ``u0_v`` is applied.
 
     The set-point is taken equal to the measurement at the switch-over, so the first output is
@@ -130,7 +131,7 @@ class LearningPidnn(LearningWrapper):
         """The plain network with the weights ``state`` has learned (e.g. to save it)."""
         return self.network.with_weights(np.array(state.weights))
 
-    def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> LearningState:
+    def initial_state(self, r: float = 0.0, y: float = 0.0, u: float = 0.0) -> LearningState:
         """Bumpless start as ``PidnnController.initial_state``, with learning on and nothing learned.
 
         Parameters
@@ -258,7 +259,8 @@ def _accumulate(prev: tuple, acc_in: tuple, acc_out: tuple, r_n: float, y_n: flo
     return tuple(a), (acc_out[0] + delta * hidden[0], acc_out[1] + delta * hidden[1], acc_out[2] + delta * hidden[2])
 
 
-def with_learning(controller: Controller, settings: LearningSettings | None = None, model: Any = None) -> Controller:
+def with_learning(controller: Controller, settings: LearningSettings | None = None,
+                  model: FopdtModel | None = None) -> LearningPidnn | ModelLearningPidnn:
     """Wrap a PIDNN for online learning by ``settings.rule``; a PID cannot learn (``InputError``).
 
     Parameters

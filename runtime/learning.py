@@ -46,7 +46,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
@@ -300,7 +300,7 @@ class ModelLearningPidnn(LearningWrapper):
         """The plain network with the weights ``state`` has learned."""
         return self.network.with_weights(state.weights)
 
-    def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> ModelLearningState:
+    def initial_state(self, r: float = 0.0, y: float = 0.0, u: float = 0.0) -> ModelLearningState:
         """Bumpless start as ``PidnnController.initial_state``; sensitivities zero (the loop at rest).
 
         Parameters

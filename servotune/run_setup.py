@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +18,10 @@ from servotune.kernel.errors import InputError
 from servotune.kernel.model import FopdtModel
 from servotune.kernel.rig import CE110, Rig
 from servotune.kernel.scenarios import Scenario
+
+if TYPE_CHECKING:  # the runtime is imported where it runs (learning_controller)
+    from servotune.runtime.controllers import LearningPidnn
+    from servotune.runtime.learning import ModelLearningPidnn
 
 __all__ = ["RunSignals", "designed_model", "learning_controller", "run_signals"]
 
@@ -145,7 +150,7 @@ def _check_setpoint_range(reference: np.ndarray, rig: Rig) -> None:
 
 
 def learning_controller(controller: Controller, data: dict, where: str, rule: str | None = None,
-                        rate: float | None = None) -> Controller:
+                        rate: float | None = None) -> LearningPidnn | ModelLearningPidnn:
     """``controller`` wrapped for online learning by ``rule`` (``shu`` or ``model``).
 
     The model rule learns through what the tool knows of the plant: the model the controller was
