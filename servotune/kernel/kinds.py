@@ -16,11 +16,11 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol, TypeGuard
+from typing import Generic, Protocol, TypeGuard, TypeVar
 
 import numpy as np
 
-from servotune.kernel.contract import Controller
+from servotune.kernel.contract import Controller, RangedController
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import FopdtModel
 from servotune.kernel.motor import MOTOR_KIND, Ce110Motor, small_signal_fopdt
@@ -31,6 +31,9 @@ from servotune.kernel.pidnn import PidnnController
 __all__ = ["FOPDT_PLANT", "MAGNITUDE_MAX", "MOTOR_PLANT", "PID", "PIDNN", "Common", "ControllerKind", "PlantKind",
            "file_number", "is_learnable", "kind_named", "kind_names", "kind_of", "plant_kind_named", "plant_kind_names",
            "plant_kind_of", "register_kind", "register_plant_kind", "unregister_kind"]
+
+_C = TypeVar("_C", bound=RangedController)  # a kind's controller class
+_P = TypeVar("_P")  # a plant kind's model class
 
 # Gains, weights and scales beyond this are a corrupt file, and would overflow a simulation.
 MAGNITUDE_MAX = 1e9
@@ -77,7 +80,7 @@ class Common:
 
 
 @dataclass(frozen=True)
-class ControllerKind:
+class ControllerKind(Generic[_C]):
     """Everything the file formats, the design layer and the runtime need to know about one kind.
 
     Attributes
@@ -113,15 +116,15 @@ class ControllerKind:
     """
 
     name: str
-    type: type
-    from_dict: Callable[[dict, str, Common], Any]
-    to_dict: Callable[[Any, str], dict]
+    type: type[_C]
+    from_dict: Callable[[dict, str, Common], _C]
+    to_dict: Callable[[_C, str], dict]
     file_keys: tuple[str, ...]
     parameters_key: str
-    parameters: Callable[[Any], dict]
-    mat_variables: Callable[[Any, dict], dict]
-    inverted: Callable[[Any, float, float], Any]
-    scaling_note: Callable[[Any], dict]
+    parameters: Callable[[_C], dict]
+    mat_variables: Callable[[_C, dict], dict]
+    inverted: Callable[[_C, float, float], _C]
+    scaling_note: Callable[[_C], dict]
     learnable: bool = False
     has_form: bool = False
 
@@ -129,7 +132,7 @@ class ControllerKind:
 _KINDS: dict[str, ControllerKind] = {}
 
 
-def register_kind(kind: ControllerKind) -> ControllerKind:
+def register_kind(kind: ControllerKind[_C]) -> ControllerKind[_C]:
     """Add ``kind`` to the registry (a name or a class registered twice is an error).
 
     Parameters
@@ -171,7 +174,7 @@ def kind_names() -> tuple[str, ...]:
     return tuple(_KINDS)
 
 
-def kind_named(name: Any, where: str = "controller") -> ControllerKind:
+def kind_named(name: object, where: str = "controller") -> ControllerKind:
     """The kind called ``name`` (a controller file's ``kind``), or ``InputError``.
 
     Parameters
@@ -386,7 +389,7 @@ PIDNN = register_kind(ControllerKind(
 
 
 @dataclass(frozen=True)
-class PlantKind:
+class PlantKind(Generic[_P]):
     """A plant a model file can hold.
 
     Attributes
@@ -403,15 +406,15 @@ class PlantKind:
     """
 
     name: str
-    type: type
-    from_dict: Callable[[dict], Any]
-    small_signal: Callable[[Any], FopdtModel]
+    type: type[_P]
+    from_dict: Callable[[dict], _P]
+    small_signal: Callable[[_P], FopdtModel]
 
 
 _PLANT_KINDS: dict[str, PlantKind] = {}
 
 
-def register_plant_kind(kind: PlantKind) -> PlantKind:
+def register_plant_kind(kind: PlantKind[_P]) -> PlantKind[_P]:
     """Add ``kind`` to the plant registry (a name registered twice is an error).
 
     Parameters
@@ -438,7 +441,7 @@ def plant_kind_names() -> tuple[str, ...]:
     return tuple(_PLANT_KINDS)
 
 
-def plant_kind_named(name: Any, where: str = "model") -> PlantKind:
+def plant_kind_named(name: object, where: str = "model") -> PlantKind:
     """The plant kind called ``name`` (a model file's ``kind``), or ``InputError``.
 
     Parameters
@@ -457,7 +460,7 @@ def plant_kind_named(name: Any, where: str = "model") -> PlantKind:
     return _PLANT_KINDS[name]
 
 
-def plant_kind_of(plant: Any) -> PlantKind:
+def plant_kind_of(plant: object) -> PlantKind:
     """The kind of a plant model (its exact class), or ``TypeError``.
 
     Parameters

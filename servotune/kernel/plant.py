@@ -22,10 +22,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
+from servotune.kernel.contract import State, Symbolic
 from servotune.kernel.model import FopdtModel, P2dModel
 
 
@@ -106,7 +107,8 @@ def _dc_gain(plant: DiscreteFopdt) -> float:
     return (plant.b_new + plant.b_old) / (1.0 - plant.a)
 
 
-def fopdt_next(a: Any, b_new: Any, b_old: Any, y: Any, u_new: Any, u_old: Any) -> Any:
+def fopdt_next(a: Symbolic, b_new: Symbolic, b_old: Symbolic, y: Symbolic, u_new: Symbolic,
+               u_old: Symbolic) -> Symbolic:
     """The FOPDT recursion, the one definition every loop of the project steps.
 
     y[k+1] = a·y[k] + b_old·u[k−d−1] + b_new·u[k−d] (the module docstring). Written with
@@ -130,7 +132,7 @@ def fopdt_next(a: Any, b_new: Any, b_old: Any, y: Any, u_new: Any, u_old: Any) -
     return a * y + (b_old * u_old + b_new * u_new)
 
 
-def delayed_inputs(hist: Sequence[Any] | np.ndarray, delay_samples: int) -> tuple:
+def delayed_inputs(hist: Sequence[Symbolic] | np.ndarray, delay_samples: int) -> tuple:
     """(u[k−d], u[k−d−1]) from the recent inputs ``hist``, newest (u[k]) last.
 
     Parameters
@@ -208,7 +210,7 @@ def simulate(plant: DiscreteFopdt, u_v: np.ndarray, u0_v: float = 0.0, gain: flo
 # --- The Plant protocol -------------------------------------------------------------------------
 
 @runtime_checkable
-class Plant(Protocol):
+class Plant(Protocol[State]):
     """What a closed loop needs of a sampled plant: explicit state, one step per sample.
 
     ``initial_state(u0_v)`` is the plant settled at a constant input (its operating point);
@@ -216,18 +218,19 @@ class Plant(Protocol):
     ``output_v(state)`` is the true output at the instant (what metrics judge); ``measure(state,
     noise_v)`` is what the sensor reads (for a physical motor: filter, ripple and ADC included);
     ``steady_input_v(y_v)`` the constant command that holds the output at ``y_v``. Implemented by
-    :class:`FopdtPlant`, :class:`P2dPlant` and ``servotune.kernel.motor.MotorPlant``.
+    :class:`FopdtPlant`, :class:`P2dPlant` and ``servotune.kernel.motor.MotorPlant``; ``State`` is
+    the plant's own state type (:class:`PlantState`, :class:`P2dState`, ...).
     """
 
     sample_time_s: float
 
-    def initial_state(self, u0_v: float = 0.0) -> Any: ...
+    def initial_state(self, u0_v: float = 0.0) -> State: ...
 
-    def step(self, state: Any, u_v: float, load_v: float = 0.0) -> Any: ...
+    def step(self, state: State, u_v: float, load_v: float = 0.0) -> State: ...
 
-    def output_v(self, state: Any) -> float: ...
+    def output_v(self, state: State) -> float: ...
 
-    def measure(self, state: Any, noise_v: float = 0.0) -> float: ...
+    def measure(self, state: State, noise_v: float = 0.0) -> float: ...
 
     def steady_input_v(self, y_v: float) -> float: ...
 

@@ -20,10 +20,12 @@ from __future__ import annotations
 import collections
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
+import numpy.typing as npt
 
+from servotune.kernel.contract import Controller
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
 from servotune.kernel.motor import Ce110Motor, MotorPlant
 from servotune.kernel.plant import (
@@ -95,7 +97,7 @@ def _plant_arrays(models: Sequence[FopdtModel], sample_time_s: float):
     return a, b_new, b_old, d, max(p.buffer_length for p in plants)
 
 
-def as_plant(model: Any, sample_time_s: float) -> Plant:
+def as_plant(model: FopdtModel | P2dModel | Ce110Motor | Plant, sample_time_s: float) -> Plant:
     """The sampled :class:`~servotune.kernel.plant.Plant` of a model (a plant is returned as it is).
 
     Parameters
@@ -123,10 +125,11 @@ def as_plant(model: Any, sample_time_s: float) -> Plant:
     raise TypeError(f"not a plant or a model: {type(model).__name__}")
 
 
-def simulate_closed_loop(controller: Any, model_or_models: Any,
+def simulate_closed_loop(controller: Controller,
+                         model_or_models: FopdtModel | P2dModel | Ce110Motor | Plant | Sequence[FopdtModel],
                          scenario: ScenarioSignals, sample_time_s: float | None = None,
                          u_min_v: float = -10.0, u_max_v: float = 10.0, noise_rpm: float = 0.0,
-                         seed: int | None = None, load_v: Any = None,
+                         seed: int | None = None, load_v: npt.ArrayLike | None = None,
                          initial_output_v: float = 0.0) -> ClosedLoopResponse:
     """Run ``controller`` in closed loop with one plant or many over ``scenario``.
 
@@ -221,7 +224,7 @@ def simulate_closed_loop(controller: Any, model_or_models: Any,
     return ClosedLoopResponse(t, r, y_out, u_out, load if load.ndim == 2 else load.copy())
 
 
-def run_single_loop(controller: Any, plant: DiscreteFopdt, r_v: np.ndarray, load_v: np.ndarray,
+def run_single_loop(controller: Controller, plant: DiscreteFopdt, r_v: np.ndarray, load_v: np.ndarray,
                     noise_v: np.ndarray | None, u_min_v: float, u_max_v: float, y0_v: float, u0_v: float,
                     y_out: np.ndarray, u_out: np.ndarray) -> None:
     """The closed loop of one plant in plain floats, in the order of the module docstring.
@@ -270,8 +273,9 @@ def run_single_loop(controller: Any, plant: DiscreteFopdt, r_v: np.ndarray, load
     u_out[:] = us
 
 
-def _simulate_plant(controller: Any, plant: Plant, scenario: ScenarioSignals, u_min_v: float, u_max_v: float,
-                    noise_rpm: float, seed: int | None, load_v: Any, initial_output_v: float) -> ClosedLoopResponse:
+def _simulate_plant(controller: Controller, plant: Plant, scenario: ScenarioSignals, u_min_v: float, u_max_v: float,
+                    noise_rpm: float, seed: int | None, load_v: npt.ArrayLike | None,
+                    initial_output_v: float) -> ClosedLoopResponse:
     ts = plant.sample_time_s
     t = scenario.time_s(ts)
     n = t.size
@@ -289,9 +293,9 @@ def _simulate_plant(controller: Any, plant: Plant, scenario: ScenarioSignals, u_
     return ClosedLoopResponse(t, r, y_out, u_out, load, y_meas)
 
 
-def run_plant_loop(controller: Any, plant: Plant, r_v: np.ndarray, load_v: np.ndarray, noise_v: np.ndarray | None,
-                   u_min_v: float, u_max_v: float, y0_v: float, u0_v: float, y_out: np.ndarray, u_out: np.ndarray,
-                   y_meas_out: np.ndarray | None = None) -> None:
+def run_plant_loop(controller: Controller, plant: Plant, r_v: np.ndarray, load_v: np.ndarray,
+                   noise_v: np.ndarray | None, u_min_v: float, u_max_v: float, y0_v: float, u0_v: float,
+                   y_out: np.ndarray, u_out: np.ndarray, y_meas_out: np.ndarray | None = None) -> None:
     """The closed loop of any :class:`~servotune.kernel.plant.Plant`, in the order of the module docstring.
 
     Parameters
@@ -337,7 +341,7 @@ def run_plant_loop(controller: Any, plant: Plant, r_v: np.ndarray, load_v: np.nd
         y_meas_out[:] = ms
 
 
-def simulate_open_loop(plant: Plant, u_v: Any, u0_v: float | None = None, noise_rpm: float = 0.0,
+def simulate_open_loop(plant: Plant, u_v: npt.ArrayLike, u0_v: float | None = None, noise_rpm: float = 0.0,
                        seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The response of ``plant`` to the held command sequence ``u_v``: true output and sensor reading.
 
