@@ -50,9 +50,12 @@ import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from types import ModuleType
 from typing import Any
 
 from servotune.kernel.errors import InputError
+from servotune.runtime.daq_types import AnalogReader, AnalogWriter, DaqTask, LineWriter, Watchdog
+from servotune.runtime.pacing import Clock
 from servotune.runtime.timing import REAL_CLOCK, LateCycleError, classify_read, edge_of_read
 
 TERMINAL_CONFIGS = ("RSE", "NRSE", "DIFF", "DEFAULT")
@@ -167,14 +170,14 @@ def import_nidaqmx():
                          "and NI-DAQmx from ni.com; use --backend sim without a card") from None
 
 
-def _daq_error_types(nidaqmx: Any) -> tuple:
+def _daq_error_types(nidaqmx: ModuleType) -> tuple:
     errors = getattr(nidaqmx, "errors", None)
     found = [getattr(errors, "DaqError", None), getattr(nidaqmx, "DaqError", None)]
     return tuple({t for t in found if isinstance(t, type)})
 
 
 def _error_code(exc: object) -> int | None:
-    code: Any = getattr(exc, "error_code", None)
+    code: Any = getattr(exc, "error_code", None)  # an int or an enum with .value, by nidaqmx version
     try:
         return int(getattr(code, "value", code))
     except (TypeError, ValueError):
@@ -223,21 +226,22 @@ class DaqBackend:
 
     name = "daq"
 
-    def __init__(self, config: DaqConfig = DaqConfig(), nidaqmx_module: Any = None, clock: Any = None) -> None:
+    def __init__(self, config: DaqConfig = DaqConfig(), nidaqmx_module: ModuleType | None = None,
+                 clock: Clock | None = None) -> None:
         self.config = config
         self._module = nidaqmx_module
         self.clock = clock or REAL_CLOCK
         self.hardware_timed = config.pacing == "hardware"
         self.output_range_v = (config.ao_min_v, config.ao_max_v)
-        # nidaqmx objects once open (the driver's package has no type information)
-        self._ai: Any = None
-        self._ao: Any = None
-        self._wd: Any = None
+        # nidaqmx objects once open (the driver's package has no type information: servotune.runtime.daq_types)
+        self._ai: DaqTask | None = None
+        self._ao: DaqTask | None = None
+        self._wd: Watchdog | None = None
         self._ao_created = False  # whether open() got as far as the AO channel
-        self._do: Any = None  # the drive-enable line's task (with watchdog_line)
-        self._do_writer: Any = None
-        self._reader: Any = None
-        self._writer: Any = None
+        self._do: DaqTask | None = None  # the drive-enable line's task (with watchdog_line)
+        self._do_writer: LineWriter | None = None
+        self._reader: AnalogReader | None = None
+        self._writer: AnalogWriter | None = None
         self._daq_errors: tuple = ()
         self.watchdog_note = "watchdog not armed"
         self.sample_index = -1
@@ -300,14 +304,14 @@ class DaqBackend:
         self.sample_index, self._edge_s = -1, None
         self._counted = None
 
-    def _terminal(self, nidaqmx: Any) -> Any:
+    def _terminal(self, nidaqmx: ModuleType) -> object:
         enum = nidaqmx.constants.TerminalConfiguration
         for name in _TERMINAL_NAMES[self.config.terminal_config]:
             if hasattr(enum, name):
                 return getattr(enum, name)
         raise InputError(f"this nidaqmx has no terminal configuration {self.config.terminal_config}")
 
-    def _arm_watchdog(self, nidaqmx: Any) -> None:
+    def _arm_watchdog(self, nidaqmx: ModuleType) -> None:
         cfg = self.config
         if cfg.watchdog_line is not None:
             from nidaqmx.stream_writers import DigitalSingleChannelWriter
@@ -357,7 +361,7 @@ class DaqBackend:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
-                value = self._reader.read_one_sample(timeout=timeout)
+                value = self._reader.read_one_sample(timeout=timeout)  # type: ignore[union-attr]  # open() set it
             except self._daq_errors as exc:
                 if _missed_clocks(exc):
                     return math.nan, True
@@ -373,7 +377,7 @@ class DaqBackend:
         if self._counted is False:
             return None
         try:
-            count = int(self._ai.in_stream.total_samp_per_chan_acquired)
+            count = int(self._ai.in_stream.total_samp_per_chan_acquired)  # type: ignore[union-attr]  # as above
         except self._daq_errors:
             self._counted = False
             return None
@@ -391,7 +395,7 @@ class DaqBackend:
 
     def _watchdog_expired(self) -> bool:
         try:
-            return bool(self._wd.expired)
+            return bool(self._wd.expired)  # type: ignore[union-attr]  # read_y calls it with a watchdog
         except self._daq_errors:
             return False
 
@@ -475,7 +479,7 @@ class DaqBackend:
         raise LateCycleError(f"lost the sample clock: {cfg.max_stale_reads} reads in a row came too late to be used")
 
     def write_u(self, u_v: float) -> None:
-        self._writer.write_one_sample(float(u_v), timeout=self.config.io_timeout_s)
+        self._writer.write_one_sample(float(u_v), timeout=self.config.io_timeout_s)  # type: ignore[union-attr]
         if self._wd is not None:
             self._wd.reset_timer()
 
@@ -516,7 +520,7 @@ class DaqBackend:
             raise RuntimeError("closing the DAQ tasks: " + "; ".join(problems))
 
 
-def zero_output(config: DaqConfig = DaqConfig(), nidaqmx_module: Any = None) -> str:
+def zero_output(config: DaqConfig = DaqConfig(), nidaqmx_module: ModuleType | None = None) -> str:
     """Write 0 V to ``config.ao_channel`` from a new task, then close it; what was done, as text.
 
     The first thing to run after a crash: an X Series card holds its last AO value after the

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from types import ModuleType
 from typing import Any
 
 from servotune.kernel.rig import CE110, Rig
@@ -193,7 +194,7 @@ class RigOptions:
                          max_stale_reads=max(4, self.max_late) if self.max_late else STALE_READS_WITHOUT_LIMIT,
                          watchdog_line=self.watchdog_line)
 
-    def daq_backend(self, sample_time_s: float, nidaqmx_module: Any = None) -> Backend:
+    def daq_backend(self, sample_time_s: float, nidaqmx_module: ModuleType | None = None) -> Backend:
         """The card as a backend whose readings are in the sensor's unit (:class:`ScaledSensor` if it must be)."""
         backend = DaqBackend(self.daq_config(sample_time_s), nidaqmx_module)
         scale = self.y_per_adc_volt()
