@@ -24,11 +24,13 @@ loop skipped.
 from __future__ import annotations
 
 import math
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from servotune.kernel.model import RPM_PER_VOLT
+from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
+from servotune.kernel.motor import Ce110Motor
+from servotune.kernel.plant import Plant
 from servotune.kernel.simulate import as_plant
 
 
@@ -74,7 +76,8 @@ class SimBackend:
 
     name = "sim"
 
-    def __init__(self, model: Any, sample_time_s: float, load_v=0.0, noise_rpm: float = 0.0,
+    def __init__(self, model: FopdtModel | P2dModel | Ce110Motor | Plant, sample_time_s: float, load_v=0.0,
+                 noise_rpm: float = 0.0,
                  seed: int | None = 0, u0_v: float = 0.0, noise_y: float | None = None,
                  offset_y: float = 0.0) -> None:
         if noise_rpm < 0.0 or (noise_y is not None and not noise_y >= 0.0):

@@ -93,7 +93,7 @@ _ZERO3 = (0.0,) * 3
 
 
 @dataclass(frozen=True)
-class LearningPidnn(LearningWrapper):
+class LearningPidnn(LearningWrapper[tuple[float, ...]]):
     """A PIDNN that learns online with Shu's rule, on the step contract.
 
     Parameters

@@ -18,11 +18,15 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
+from servotune.kernel.contract import FloatOrArray
+from servotune.kernel.model import FopdtModel
+from servotune.runtime.backends import Backend
 from servotune.runtime.loop import LoopSettings, RunResult, run
+from servotune.runtime.pacing import Clock
 from servotune.runtime.safety import SafetyLimits
 
 
@@ -139,10 +143,11 @@ class OpenLoopSchedule:
     u_min_v: float = -10.0
     u_max_v: float = 10.0
 
-    def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> ScheduleState:  # noqa: ARG002
+    def initial_state(self, r: FloatOrArray = 0.0, y: FloatOrArray = 0.0,  # noqa: ARG002
+                      u: FloatOrArray = 0.0) -> ScheduleState:  # noqa: ARG002
         return ScheduleState(0)
 
-    def step(self, state: ScheduleState, r: Any, y: Any) -> tuple[float, ScheduleState]:  # noqa: ARG002
+    def step(self, state: ScheduleState, r: FloatOrArray, y: FloatOrArray) -> tuple[float, ScheduleState]:  # noqa: ARG002
         k = state.k
         u = self.u_v[k] if k < len(self.u_v) else 0.0
         return u, ScheduleState(k + 1)
@@ -180,10 +185,11 @@ class StaircaseSchedule:
     u_min_v: float = -10.0
     u_max_v: float = 10.0
 
-    def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> StaircaseState:  # noqa: ARG002
+    def initial_state(self, r: FloatOrArray = 0.0, y: FloatOrArray = 0.0,  # noqa: ARG002
+                      u: FloatOrArray = 0.0) -> StaircaseState:  # noqa: ARG002
         return StaircaseState(0, 0)
 
-    def step(self, state: StaircaseState, r: Any, y: Any) -> tuple[float, StaircaseState]:  # noqa: ARG002
+    def step(self, state: StaircaseState, r: FloatOrArray, y: FloatOrArray) -> tuple[float, StaircaseState]:  # noqa: ARG002
         k = state.k
         u = self.u_v[k] if k < len(self.u_v) else 0.0
         held = k > 0 and abs(self.u_v[min(k, len(self.u_v)) - 1]) >= SENSOR_CHECK_MIN_V
@@ -195,9 +201,9 @@ class StaircaseSchedule:
         return u, StaircaseState(k + 1, still)
 
 
-def run_step_experiment(experiment: StepExperiment | StaircaseExperiment, backend: Any, log_path=None,
+def run_step_experiment(experiment: StepExperiment | StaircaseExperiment, backend: Backend, log_path=None,
                         realtime: bool = False, limits: SafetyLimits = SafetyLimits(),
-                        clock: Any = None, model: Any = None) -> RunResult:
+                        clock: Clock | None = None, model: FopdtModel | None = None) -> RunResult:
     """Run ``experiment`` on ``backend`` (the loop, safety and log of ``servotune.runtime.loop.run``).
 
     The log's ``r`` column holds the scheduled input (an open-loop run has no set-point).

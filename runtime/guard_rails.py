@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -123,7 +123,10 @@ def fall_back_check(s: LearningSettings, k: int, baseline: float, losses) -> tup
     return baseline, None
 
 
-class LearningWrapper:
+_W = TypeVar("_W", tuple[float, ...], np.ndarray)  # how a rule holds its weights
+
+
+class LearningWrapper(Generic[_W]):
     """What every learning PIDNN shows the loop and the safety clamp, whatever its rule.
 
     A subclass holds ``network`` (the PIDNN it wraps) and sets ``_w0``, ``_lower`` and ``_upper``
@@ -133,9 +136,9 @@ class LearningWrapper:
     # Declared for static tools; the subclasses (frozen dataclasses) set them (Shu's rule as
     # tuples of floats, the model-based rule as arrays).
     network: PidnnController
-    _w0: Any
-    _lower: Any
-    _upper: Any
+    _w0: _W
+    _lower: _W
+    _upper: _W
 
     @property
     def sample_time_s(self) -> float:

@@ -218,7 +218,7 @@ def gauss_newton_step(h_sum: np.ndarray, b_sum: np.ndarray, theta: np.ndarray, l
 
 
 @dataclass(frozen=True)
-class ModelLearningPidnn(LearningWrapper):
+class ModelLearningPidnn(LearningWrapper[np.ndarray]):
     """A PIDNN that learns online by the gradient of the squared error through an FOPDT model.
 
     Parameters

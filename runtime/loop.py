@@ -30,10 +30,10 @@ from __future__ import annotations
 
 import gc
 import math
+import os
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -125,8 +125,8 @@ class RunResult:
     events: tuple = ()
     error: str | None = None
     safe_stop_ok: bool = True
-    final_state: Any = field(default=None, compare=False)
-    log_path: Any = None
+    final_state: object = field(default=None, compare=False)  # the controller's state at the end
+    log_path: str | os.PathLike[str] | None = None
     # Set when the log could not be completed (a full disk): the run still ended at 0 V, but the
     # user must hear that the file they asked for is not there; the rows are in the partial file.
     log_error: str | None = None
@@ -254,7 +254,7 @@ class _Cycles:
         self.n = int(ref.size)
         self.events: list[tuple[float, str]] = []
         self.late_total = self.consecutive = 0
-        self.state: Any = None
+        self.state: object = None  # the controller's (its own type)
         self.k_next = 0
         self.y = self.y_last_ok = math.nan
         self.u_written = float(u0_v)
@@ -612,7 +612,7 @@ class RealtimePriority:
             raise ValueError(f"the real-time priority must be an integer in 0..99, got {priority!r}")
         self.priority = priority
         self.note = "normal priority"
-        self._saved: tuple[int, Any] | None = None  # (policy, sched_param) to restore
+        self._saved: tuple[int, os.sched_param] | None = None  # (policy, sched_param) to restore
 
     def __enter__(self) -> RealtimePriority:
         if self.priority == 0:

@@ -41,8 +41,8 @@ import signal
 import sys
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any
 
 import numpy as np
 
@@ -477,7 +477,7 @@ class StopRequest:
     # C-level handler still writes each signal's number to the wakeup fd; a watcher thread counts
     # them, and at the third it tries 0 V from a fresh task (``emergency_zero``, where the driver
     # allows a second caller; at most ``EMERGENCY_ZERO_S``), says so on stderr and ends the process.
-    emergency_zero: Any = None  # set by the loop: the backend's fresh-task 0 V write, or None
+    emergency_zero: Callable[[], object] | None = None  # set by the loop: the backend's fresh-task 0 V write, or None
 
     def _start_watcher(self) -> None:
         try:
