@@ -34,7 +34,6 @@ from __future__ import annotations
 import functools
 import time
 from dataclasses import dataclass
-from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -101,7 +100,7 @@ FREE = (0, 1, 2, 4, 5, 6, 7, 8)
 ITAE_WEIGHT = 1e-4
 # IPOPT, warm-started inside a trust box: exact Hessian (9 variables), a small initial barrier and
 # bound push so that a warm start is not thrown back to the middle of the box.
-MARGIN_IPOPT: dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+MARGIN_IPOPT: dict[str, bool | int | float | str] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.hessian_approximation": "exact", "ipopt.tol": 1e-6,
                 "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 5, "ipopt.max_iter": 150,
                 "ipopt.mu_init": 1e-4, "ipopt.bound_push": 1e-6, "ipopt.bound_frac": 1e-6,

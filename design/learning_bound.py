@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -37,7 +37,10 @@ from servotune.kernel.model import PAPER_MODEL, FopdtModel
 from servotune.kernel.pidnn import PidnnController
 from servotune.kernel.plant import discretise
 from servotune.kernel.scenarios import Scenario
-from servotune.kernel.simulate import simulate_closed_loop
+from servotune.kernel.simulate import ClosedLoopResponse, simulate_closed_loop
+
+if TYPE_CHECKING:  # CasADi is imported where the NLP is built
+    import casadi as ca
 
 __all__ = ["BENCH_REPS", "CONTINUATION", "FREE", "REP_S", "TS", "LearningBoundNlp", "StartResult", "at_faces",
            "corner_plants", "exact_iae", "iae_floor", "last_repetition", "repeated_profile", "solve_from"]
@@ -51,9 +54,9 @@ FREE = (0, 1, 2, 4, 5, 6, 7, 8)  # w_yI = −w_rI
 # kinks of |e|; the last stage is close to the hard loop (IPOPT may stop there at its iteration
 # limit in a flat valley: the status says so, and every stage's answer is judged on the hard loop).
 CONTINUATION = ((1e-3, 1e-3), (1e-4, 3e-4), (1e-5, 1e-4), (1e-7, 1e-5))
-_IPOPT: dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
-                          "ipopt.acceptable_tol": 1e-5, "ipopt.max_iter": 600,
-                          "ipopt.hessian_approximation": "exact", "ipopt.mu_strategy": "adaptive", "expand": True}
+_IPOPT: dict[str, bool | int | float | str] = {
+    "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8, "ipopt.acceptable_tol": 1e-5,
+    "ipopt.max_iter": 600, "ipopt.hessian_approximation": "exact", "ipopt.mu_strategy": "adaptive", "expand": True}
 _N_FIRST = int(round(5.0 / TS))  # the 0 → 200 RPM step, before the repetition the IAE is taken over
 _N_REP = int(round(REP_S / TS))
 
@@ -96,7 +99,7 @@ def repeated_profile(reps: int) -> Scenario:
     return Scenario(f"profile-x{reps}", REP_S * reps, tuple(changes))
 
 
-def last_repetition(res: Any, plant: FopdtModel) -> tuple[float, float | None]:
+def last_repetition(res: ClosedLoopResponse, plant: FopdtModel) -> tuple[float, float | None]:
     """(IAE [V·s], worst settling ratio of its two steps) of the last 15 s repetition of ``res``.
 
     Parameters
@@ -173,8 +176,8 @@ class LearningBoundNlp:
     relative weights d, ``iae`` the smoothed IAE of the repetition as a function of the nine weights.
     """
 
-    solver: Any
-    iae: Any  # (w, eps, delta, plant) -> smoothed IAE of the repetition [V·s]
+    solver: ca.Function
+    iae: ca.Function  # (w, eps, delta, plant) -> smoothed IAE of the repetition [V·s]
     delay_samples: int
 
     @classmethod
@@ -202,7 +205,7 @@ class LearningBoundNlp:
         eps = ca.MX.sym("eps")
         delta = ca.MX.sym("delta")
         plant = ca.MX.sym("plant", 3)
-        parts: list[Any] = []
+        parts: list[ca.MX] = []
         for j in range(N_WEIGHTS):
             parts.append(-parts[2] if j == 3 else w0[j] + scale[j] * d[FREE.index(j)])
         w = ca.vertcat(*parts)

@@ -21,10 +21,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
 
 import numpy as np
 
+from servotune.kernel.contract import Symbolic
 from servotune.kernel.model import FopdtModel
 from servotune.kernel.pid import PidController
 from servotune.kernel.pidnn import PidnnController
@@ -210,7 +210,7 @@ def plant_response(model: FopdtModel, sample_time_s: float, omega_rad_s: np.ndar
     return np.polyval(num[::-1], q) / np.polyval(den[::-1], q)
 
 
-def pidnn_pid_terms(weights: Any, u_scale_v: float, y_scale_v: float) -> tuple:
+def pidnn_pid_terms(weights: Symbolic, u_scale_v: float, y_scale_v: float) -> tuple:
     """(p, i, d) of the PIDNN's small-signal feedback C = p + i/(1 − z⁻¹) + d·(1 − z⁻¹) from its
     nine weights (columns over candidates, or symbols): g·w_P·W_yP, g·w_I·W_yI, g·w_D·W_yD with
     g = −u_scale/y_scale (the module docstring)."""
@@ -218,7 +218,8 @@ def pidnn_pid_terms(weights: Any, u_scale_v: float, y_scale_v: float) -> tuple:
     return g * weights[6] * weights[1], g * weights[7] * weights[3], g * weights[8] * weights[5]
 
 
-def return_difference(p: Any, i: Any, d: Any, g_re: Any, g_im: Any, cos_w: Any, sin_w: Any) -> tuple:
+def return_difference(p: Symbolic, i: Symbolic, d: Symbolic, g_re: Symbolic, g_im: Symbolic, cos_w: Symbolic,
+                      sin_w: Symbolic) -> tuple:
     """Re and Im of 1 + C·G at one frequency, C = p + i/(1 − q) + d·(1 − q), q = e^{−jωTs}.
 
     Written with real arithmetic only, so that numpy arrays and CasADi symbols both take it.

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
-from typing import Any, cast
+from typing import TYPE_CHECKING, Generic, Self, TypeVar, cast
 
 from servotune.design.envelope import Envelope, box_corners, check_envelope
 from servotune.design.margins import margins_over
@@ -23,6 +23,11 @@ from servotune.design.search import SearchSettings
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import FopdtModel
+from servotune.kernel.pid import PidController
+
+if TYPE_CHECKING:  # imported where they are used (the builders)
+    from servotune.design.kuhn import PidGains
+    from servotune.kernel.pidnn import PidnnController
 
 __all__ = ["CONTROLLER_TYPES", "METHODS", "METHOD_NAMES", "PID_ENVELOPE_CANDIDATES", "PID_ENVELOPE_STAGES",
            "PID_ENVELOPE_STARTS", "DesignLoop", "DesignMethod", "Designed", "ImcOptions", "KuhnOptions",
@@ -205,7 +210,7 @@ class PidOptOptions:
         if self.model_set is not None:
             object.__setattr__(self, "model_set", tuple(self.model_set))
 
-    def mirrored(self) -> Any:
+    def mirrored(self) -> Self:
         """The options for the mirrored plant of a reverse-acting design: K's interval and the
         model set mirrored (the same class).
 
@@ -230,10 +235,13 @@ class PidnnOptOptions(PidOptOptions):
     """
 
     tracking_gain: float = 0.0
-    initial: Any = None
+    initial: PidnnController | None = None
 
 
-def _mirrored_set(options: Any) -> Any:
+_Set = TypeVar("_Set", bound=PidOptOptions)
+
+
+def _mirrored_set(options: _Set) -> _Set:
     """``options`` (with ``ci95`` and ``model_set``) for the mirrored plant: K's interval and the set mirrored."""
     from servotune.design.reverse_acting import mirrored_interval, mirrored_model
 
@@ -258,8 +266,11 @@ class Designed:
     extra: dict
 
 
+_O = TypeVar("_O", bound=MethodOptions)  # a method's options class
+
+
 @dataclass(frozen=True)
-class DesignMethod:
+class DesignMethod(Generic[_O]):
     """One design method of the registry.
 
     Attributes
@@ -282,8 +293,8 @@ class DesignMethod:
     kind: str
     structures: tuple[str, ...]
     reference: str
-    options_type: type
-    build: Callable[[FopdtModel, DesignLoop, Any, Progress], Designed]
+    options_type: type[_O]
+    build: Callable[[FopdtModel, DesignLoop, _O, Progress], Designed]
 
     def option_names(self) -> tuple[str, ...]:
         """The fields of ``options_type``.
@@ -303,7 +314,7 @@ _ANTI_WINDUP_NOTES = {
     "none": "no anti-windup: the linear PID, its integral unbounded (servotune.kernel.pid)"}
 
 
-def _pid_file(gains: Any, info: dict | None, loop: DesignLoop, form: str, paper_table1: bool = False) -> Designed:
+def _pid_file(gains: PidGains, info: dict | None, loop: DesignLoop, form: str, paper_table1: bool = False) -> Designed:
     extra: dict = {}
     if info is not None:
         extra["rule_parameters"] = info
@@ -317,8 +328,8 @@ def _pid_file(gains: Any, info: dict | None, loop: DesignLoop, form: str, paper_
     return Designed(ctrl, form, extra)
 
 
-def _kuhn_builder(fast: bool) -> Callable[[FopdtModel, DesignLoop, Any, Progress], Designed]:
-    def build(model: FopdtModel, loop: DesignLoop, options: Any, progress: Progress) -> Designed:
+def _kuhn_builder(fast: bool) -> Callable[[FopdtModel, DesignLoop, RuleOptions, Progress], Designed]:
+    def build(model: FopdtModel, loop: DesignLoop, options: RuleOptions, progress: Progress) -> Designed:
         from servotune.design import kuhn
 
         method = "kuhn-fast" if fast else "kuhn"
@@ -330,14 +341,14 @@ def _kuhn_builder(fast: bool) -> Callable[[FopdtModel, DesignLoop, Any, Progress
     return build
 
 
-def _build_kuhn_pi(model: FopdtModel, loop: DesignLoop, options: Any, progress: Progress) -> Designed:
+def _build_kuhn_pi(model: FopdtModel, loop: DesignLoop, options: NoOptions, progress: Progress) -> Designed:
     from servotune.design import kuhn
 
     return _pid_file(kuhn.kuhn_pi(model), None, loop, "parallel")
 
 
-def _rule_builder(method: str) -> Callable[[FopdtModel, DesignLoop, Any, Progress], Designed]:
-    def build(model: FopdtModel, loop: DesignLoop, options: Any, progress: Progress) -> Designed:
+def _rule_builder(method: str) -> Callable[[FopdtModel, DesignLoop, RuleOptions, Progress], Designed]:
+    def build(model: FopdtModel, loop: DesignLoop, options: RuleOptions, progress: Progress) -> Designed:
         from servotune.design import rules
 
         gains, info = rules.tune(model, method, options.controller or "pid", getattr(options, "lambda_s", None),
@@ -346,7 +357,7 @@ def _rule_builder(method: str) -> Callable[[FopdtModel, DesignLoop, Any, Progres
     return build
 
 
-def _build_pidnn(model: FopdtModel, loop: DesignLoop, options: Any, progress: Progress) -> Designed:
+def _build_pidnn(model: FopdtModel, loop: DesignLoop, options: NoOptions, progress: Progress) -> Designed:
     from servotune.design.kuhn import kuhn_pid
     from servotune.kernel.pidnn import PidnnController
 
@@ -416,7 +427,7 @@ def _rule_reference(method: str) -> str:
 
 
 def _registry() -> dict[str, DesignMethod]:
-    out = {
+    out: dict[str, DesignMethod] = {
         "kuhn": DesignMethod("kuhn", "pid", ("PID", "PI"), _KUHN + " (normal)", KuhnOptions, _kuhn_builder(False)),
         "kuhn-fast": DesignMethod(
             "kuhn-fast", "pid", ("PID", "PI"), _KUHN + " (fast)", RuleOptions, _kuhn_builder(True)
@@ -524,7 +535,7 @@ def _file(ctrl: Controller, method: str, model: FopdtModel, form: str, extra: di
 
     extra = {**extra, "scaling": kind_of(ctrl).scaling_note(ctrl)}
     if loop.anti_windup != "conditional" and kind_of(ctrl).name == "pid":
-        ctrl = replace(cast(Any, ctrl), anti_windup=loop.anti_windup)
+        ctrl = replace(cast(PidController, ctrl), anti_windup=loop.anti_windup)
         extra["anti_windup_note"] = _ANTI_WINDUP_NOTES[loop.anti_windup]
     extra["metrics"] = simulated_metrics(ctrl, model, u_min_v=loop.u_min_v, u_max_v=loop.u_max_v, load_v=loop.load_v)
     extra.update(robustness_summary(ctrl, model, Envelope.from_dict(extra["envelope"]) if "envelope" in extra

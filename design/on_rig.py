@@ -15,13 +15,15 @@ The CE110 is the identity: its files and figures are those of ``design_controlle
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TypeVar
 
 from servotune.design.envelope import envelope_in_rig_units
 from servotune.design.methods import DesignLoop, MethodOptions, Progress, design_controller_file
 from servotune.kernel.controller_file import controller_from_dict, controller_to_dict
 from servotune.kernel.model import FopdtModel
 from servotune.kernel.rig import CE110, Rig, controller_scaled, metrics_in_rig_units
+
+_C = TypeVar("_C")  # a controller class
 
 __all__ = ["controller_in_frame", "design_on_rig"]
 
@@ -76,7 +78,7 @@ def design_on_rig(model: FopdtModel, rig: Rig, method: str, loop: DesignLoop | N
     return data
 
 
-def controller_in_frame(controller: Any, rig: Rig) -> Any:
+def controller_in_frame(controller: _C, rig: Rig) -> _C:
     """A controller of a file in ``rig``'s units as the design frame's (gains times the scale).
 
     Parameters

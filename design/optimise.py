@@ -27,7 +27,6 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -197,7 +196,7 @@ PidOptimisation = Optimisation
 # Public entry points
 
 
-def _check_inputs(model: Any, sample_time_s: float, u_min_v: float, u_max_v: float) -> None:
+def _check_inputs(model: object, sample_time_s: float, u_min_v: float, u_max_v: float) -> None:
     if not isinstance(model, FopdtModel):
         raise InputError(f"expected an FopdtModel, got {type(model).__name__}")
     for name, value in (("sample_time_s", sample_time_s), ("u_min_v", u_min_v), ("u_max_v", u_max_v)):
