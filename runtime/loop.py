@@ -30,10 +30,10 @@ from __future__ import annotations
 
 import gc
 import math
-import os
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -45,6 +45,9 @@ from servotune.runtime.log import FLAG_SHUTDOWN, LogStream, trailer_lines
 from servotune.runtime.pacing import Clock, Pacer, Sample, make_pacer, run_clock
 from servotune.runtime.safety import EmergencyStop, SafetyGuard, SafetyLimits, StopRequest
 from servotune.runtime.timing import LateCycleError
+
+if TYPE_CHECKING:  # os is imported where the platform needs it (RealtimePriority)
+    import os
 
 # Bits of the log's ``flags`` column.
 FLAG_LATE = 1  # the cycle started late, or instants were missed before it

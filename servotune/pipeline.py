@@ -36,7 +36,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Literal, cast
 
 from servotune.design.envelope import (
     TRACKING_GAIN,
@@ -48,14 +48,15 @@ from servotune.design.envelope import (
     envelope_in_rig_units,
 )
 from servotune.design.margins import margins_over
-from servotune.design.methods import DesignLoop, PidnnOptOptions, PidOptOptions, design_controller_file
+from servotune.design.methods import DesignLoop, MethodOptions, PidnnOptOptions, PidOptOptions, design_controller_file
 from servotune.design.on_rig import controller_in_frame, design_on_rig
 from servotune.design.reproduce import SIMULINK_FILTER_N
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
-from servotune.kernel.jsonfile import json_safe
+from servotune.kernel.jsonfile import JsonObject, json_safe
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.model_file import write_model_file
+from servotune.kernel.pidnn import PidnnController
 from servotune.kernel.rig import Rig, metrics_in_rig_units
 from servotune.kernel.scenarios import DEFAULT_LOAD_V
 from servotune.plots.envelope import save_envelope_figure
@@ -541,7 +542,7 @@ def judge_designs(folder: Path, ctrls: Mapping[str, Controller], found: Identifi
             progress(text)
 
     rig, frame, loop = found.rig, found.frame, plan.loop
-    out: dict[str, Any] = {"trade_off": None}
+    out: JsonObject = {"trade_off": None}
     t1 = time.perf_counter()
     out["paper"] = paper_comparison(frame, ctrls["pidnn_opt"], options, rig)
     timing["paper_comparison_s"] = time.perf_counter() - t1
@@ -686,7 +687,7 @@ def design_all(found: Identified, plan: DesignPlan, options: PipelineOptions, fo
     from servotune.design.export_mat import write_mat
     from servotune.kernel.controller_file import controller_from_dict, write_controller_file
 
-    def design(key: str, method: str, design_options: Any, extra: Mapping = {}) -> None:
+    def design(key: str, method: str, design_options: MethodOptions | None, extra: Mapping = {}) -> None:
         t1 = time.perf_counter()
         data = {**design_on_rig(found.model, found.rig, method, plan.loop, design_options, progress=progress),
                 **extra}
@@ -710,7 +711,9 @@ def design_all(found: Identified, plan: DesignPlan, options: PipelineOptions, fo
         if progress is not None:
             progress(f"designing pidnn-opt robust over {uncertainty_label(options.spreads)}")
         # The nominal envelope design starts the robust one: it already holds the envelope's steps.
-        initial = controller_in_frame(controller_from_dict(designs["pidnn_opt"]), found.rig) if env else None
+        # (a PIDNN: the pidnn-opt design's file)
+        initial = cast(PidnnController, controller_in_frame(controller_from_dict(designs["pidnn_opt"]),
+                                                            found.rig)) if env else None
         design("pidnn_robust", "pidnn-opt",
                PidnnOptOptions(robust=True, model_set=plan.model_set, settings=options.search, envelope=env,
                                tracking_gain=TRACKING_GAIN if env else 0.0, initial=initial),
@@ -773,7 +776,8 @@ def frame_controllers(designs: Mapping[str, dict], rig: Rig, options: PipelineOp
     from servotune.kernel.controller_file import controller_from_dict
     from servotune.kernel.pid import PidController
 
-    ctrls = {key: controller_in_frame(controller_from_dict(data), rig) for key, data in designs.items()}
+    ctrls: dict[str, Controller] = {key: controller_in_frame(controller_from_dict(data), rig)
+                                    for key, data in designs.items()}
     ctrls["pid111"] = PidController(1.0, 1.0, 1.0, options.sample_time_s, rig.u_min, rig.u_max,
                                     derivative_filter_n=SIMULINK_FILTER_N)
     return ctrls
@@ -904,7 +908,7 @@ def robustness_in_rig_units(robustness: dict, rig: Rig) -> dict:
                                   for which in res} for key, res in robustness["controllers"].items()}}
 
 
-def _design_options(method: str, options: PipelineOptions, envelope: Envelope | None = None) -> Any:
+def _design_options(method: str, options: PipelineOptions, envelope: Envelope | None = None) -> MethodOptions | None:
     """The design options of ``method`` in the pipeline (its search budget and envelope for the optimised PIDNN)."""
     if method == "pidnn-opt":
         return PidnnOptOptions(settings=options.search, envelope=envelope,
@@ -1016,12 +1020,12 @@ def write_response_figures(folder: Path, runs: dict, model: FopdtModel, options:
     from servotune.plots.style import save_figure
 
     rig = Rig() if rig is None else rig
-    axes: dict[str, Any] = {"u_min_v": rig.u_min, "u_max_v": rig.u_max}
+    axes: JsonObject = {"u_min_v": rig.u_min, "u_max_v": rig.u_max}
     if rig.y_unit != "V":  # the frame's output drawn in the rig's unit
         per = rig.design_scale() / RPM_PER_VOLT
         axes.update(rpm_per_volt=rig.design_scale(), y_label=f"{rig.y_quantity} [{rig.y_unit}]",
                     u_label=f"u [{rig.u_unit}]")
-    out: dict[str, Any] = {}
+    out: JsonObject = {}
     for name in SCENARIOS:
         keys = [k for k in ("kuhn", "pid111", "pidnn_init", "pidnn_opt") if k != "pid111" or pid111_settles[name]]
         traces = []
@@ -1042,7 +1046,7 @@ def write_response_figures(folder: Path, runs: dict, model: FopdtModel, options:
             f"L {1000 * model.dead_time_s:.3g} ms (Ts {1000 * options.sample_time_s:g} ms, "
             f"u in [{rig.u_min:g}, {rig.u_max:g}] {rig.u_unit})"
         )
-        entry: dict[str, Any] = {"traces": [CONTROLLERS[k][0] for k in keys]}
+        entry: JsonObject = {"traces": [CONTROLLERS[k][0] for k in keys]}
         for kind, zoom in (("overview", OVERVIEW_S), ("zoom", ZOOM_S)):
             filename = f"response_{name}.png" if kind == "overview" else f"response_{name}_zoom.png"
             fig = response_figure(traces, segments, title=title + ("" if kind == "overview"
@@ -1076,7 +1080,7 @@ def robustness_check(ctrls: Mapping[str, Controller], model: FopdtModel, u_min_v
     from servotune.design.optimise import robust_model_set, verify
 
     grid = robust_model_set(model)
-    out: dict[str, Any] = {"models": [m.to_dict() for m in grid], "controllers": {}}
+    out: JsonObject = {"models": [m.to_dict() for m in grid], "controllers": {}}
     for key in [k for k in ("kuhn", "pidnn_opt", "pidnn_robust", "pid_robust") if k in ctrls]:
         check = verify(ctrls[key], grid, grid.index(model), u_min_v, u_max_v, load_v)
         out["controllers"][key] = {"nominal": check.nominal(), "worst": check.worst()}
@@ -1101,7 +1105,7 @@ def classical_methods(record: StepRecord, range_v: float) -> dict:
     from servotune.kernel.errors import InputError
     from servotune.sysid.identify import METHODS, identify
 
-    out: dict[str, Any] = {}
+    out: JsonObject = {}
     for method in METHODS:
         if method == "lsq":
             continue
@@ -1188,7 +1192,7 @@ def trade_off_designs(model: FopdtModel, ident: dict, ctrls: Mapping[str, Contro
 
     grid = robust_model_set(model)
     rows = []
-    margins: list[tuple[str, Any]] = [("0", "nominal"), *TRADE_OFF_MARGINS.items()]
+    margins: list[tuple[str, Literal["nominal"] | float | None]] = [("0", "nominal"), *TRADE_OFF_MARGINS.items()]
     for label, spread in margins:
         if spread == "nominal":
             ctrl = ctrls["pidnn_opt"]

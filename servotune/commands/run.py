@@ -12,13 +12,15 @@ import math
 import sys
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from servotune.commands.rig_options import add_rig_options, rig_from_args
 from servotune.kernel.rig import CE110, Rig, metrics_in_rig_units, rig_from_dict
 
 if TYPE_CHECKING:  # for annotations only: the command imports the runtime when it runs
-    from servotune.kernel.model import FopdtModel
+    from servotune.kernel.contract import Controller, RangedController
+    from servotune.kernel.model import FopdtModel, P2dModel
+    from servotune.kernel.motor import Ce110Motor
     from servotune.run_setup import RunSignals
     from servotune.runtime.backends import Backend
     from servotune.runtime.options import RigOptions
@@ -332,14 +334,14 @@ class RunPlan:
         own unit (a heater's ambient), else 0 (a tacho in converter volts runs from rest at 0 V).
     """
 
-    controller: Any
+    controller: RangedController
     data: dict
-    controller_run: Any
+    controller_run: Controller
     rig: Rig
     options: RigOptions
     model: FopdtModel | None
     model_source: str | None
-    plant: Any
+    plant: FopdtModel | P2dModel | Ce110Motor | None
     follow_model: FopdtModel | None
     signals: RunSignals
     offset_y: float = 0.0
@@ -531,8 +533,9 @@ def _backend(plan: RunPlan, args) -> tuple[Backend, bool]:
     if args.backend == "sim":
         # --noise is in RPM on the CE110's tacho, in the output's own unit on another rig.
         noise = {"noise_rpm": args.noise} if plan.rig.output_in_converter_volts else {"noise_y": args.noise}
-        return SimBackend(plan.plant, ts, load_v=plan.signals.load_v, seed=args.seed, offset_y=plan.offset_y,
-                          **noise), args.realtime
+        # plan.plant is None only without a model, which _check_backend_arguments refuses on the sim backend
+        return SimBackend(plan.plant, ts, load_v=plan.signals.load_v, seed=args.seed,  # type: ignore[arg-type]
+                          offset_y=plan.offset_y, **noise), args.realtime
     try:
         return plan.options.daq_backend(ts), True  # the card has no virtual time: its clock (or the PC) paces it
     except ValueError as exc:

@@ -8,11 +8,15 @@ import os
 import re
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 
 from servotune.kernel.errors import InputError
+
+JsonObject: TypeAlias = dict[str, Any]
+"""A JSON object as it is read or about to be written: its values are any JSON value (or numpy
+numbers before :func:`json_safe`), which the readers validate key by key."""
 
 # Model and controller files are a few kB; anything far larger is not one of ours, and reading it
 # whole (or /dev/zero) would exhaust memory before the parser could say so.
@@ -45,7 +49,7 @@ def temp_prefix(name: str, name_max: int = NAME_MAX_BYTES) -> str:
     return f".{cut}."
 
 
-def json_safe(obj: Any) -> Any:
+def json_safe(obj: object) -> Any:
     """A copy of ``obj`` that ``json.dumps(..., allow_nan=False)`` accepts.
 
     NaN/inf become None ("not defined" in every metric: json would otherwise write NaN, which is

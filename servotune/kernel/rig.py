@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, TypeVar
 
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.units import parse_unit
+
+_C = TypeVar("_C")  # a controller class (its rescaled copy has the same)
 
 __all__ = ["CE110", "QUANTITY_OF_UNIT", "Rig", "controller_scaled", "metrics_in_rig_units", "nice_step",
            "rig_from_dict"]
@@ -310,7 +312,7 @@ def with_step_from_model(rig: Rig, gain: float) -> Rig:
     return replace(rig, step_y=nice_step(abs(gain) * (rig.u_max - rig.u_min) / 10.0))
 
 
-def controller_scaled(controller: Any, factor: float) -> Any:
+def controller_scaled(controller: _C, factor: float) -> _C:
     """The same control law for an output measured in units ``factor`` times smaller.
 
     A controller acting on y' = y/factor acts on y as ``controller_scaled(c, 1/factor)`` does:
