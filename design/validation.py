@@ -33,11 +33,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any
 
 import numpy as np
 
 from servotune.design.metrics import segment_metrics
+from servotune.kernel.contract import RangedController
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
 from servotune.kernel.saturation import clip
@@ -144,7 +144,7 @@ class ValidationResult:
                 "warnings": list(self.warnings)}
 
 
-def validate_run(controller: Any, model: FopdtModel, t_s, r_v, u_v, y_v,
+def validate_run(controller: RangedController, model: FopdtModel, t_s, r_v, u_v, y_v,
                  u_limit_v: float | None = None, offset_v: float = 0.0,
                  p2d: P2dModel | None = None, y_per_v: float = 1.0, y_unit: str = "V",
                  u_unit: str = "V") -> ValidationResult:
@@ -238,7 +238,7 @@ def _checked_log(t_s, r_v, u_v, y_v, offset_v: float, ts: float):
     return t, r, u, y
 
 
-def _actuator_range(controller: Any, u_limit_v: float | None) -> tuple[float, float]:
+def _actuator_range(controller: RangedController, u_limit_v: float | None) -> tuple[float, float]:
     """The controller's actuator range, narrowed by the run's output clamp ±``u_limit_v``."""
     lo, hi = controller.u_min_v, controller.u_max_v
     if u_limit_v is not None:
@@ -361,7 +361,7 @@ def replay_response(plant: _PlantSpec, ts: float, u: np.ndarray, u_hold: float, 
     return y0 + _response(plant.sampled(ts), np.asarray(v, dtype=float))
 
 
-def _closed_loop(controller: Any, sp: _Sampled, r: np.ndarray, y0: float, u0: float, lo: float,
+def _closed_loop(controller: RangedController, sp: _Sampled, r: np.ndarray, y0: float, u0: float, lo: float,
                  hi: float) -> tuple[np.ndarray, np.ndarray]:
     """The controller on the sampled plant (any order), started settled at (u0, y0), in the order
     of ``servotune.kernel.simulate``: read y, step the controller, clip, advance the plant."""

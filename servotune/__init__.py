@@ -13,7 +13,8 @@ figures (``plots``) and the pipeline report. Importing ``servotune`` imports non
 """
 
 import importlib
-from typing import TYPE_CHECKING, Any
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from servotune import design, kernel, runtime, sysid
@@ -24,7 +25,7 @@ _LAYERS = ("kernel", "sysid", "design", "runtime")
 __all__ = ["__version__", "design", "kernel", "runtime", "sysid"]
 
 
-def __getattr__(name: str) -> Any:
+def __getattr__(name: str) -> ModuleType:
     # `import servotune; servotune.design` works without importing every layer up front.
     if name in _LAYERS:
         return importlib.import_module(f"{__name__}.{name}")

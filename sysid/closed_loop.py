@@ -53,10 +53,10 @@ from __future__ import annotations
 import collections
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
+from servotune.kernel.contract import RangedController
 from servotune.kernel.model import FopdtModel
 from servotune.kernel.plant import delayed_inputs, discretise, fopdt_next
 from servotune.kernel.simulate import run_single_loop
@@ -133,7 +133,7 @@ class ClosedLoopFit:
         return 100.0 * (1.0 - float(np.linalg.norm(self.residual_v)) / den) if den > 0 else float("nan")
 
 
-def simulate_loop(controller: Any, model: FopdtModel, r_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def simulate_loop(controller: RangedController, model: FopdtModel, r_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Noise-free closed loop of ``controller`` and ``model`` from rest over the set-point ``r_v``.
 
     Parameters
@@ -185,8 +185,8 @@ def sample_grid(t_s, sample_time_s: float) -> np.ndarray | None:
     return None if index[-1] == index.size - 1 else index
 
 
-def _loop(controller: Any, model: FopdtModel, r: np.ndarray, noise_v: np.ndarray | None, offset_v: float = 0.0,
-          grid: np.ndarray | None = None):
+def _loop(controller: RangedController, model: FopdtModel, r: np.ndarray, noise_v: np.ndarray | None,
+          offset_v: float = 0.0, grid: np.ndarray | None = None):
     """(measured output y + v, clipped command u) when the controller reads y + v; ``offset_v`` is a
     constant input offset (the Hammerstein stage: a dead band's intercept), added like a load.
 
@@ -204,8 +204,8 @@ def _loop(controller: Any, model: FopdtModel, r: np.ndarray, noise_v: np.ndarray
     return (y_out if noise_v is None else y_out + noise_v), u_out
 
 
-def _held_loop(controller: Any, model: FopdtModel, r: np.ndarray, noise_v: np.ndarray | None, grid: np.ndarray,
-               offset_v: float = 0.0):
+def _held_loop(controller: RangedController, model: FopdtModel, r: np.ndarray, noise_v: np.ndarray | None,
+               grid: np.ndarray, offset_v: float = 0.0):
     plant = discretise(model, controller.sample_time_s)
     d = plant.delay_samples
     a, b_new, b_old = plant.a, plant.b_new, plant.b_old
@@ -221,8 +221,8 @@ def _held_loop(controller: Any, model: FopdtModel, r: np.ndarray, noise_v: np.nd
     for k in range(rows[-1] + 1):
         if k == rows[i]:  # a recorded instant: the controller read y and stepped
             y_out[i] = y
-            u, state = controller.step(state, float(r[i]), y + noise[i])
-            u = min(max(float(u), lo), hi)
+            u_step, state = controller.step(state, float(r[i]), y + noise[i])
+            u = min(max(float(u_step), lo), hi)
             u_out[i] = u
             i += 1
         hist.append(u + offset_v)  # a missed instant holds the last command
@@ -257,7 +257,7 @@ def _jacobian(signals, theta: np.ndarray, lower: np.ndarray, upper: np.ndarray, 
     return np.column_stack(cols)
 
 
-def _covariances(controller: Any, model: FopdtModel, r: np.ndarray, jac: np.ndarray, residual: np.ndarray,
+def _covariances(controller: RangedController, model: FopdtModel, r: np.ndarray, jac: np.ndarray, residual: np.ndarray,
                  weights: tuple, noise_draws: int, seed: int, offset_v: float = 0.0,
                  grid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(closed-loop, Gauss) covariances of the weighted least-squares estimate; NaN if singular.
@@ -303,7 +303,7 @@ def _covariances(controller: Any, model: FopdtModel, r: np.ndarray, jac: np.ndar
     return inv @ meat @ inv, gauss
 
 
-def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel | None = None,
+def fit_closed_loop(t_s, r_v, y_v, controller: RangedController, u_v=None, start: FopdtModel | None = None,
                     noise_draws: int = 64, seed: int = 0, max_iter: int = 30,
                     use_input: bool = True, input_offset: str = "auto") -> ClosedLoopFit:
     """Identify K, T, L from a closed-loop log of a known controller (indirect output-error).
@@ -384,7 +384,7 @@ def fit_closed_loop(t_s, r_v, y_v, controller: Any, u_v=None, start: FopdtModel 
                          noise_draws, use_u, _offset(theta), offset_std, statistic)
 
 
-def _weighted(controller: Any, r: np.ndarray, y: np.ndarray, u_meas: np.ndarray | None, theta: np.ndarray,
+def _weighted(controller: RangedController, r: np.ndarray, y: np.ndarray, u_meas: np.ndarray | None, theta: np.ndarray,
               grid: np.ndarray | None):
     """(signals(θ), data, w_y, w_u): the weighted simulated and measured signals of the fit.
 

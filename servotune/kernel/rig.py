@@ -17,10 +17,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.units import parse_unit
+
+if TYPE_CHECKING:  # annotations only (the simulator imports the plants; a rig needs only the protocol)
+    from servotune.kernel.jsonfile import JsonObject
+    from servotune.kernel.simulate import ScenarioSignals
 
 _C = TypeVar("_C")  # a controller class (its rescaled copy has the same)
 
@@ -375,7 +379,7 @@ def metrics_in_rig_units(segments: list, rig: Rig) -> list:
         return segments
     out = []
     for seg in segments:
-        item: dict[str, Any] = {}
+        item: JsonObject = {}
         for key, value in seg.items():
             if key.endswith("_rpm"):
                 item[key[:-4] + "_y"] = rig.from_design_rpm(value)
@@ -393,7 +397,7 @@ class ScaledSignals:
     """A scenario (or measured schedule) with its set-point multiplied by ``factor``: the design
     frame's tacho volts into the rig's unit (``simulate_closed_loop`` reads it as a scenario)."""
 
-    scenario: Any
+    scenario: ScenarioSignals
     factor: float
 
     def time_s(self, sample_time_s: float):
