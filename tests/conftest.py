@@ -1,5 +1,7 @@
 """Shared fixtures: named standard plants, as python-control's tests name their systems."""
 
+import gc
+
 import pytest
 
 from servotune.kernel.model import PAPER_MODEL, FopdtModel
@@ -36,3 +38,16 @@ def _one_cli_parser():
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(servotune.cli, "build_parser", functools.lru_cache(maxsize=None)(servotune.cli.build_parser))
         yield
+
+
+@pytest.fixture(autouse=True)
+def _paced_runs_collect_only_the_tests_objects():
+    """A paced run makes a full garbage collection before its first cycle (``runtime.loop``'s
+    ``_PausedCollector``): in this process's heap, everything earlier tests left, each costs 0.1-0.5 s,
+    on about a hundred runs. What existed before the test is frozen out of the collector's sight
+    for the test (``gc.freeze`` moves it to the permanent generation; it is given back after), so a
+    run's collection walks only what the test made; the run still collects, freezes, disables and
+    unfreezes as on the rig."""
+    gc.freeze()
+    yield
+    gc.unfreeze()

@@ -8,6 +8,7 @@ hardware-timed cycles take a fraction of a second. What this cannot check: the r
 timing, the electrical side, the wiring.
 """
 
+import gc
 import math
 import sys
 
@@ -374,6 +375,11 @@ def test_no_stall_from_5_to_60_ms_loses_the_sample_clock_and_each_counts_its_mis
         stall_ms = whole_ms - offset_ms
         card, _ = fake_rig(stalls={100: stall_ms / 1000}, read_latency_s=latency_ms / 1000)
         backend = DaqBackend(DaqConfig(), clock=card.clock)
+        # A paced run makes a full collection before its first cycle (runtime.loop._PausedCollector);
+        # in the test process's heap that is most of each run's cost, 56 times, and on virtual time it
+        # changes nothing. Frozen first, the collection walks only what this run made; the run still
+        # collects, freezes and unfreezes as it does on the rig.
+        gc.freeze()
         result = run(kuhn_pidnn, backend, np.ones(300), LoopSettings(TS, realtime=True),
                      SafetyLimits(max_consecutive_late=None))
         assert result.ended == "completed", (stall_ms, result.reason)
