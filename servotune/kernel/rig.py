@@ -17,10 +17,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.units import parse_unit
+
+if TYPE_CHECKING:  # annotations only (the simulator imports the plants; a rig needs only the protocol)
+    from servotune.kernel.jsonfile import JsonObject
+    from servotune.kernel.simulate import ScenarioSignals
+
+_C = TypeVar("_C")  # a controller class (its rescaled copy has the same)
 
 __all__ = ["CE110", "QUANTITY_OF_UNIT", "Rig", "controller_scaled", "metrics_in_rig_units", "nice_step",
            "rig_from_dict"]
@@ -310,7 +316,7 @@ def with_step_from_model(rig: Rig, gain: float) -> Rig:
     return replace(rig, step_y=nice_step(abs(gain) * (rig.u_max - rig.u_min) / 10.0))
 
 
-def controller_scaled(controller: Any, factor: float) -> Any:
+def controller_scaled(controller: _C, factor: float) -> _C:
     """The same control law for an output measured in units ``factor`` times smaller.
 
     A controller acting on y' = y/factor acts on y as ``controller_scaled(c, 1/factor)`` does:
@@ -373,7 +379,7 @@ def metrics_in_rig_units(segments: list, rig: Rig) -> list:
         return segments
     out = []
     for seg in segments:
-        item: dict[str, Any] = {}
+        item: JsonObject = {}
         for key, value in seg.items():
             if key.endswith("_rpm"):
                 item[key[:-4] + "_y"] = rig.from_design_rpm(value)
@@ -391,7 +397,7 @@ class ScaledSignals:
     """A scenario (or measured schedule) with its set-point multiplied by ``factor``: the design
     frame's tacho volts into the rig's unit (``simulate_closed_loop`` reads it as a scenario)."""
 
-    scenario: Any
+    scenario: ScenarioSignals
     factor: float
 
     def time_s(self, sample_time_s: float):
