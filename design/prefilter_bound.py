@@ -160,6 +160,11 @@ def feedback_responses(gains: Sequence[float], models: Sequence[FopdtModel], n: 
     return ys[0], (ys[1] - ys[0]) / kp, us[0], (us[1] - us[0]) / kp
 
 
+def _gains(gains: Sequence[float]) -> tuple[float, float, float]:
+    kp, ki, kd = (float(v) for v in gains)
+    return kp, ki, kd
+
+
 def _toeplitz(g: np.ndarray) -> np.ndarray:
     """Lower-triangular convolution matrix: (G h)[k] = Σ_j g[k − j]·h[j]."""
     n = g.size
@@ -203,7 +208,7 @@ def prefilter_lp(gains: Sequence[float], models: Sequence[FopdtModel], requireme
     n = int(round(horizon_s / sample_time_s))
     y_i, g, u_i, g_u = feedback_responses(gains, models, n, sample_time_s)
     if not (np.all(np.isfinite(y_i)) and np.all(np.isfinite(g))) or np.max(np.abs(g[:, -n // 4:])) > 1e3:
-        return PrefilterBound(tuple(float(v) for v in gains), math.inf, ("unstable",), None)
+        return PrefilterBound(_gains(gains), math.inf, ("unstable",), None)
     m = n if path_length_s is None else min(n, max(1, int(round(path_length_s / sample_time_s))))
     k = np.arange(n)
     judged = (k * sample_time_s <= thin_after_s + 1e-9) | (k % thin_every == 0)
@@ -235,14 +240,14 @@ def prefilter_lp(gains: Sequence[float], models: Sequence[FopdtModel], requireme
     cost[-1] = 1.0
     res = linprog(cost, A_ub=a, b_ub=b, bounds=[(-1e4, 1e4)] * m + [(-1.0, None)], method="highs")
     if res.status == 2:  # only the hard command rows can make it infeasible
-        return PrefilterBound(tuple(float(v) for v in gains), math.inf, ("command limit",), None)
+        return PrefilterBound(_gains(gains), math.inf, ("command limit",), None)
     if res.status != 0:
         raise RuntimeError(f"the prefilter LP did not solve: {res.message}")
     slack_left = b - a @ res.x
     active = sorted({lab for lab, sl in zip(labels, slack_left, strict=True) if sl <= 1e-7})
     taps = np.zeros(n)
     taps[:m] = res.x[:-1]
-    return PrefilterBound(tuple(float(v) for v in gains), float(res.x[-1]), tuple(active), taps)
+    return PrefilterBound(_gains(gains), float(res.x[-1]), tuple(active), taps)
 
 
 def path_response(taps: np.ndarray, gains: Sequence[float], model: FopdtModel,
