@@ -534,11 +534,20 @@ def design_pidnn(model: FopdtModel, box: ModelBox, robust: bool, settings: Autot
     return ctrl, data
 
 
+# The envelope's feasible set is thin on the slow, long-delay plants (a K -20 %, T +20 %, L +30 %
+# corner of the paper's model ends at margin 1.03-1.06 from the default 4000 candidates and 4
+# starts, and at 0.971 from twice both): a design that misses its own targets is made once more
+# with a larger search before the verification sees it.
+PID_RETRY_SCALES = (1, 2)
+
+
 def design_pid(model: FopdtModel, box: ModelBox, robust: bool, settings: AutotuneSettings,
                progress: Progress = None) -> tuple:
     """The envelope designer (the default with ``settings.envelope``): the pipeline's recommended
     2-DOF PID (``pid-opt``: back-calculation, set-point weights and filter), over the envelope of
-    the design set; robust over ``box.models()``, else nominal on ``model``.
+    the design set; robust over ``box.models()``, else nominal on ``model``. A design whose exact
+    margin on its windows exceeds 1 (it misses its own targets) is made again with twice the
+    pre-search and starts (``PID_RETRY_SCALES``).
 
     Without ``settings.envelope`` it is :func:`design_pidnn` (the paper's scenarios are the
     network's design; the PID's search then has nothing beyond them to hold).
@@ -550,15 +559,32 @@ def design_pid(model: FopdtModel, box: ModelBox, robust: bool, settings: Autotun
     """
     if not settings.envelope:
         return design_pidnn(model, box, robust, settings, progress)
-    from servotune.design.methods import DesignLoop, PidOptOptions, design_controller_file
+    from servotune.design.methods import (
+        PID_ENVELOPE_CANDIDATES,
+        PID_ENVELOPE_STARTS,
+        DesignLoop,
+        PidOptOptions,
+        design_controller_file,
+    )
+    from servotune.design.search import SearchSettings
     from servotune.kernel.controller_file import controller_from_dict
 
     u = settings.u_limit_v
     models = box.models() if robust else [model]
     env = default_envelope(models, u)
-    options = PidOptOptions(robust=robust, model_set=tuple(models) if robust else None, envelope=env)
     loop = DesignLoop(sample_time_s=settings.sample_time_s, u_min_v=-u, u_max_v=u)
-    data = design_controller_file(model, "pid-opt", loop, options, progress=progress)
+    data: dict = {}
+    for scale in PID_RETRY_SCALES:
+        search = SearchSettings(candidates=scale * PID_ENVELOPE_CANDIDATES, starts=scale * PID_ENVELOPE_STARTS)
+        options = PidOptOptions(robust=robust, model_set=tuple(models) if robust else None, envelope=env,
+                                settings=search)
+        data = design_controller_file(model, "pid-opt", loop, options, progress=progress)
+        margin = data["optimisation"]["judgement"]["margin"]
+        if margin is not None and margin <= 1.0:
+            break
+        if progress is not None and scale != PID_RETRY_SCALES[-1]:
+            progress(f"the design misses its own envelope targets (margin {margin:.3g} > 1): again with "
+                     f"{PID_RETRY_SCALES[-1]} times the pre-search and starts")
     return controller_from_dict(data, "the autotune's design"), data
 
 
