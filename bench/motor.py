@@ -41,12 +41,15 @@ import time
 import numpy as np
 
 from servotune.autotune import AutotuneSettings, autotune
-from servotune.design.envelope import Envelope, default_envelope, envelope_steps, simulate_steps
+from servotune.design.envelope import Envelope, default_envelope, envelope_steps
 from servotune.design.metrics import response_metrics, segment_metrics
 from servotune.kernel.controller_file import controller_from_dict
+from servotune.kernel.model import RPM_PER_VOLT
 from servotune.kernel.motor import MotorPlant, random_motor, small_signal_fopdt
+from servotune.kernel.scenarios import Scenario
 from servotune.kernel.simulate import simulate_closed_loop, simulate_open_loop
 from servotune.runtime.backends import SimBackend
+from servotune.runtime.compensation import compensated_from_file
 from servotune.runtime.experiment import StaircaseExperiment
 from servotune.sysid.identify import identify
 from servotune.sysid.ripple import apparent_frequency_hz, record_ripple
@@ -54,6 +57,8 @@ from servotune.sysid.static_curve import fit_static_curve
 
 TS = 0.01
 NOISE_RPM = 0.5
+PRE_S = 6.0  # held before each envelope step: twelve time constants of the ripple canceller's adaptation
+SEGMENT_S = 4.0  # each step watched as long as the envelope check watches it
 
 
 def step(plant: MotorPlant, lo: float, hi: float, seed: int):
@@ -140,22 +145,40 @@ class TruthBackend(SimBackend):
         return super().read_y()
 
 
+def held_step(controller, motor, from_rpm: float, to_rpm: float) -> dict:
+    """One envelope step on the motor from the steady state before it, reached from rest as a run
+    reaches it: ``PRE_S`` at ``from_rpm`` (the ripple canceller, if any, adapts on the way), then
+    ``SEGMENT_S`` at ``to_rpm``. The overshoot and the steady-state error as the envelope check
+    defines them (``servotune.design.envelope``), on the true output; the true speed's oscillation
+    (half its peak-to-peak) over the last second before the step and of the segment [RPM]."""
+    scenario = Scenario("held step", PRE_S + SEGMENT_S, ((0.0, from_rpm), (PRE_S, to_rpm)))
+    res = simulate_closed_loop(controller, motor, scenario, u_min_v=controller.u_min_v, u_max_v=controller.u_max_v)
+    y = res.y_v * RPM_PER_VOLT
+    k = int(round(PRE_S / TS))
+    seg, second = y[k:], int(round(1.0 / TS))
+    direction = 1.0 if to_rpm > from_rpm else -1.0
+    tail = seg[-max(1, int(np.ceil(0.1 * seg.size))):]
+    return {"from": from_rpm, "to": to_rpm,
+            "os": max(0.0, float(np.max(direction * (seg - to_rpm)))) / abs(to_rpm - from_rpm) * 100.0,
+            "sse": abs(float(np.mean(tail)) - to_rpm), "osc_before": 0.5 * float(np.ptp(y[k - second:k])),
+            "osc_after": 0.5 * float(np.ptp(seg[-second:]))}
+
+
 def true_envelope(controller, data: dict, motor) -> dict:
-    """The controller on the motor over every step of its design's envelope, from the steady state
-    before each step: the worst true overshoot and its step, the worst steady-state error excess."""
+    """The controller on the motor over every step of its design's envelope (:func:`held_step`):
+    the worst true overshoot and its step, the worst steady-state error excess."""
     env = Envelope.from_dict(data["envelope"]) if "envelope" in data else default_envelope(
         [small_signal_fopdt(motor)], -controller.u_min_v)
-    pairs = [(s.from_rpm, s.to_rpm) for s in envelope_steps(env)]
-    rows = simulate_steps(controller, small_signal_fopdt(motor), pairs, plant=motor)
-    worst = max(rows, key=lambda r: r.overshoot_percent)
-    large = [r for r in rows if abs(r.to_rpm - r.from_rpm) >= 50.0]
-    speed = max(abs(worst.from_rpm), abs(worst.to_rpm))
-    return {"os": worst.overshoot_percent, "step": (worst.from_rpm, worst.to_rpm), "steps": len(rows),
-            "os_50": max(r.overshoot_percent for r in large),
+    rows = [held_step(controller, motor, s.from_rpm, s.to_rpm) for s in envelope_steps(env)]
+    worst = max(rows, key=lambda r: r["os"])
+    large = [r for r in rows if abs(r["to"] - r["from"]) >= 50.0]
+    return {"os": worst["os"], "step": (worst["from"], worst["to"]), "steps": len(rows),
+            "os_50": max(r["os"] for r in large),
             # Where the ripple (p per revolution) folds to a low frequency, the loop follows it.
-            "alias_hz": (apparent_frequency_hz(speed, motor.ripple_pulses_per_rev, TS) if motor.ripple_fraction
-                         else None),
-            "sse": max(abs(r.steady_state_error_rpm) - 0.01 * abs(r.to_rpm) for r in rows)}
+            "alias_hz": (apparent_frequency_hz(worst["to"], motor.ripple_pulses_per_rev, TS)
+                         if motor.ripple_fraction else None),
+            "osc": max(worst["osc_before"], worst["osc_after"]),
+            "sse": max(r["sse"] - 0.01 * abs(r["to"]) for r in rows)}
 
 
 def autotune_motor(seed: int, setpoint_rpm: float = 200.0) -> dict:
@@ -176,7 +199,9 @@ def autotune_motor(seed: int, setpoint_rpm: float = 200.0) -> dict:
     if result.final_index is None:
         return row
     final = result.iterations[result.final_index - 1]
-    controller = controller_from_dict(result.final_data)
+    # As `servotune run` loads the file: with its compensation (the ripple canceller, if any).
+    controller = compensated_from_file(controller_from_dict(result.final_data), result.final_data)
+    cancelled = "ripple" in (result.final_data.get("compensation") or {})
     predicted = final.design.predicted
     # The run the autotune judged, on the true output it had (the backend kept it).
     t, r, _, u = final.signals
@@ -189,12 +214,15 @@ def autotune_motor(seed: int, setpoint_rpm: float = 200.0) -> dict:
     sim_steps = [m for m in response_metrics(sim, profile, small_signal_fopdt(motor), -10.0, 10.0)
                  if m.kind == "setpoint"]
     env = true_envelope(controller, result.final_data, motor)
+    # The same design without the canceller: what the folded ripple does to it (the baseline).
+    plain = true_envelope(controller.inner, result.final_data, motor) if cancelled else env
     env_predicted = predicted.get("structure_envelope", predicted.get("envelope", {})).get("overshoot_percent")
     row.update(final=final.index, true_os=max(m.overshoot_percent or 0.0 for m in sim_steps),
                predicted_os=predicted["predicted_overshoot_percent"],
                run_true_os=max(m.overshoot_percent or 0.0 for m in run_steps), measured_os=final.overshoot_percent,
                env_os=env["os"], env_step=env["step"], env_steps=env["steps"], env_predicted=env_predicted,
-               env_os_50=env["os_50"], alias_hz=env["alias_hz"],
+               env_os_50=env["os_50"], alias_hz=env["alias_hz"], osc=env["osc"], cancelled=cancelled,
+               plain_os=plain["os"], plain_step=plain["step"], plain_osc=plain["osc"], plain_alias_hz=plain["alias_hz"],
                sse=max(env["sse"], max(abs(m.steady_state_error_rpm or 0.0) - 0.01 * abs(m.to_rpm) for m in sim_steps)),
                structure=result.step_identification.get("structure") is not None, k=final.fit_model.gain,
                k_true=motor.moving_gain)
@@ -209,11 +237,18 @@ def print_autotune(row: dict) -> None:
         print(f"motor {row['seed']:2d}: controller written n ({row['stopped']}); {row['took_s']:.0f} s", flush=True)
         return
     a, b = row["env_step"]
-    print(f"motor {row['seed']:2d}: controller written y (run {row['final']} of {row['runs']}); profile true "
+    pa, pb = row["plain_step"]
+
+    def hz(x: float | None) -> str:
+        return "-" if x is None else format(x, ".1f")
+
+    print(f"motor {row['seed']:2d}: controller written y (run {row['final']} of {row['runs']}); ripple cancelled "
+          f"{'y' if row['cancelled'] else 'n'}; profile true "
           f"{row['true_os']:.2f} % predicted {row['predicted_os']:.2f} % | envelope ({row['env_steps']} steps) true "
           f"{row['env_os']:.2f} % predicted {row['env_predicted']:.2f} %, worst step {a:g} -> {b:g} RPM (ripple "
-          f"folded to {'-' if row['alias_hz'] is None else format(row['alias_hz'], '.1f')} Hz there; worst of the "
-          f"steps >= 50 RPM {row['env_os_50']:.2f} %) | "
+          f"folded to {hz(row['alias_hz'])} Hz there, true speed oscillating +-{row['osc']:.2f} RPM; worst of the "
+          f"steps >= 50 RPM {row['env_os_50']:.2f} %) | without the canceller: {row['plain_os']:.2f} %, "
+          f"{pa:g} -> {pb:g} RPM ({hz(row['plain_alias_hz'])} Hz, +-{row['plain_osc']:.2f} RPM) | "
           f"the judged run: true {row['run_true_os']:.2f} % measured {row['measured_os']:.2f} % | sse excess "
           f"{row['sse']:+.2f} RPM | P2D {'y' if row['structure'] else 'n'} | K {row['k']:.4f} ({row['k_true']:.4f}) | "
           f"{'pass' if row['ok'] else 'FAIL'} | {row['took_s']:.0f} s", flush=True)

@@ -15,7 +15,9 @@ compensates only part of the band (a margin against over-compensating a band tha
 :class:`CompensatedController` wraps any controller on the step contract: the inner controller
 computes v (its own clamp and anti-windup act on v), the compensation maps it to u, and u is
 clipped to the range. It is stored in the controller file as the object ``compensation`` and
-applied by ``servotune run`` and ``servotune simulate`` (:func:`compensated_from_file`).
+applied by ``servotune run`` and ``servotune simulate`` (:func:`compensated_from_file`). That
+object may also hold ``ripple`` (:mod:`servotune.runtime.ripple_canceller`: the tacho's commutator
+ripple cancelled on the measurement), with or without the dead-band keys.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from servotune.kernel.errors import InputError
+from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller
 
 COMPENSATION_KEYS = ("offset_v", "dead_band_v", "smooth_v", "fraction")
 
@@ -199,8 +202,17 @@ def compensated_from_file(controller: Any, data: dict, where: str = "controller"
     Returns
     -------
     controller
-        ``controller`` itself when the file has no ``compensation``.
+        ``controller`` itself when the file has no ``compensation``; with a ``ripple`` object,
+        wrapped first in its :class:`~servotune.runtime.ripple_canceller.RippleCancelledController`.
     """
-    if data.get("compensation") is None:
+    comp = data.get("compensation")
+    if comp is None:
         return controller
-    return CompensatedController(controller, DeadBandCompensation.from_dict(data["compensation"], where))
+    if isinstance(comp, dict) and "ripple" in comp:
+        # The ripple is cancelled on the measurement, inside the dead-band compensation: the
+        # canceller's model then sees the linearised command v (servotune.runtime.ripple_canceller).
+        controller = RippleCancelledController(controller, RippleCanceller.from_dict(comp["ripple"], where))
+        comp = {k: v for k, v in comp.items() if k != "ripple"}
+        if not comp:
+            return controller
+    return CompensatedController(controller, DeadBandCompensation.from_dict(comp, where))

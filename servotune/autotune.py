@@ -79,10 +79,15 @@ from servotune.design.envelope import (
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
 from servotune.runtime.experiment import StaircaseExperiment, StepExperiment
+from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller
 from servotune.sysid.p2d import fit_p2d, second_lag_report
+from servotune.sysid.ripple import record_ripple
 
 AUTOTUNE_SCHEMA = "servotune.autotune/1"
 PARAMETERS = ("K", "T", "L")
+# The ripple canceller's adaptation time constant [s]: about ten periods of a ripple folded to
+# 5 Hz, short enough to learn the ripple on the way up to a speed where it folds to near 0 Hz.
+RIPPLE_ADAPT_S = 0.5
 Progress = Callable[[str], None] | None
 
 
@@ -572,7 +577,8 @@ def _profile_overshoots(controller: Any, plants: Sequence[Any], fopdt: Sequence[
     scenario = settings.profile()
     u = settings.u_limit_v
     responses = []
-    if all(isinstance(p, FopdtModel) for p in plants):
+    if all(isinstance(p, FopdtModel) for p in plants) and not isinstance(controller, RippleCancelledController):
+        # (A ripple canceller steps in floats: its loops run one plant at a time, below.)
         resp = simulate_closed_loop(controller, list(plants), scenario, u_min_v=-u, u_max_v=u)
         y, uu = np.atleast_2d(resp.y_v), np.atleast_2d(resp.u_v)
         responses = [(resp.t_s, resp.r_v, y[i], uu[i]) for i in range(len(plants))]
@@ -689,7 +695,7 @@ def _interrupt_signal(exc: KeyboardInterrupt) -> int:
 
 
 def _design(designer: Designer, model: FopdtModel, box: ModelBox, robust: bool, settings: AutotuneSettings,
-            progress: Progress, stage: str, structure: P2dModel | None = None) -> Design:
+            progress: Progress, stage: str, structure: P2dModel | None = None, ripple: dict | None = None) -> Design:
     import signal
 
     from servotune.interrupts import Terminated, received_signal
@@ -697,6 +703,7 @@ def _design(designer: Designer, model: FopdtModel, box: ModelBox, robust: bool, 
     t0 = time.perf_counter()
     try:
         ctrl, data = designer(model, box, robust, settings, progress)
+        ctrl, data = ripple_cancelled(ctrl, data, model, ripple or {})
         predicted = predicted_metrics(ctrl, box, settings, structure)
     except KeyboardInterrupt:
         raise
@@ -954,12 +961,19 @@ class StepModel:
         the FOPDT folds into T and L): the verification and the prediction use it as well.
     second_lag : dict
         :func:`servotune.sysid.p2d.second_lag_report` of that test (empty if not run).
+    ripple : dict
+        The tacho's commutator ripple on the record's held levels
+        (:func:`servotune.sysid.ripple.record_ripple`): ``pulses_per_rev`` (None unless named),
+        ``ripple_fraction`` and the ``tacho_filter_s`` the canceller models (the structure
+        model's second lag, else 0). With ``pulses_per_rev``, every design runs with the ripple
+        cancelled (:func:`ripple_cancelled`).
     """
 
     identification: Any
     plan: StepPlan
     structure: P2dModel | None = None
     second_lag: dict = field(default_factory=dict)
+    ripple: dict = field(default_factory=dict)
 
     @property
     def model(self) -> FopdtModel:
@@ -968,7 +982,8 @@ class StepModel:
     def to_dict(self) -> dict:
         return {**self.identification.to_dict(), "step_experiment": dict(self.plan.__dict__),
                 "second_lag": dict(self.second_lag),
-                "structure": None if self.structure is None else self.structure.to_dict()}
+                "structure": None if self.structure is None else self.structure.to_dict(),
+                "ripple": dict(self.ripple)}
 
 
 @dataclass(frozen=True)
@@ -1138,7 +1153,48 @@ def identify_step(result: Any, plan: StepPlan, settings: AutotuneSettings) -> St
         fit = fit_p2d(t[keep], u[keep], y[keep], ident.model, lag_max_s)
     ssr = float(ident.residuals["rms_v"]) ** 2 * int(keep.sum())
     report = second_lag_report(int(keep.sum()), ssr, settings.sample_time_s, fit)
-    return StepModel(ident, plan, fit.model if report["significant"] else None, report)
+    structure = fit.model if report["significant"] else None
+    return StepModel(ident, plan, structure, report, _step_ripple(t[keep], u[keep], y[keep], structure))
+
+
+def _step_ripple(t, u, y, structure: P2dModel | None) -> dict:
+    """The ripple of the step experiment's held levels, as :class:`StepModel` keeps it."""
+    try:
+        report = record_ripple(t, u, y)
+    except ValueError:
+        return {}
+    # A tacho filter is the second lag the P2D test finds (the armature's is far below a sample).
+    tau = 0.0 if structure is None else float(min(structure.lag2_s, 0.2))
+    return {"pulses_per_rev": report.pulses_per_rev, "ripple_fraction": report.ripple_fraction,
+            "tacho_filter_s": tau}
+
+
+def ripple_cancelled(controller: Any, data: dict, model: FopdtModel, ripple: dict) -> tuple[Any, dict]:
+    """``controller`` with the tacho's ripple cancelled, and its file object, when ``ripple`` names
+    the pulses per revolution (else both unchanged).
+
+    Parameters
+    ----------
+    controller : step-contract controller
+    data : dict
+        Its controller-file object.
+    model : FopdtModel
+        The design model: what the canceller's LMS takes its error against.
+    ripple : dict
+        :attr:`StepModel.ripple`.
+
+    Returns
+    -------
+    (controller, data)
+        Wrapped in :class:`servotune.runtime.ripple_canceller.RippleCancelledController`, the
+        file with ``compensation.ripple`` (``servotune run`` and ``simulate`` apply it).
+    """
+    if not ripple.get("pulses_per_rev"):
+        return controller, data
+    canceller = RippleCanceller(int(ripple["pulses_per_rev"]), model, adapt_s=RIPPLE_ADAPT_S,
+                                tacho_filter_s=float(ripple.get("tacho_filter_s", 0.0)))
+    comp = {**(data.get("compensation") or {}), "ripple": canceller.to_dict()}
+    return RippleCancelledController(controller, canceller), {**data, "compensation": comp}
 
 
 def fit_profile(settings: AutotuneSettings, step: StepModel) -> AutotuneSettings:
@@ -1190,7 +1246,7 @@ def first_design(designer: Designer, step: StepModel, settings: AutotuneSettings
     say("robust design over " + ", ".join(f"{p} [{lo:.4g}, {hi:.4g}]" for p, (lo, hi) in box.intervals.items())
         + ("" if step.structure is None else f"; verified on the P2D too (T2 {step.structure.lag2_s:.3g} s)"))
     try:  # nothing is driven while a design runs: an interrupt ends the tuning with what was done
-        design = _design(designer, step.model, box, True, settings, progress, "robust", step.structure)
+        design = _design(designer, step.model, box, True, settings, progress, "robust", step.structure, step.ripple)
     except KeyboardInterrupt as exc:
         return Tuning(box, None, stopped="interrupted during the first design", signum=_interrupt_signal(exc))
     stopped = "" if design.predicted["ok"] else "the first design failed its verification in simulation"
@@ -1221,7 +1277,11 @@ def reidentify(signals: tuple, design: Design, settings: AutotuneSettings) -> Cl
     t0 = time.perf_counter()
     try:
         t, r, y, u = signals
-        fit = fit_closed_loop(t, r, y, design.controller, u_v=u, start=design.model,
+        # The fit simulates the loop without the tacho's ripple: a ripple canceller there has
+        # nothing to cancel, and the controller it wraps is the loop's (and steps many models at once).
+        known = design.controller.inner if isinstance(design.controller, RippleCancelledController) \
+            else design.controller
+        fit = fit_closed_loop(t, r, y, known, u_v=u, start=design.model,
                               noise_draws=settings.closed_loop_noise_draws)
         ci = {k: (float(lo), float(hi)) for k, (lo, hi) in fit.ci95.items()}
         ci = _structure_widened(ci, fit.model, fit.residual_v, signals[1], settings.sample_time_s)
@@ -1474,11 +1534,12 @@ def redesign(designer: Designer, tuning: Tuning, box: ModelBox, step: StepModel,
         With the new design as ``current``; stopped if it fails its verification or is interrupted.
     """
     try:
-        candidate = _design(designer, box.centre, box, False, settings, progress, "nominal", step.structure)
+        candidate = _design(designer, box.centre, box, False, settings, progress, "nominal", step.structure,
+                            step.ripple)
         if not candidate.predicted["ok"]:
             say("the nominal redesign fails its verification on the narrowed set: robust design over it")
             robust = _design(designer, box.centre, box, True, settings, progress, "robust (nominal not verified)",
-                             step.structure)
+                             step.structure, step.ripple)
             candidate = replace(robust, time_s=robust.time_s + candidate.time_s)
     except KeyboardInterrupt as exc:
         return replace(tuning, box=box, signum=_interrupt_signal(exc), stopped=f"interrupted during redesign {number}")
@@ -1600,6 +1661,9 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
     m = step.model
     say(f"identified K {m.gain:.4g}, T {m.time_constant_s:.4g} s, L {m.dead_time_s:.4g} s"
         + ("" if step.structure is None else f"; a second lag T2 {step.structure.lag2_s:.3g} s is significant"))
+    if step.ripple.get("pulses_per_rev"):
+        say(f"tacho ripple at {step.ripple['pulses_per_rev']} pulses per revolution "
+            f"({100 * (step.ripple['ripple_fraction'] or 0.0):.2g} %): every design runs with it cancelled")
     settings = fit_profile(settings, step)
     if settings.profile_top_rpm is not None:
         say(f"the profile's middle set-point is {settings.profile_top_rpm:g} RPM: what the model set holds")

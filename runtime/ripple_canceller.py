@@ -1,0 +1,211 @@
+"""Commutator-ripple cancelling in the loop: an LMS on the shaft angle's harmonics (numpy only).
+
+A DC tacho's ripple is a function of the shaft angle θ: y = g·ω·(1 + a·sin(p·θ + φ)) through
+the tacho's filter. Sampled at fs it folds to |p·n/60 − m·fs|, which at some speeds is a few
+hertz, inside the loop's band: the loop then follows the folded ripple and the true speed
+oscillates (``bench/motor.py`` prints it). No fixed filter removes it, because the folded
+frequency sweeps 0..fs/2 as the speed changes; but the angle is known to the controller, up to a
+constant, as the integral of the measured speed. This is Widrow's adaptive noise cancelling with a
+synthesised reference (Widrow et al., Proc. IEEE 63(12), 1975): the ripple at each sample is
+
+    r̂ = Im(W · y · H(p·ω) · exp(j·p·θ̂)),
+
+the speed y times the tacho filter's response H at the ripple's own frequency times the angle's
+harmonic, with one complex weight W (the ripple fraction and its phase) adapted by a normalised
+LMS. The reference is computed at the sampling instants, so it folds exactly as the ripple does.
+The controller is given y − r̂.
+
+Two choices keep the adaptation out of the loop's way:
+
+- **The LMS error is not the loop's output.** In closed loop the measured speed holds the loop's
+  own answer to the ripple; an LMS on it is biased by the loop's sensitivity (whose phase passes
+  90° inside the band, where the LMS then diverges). The canceller runs the controller file's
+  FOPDT on the controller's command and adapts on the measurement minus that prediction: what
+  the loop did is in both and cancels, the ripple is left.
+- **On first differences.** What the FOPDT misses (a dead band, a K error) is slow; differencing
+  removes it, and with it a ripple folded to near 0 Hz, which is indistinguishable from a speed
+  error there: at such speeds the weight is held (it is not learnt from a DC error).
+
+The angle θ̂ is the integral of the measured speed plus τ·ω (the tacho filter's lag undone), τ
+the tacho filter of ``tacho_filter_s``. |W| is kept below ``max_fraction`` (a guard: a weight that
+runs away would inject a sinusoid into the loop).
+"""
+
+from __future__ import annotations
+
+import cmath
+import functools
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+from servotune.kernel.contract import RangedController
+from servotune.kernel.errors import InputError
+from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
+from servotune.kernel.plant import FopdtPlant
+
+RIPPLE_KEYS = ("pulses_per_rev", "adapt_s", "tacho_filter_s", "max_fraction", "rpm_per_volt", "model")
+# The LMS's normalising power never falls below this share of y² (plus a floor at 0.1 V): at a
+# ripple folded to near 0 Hz the differenced reference vanishes, and the weight must then hold.
+POWER_FLOOR = 1e-3
+
+
+@dataclass(frozen=True)
+class RippleCanceller:
+    """The ripple model and its adaptation.
+
+    Parameters
+    ----------
+    pulses_per_rev : int
+        p, ripple periods per revolution (``servotune.sysid.ripple.record_ripple`` names it).
+    model : FopdtModel
+        The plant the LMS's error is taken against (the controller file's model).
+    adapt_s : float
+        Time constant of the weight's adaptation [s].
+    tacho_filter_s : float
+        The tacho's first-order filter τ [s] (0: none modelled).
+    max_fraction : float
+        Largest |W|, the ripple fraction cancelled at most.
+    rpm_per_volt : float
+        Tacho scale [RPM per V] (the angle is the integral of the speed).
+    """
+
+    pulses_per_rev: int
+    model: FopdtModel
+    adapt_s: float = 1.0
+    tacho_filter_s: float = 0.0
+    max_fraction: float = 0.05
+    rpm_per_volt: float = RPM_PER_VOLT
+
+    def __post_init__(self) -> None:
+        p = self.pulses_per_rev
+        if isinstance(p, bool) or not isinstance(p, int) or not 1 <= p <= 64:
+            raise ValueError(f"ripple pulses_per_rev must be a whole number in [1, 64], got {p!r}")
+        if not isinstance(self.model, FopdtModel):
+            raise ValueError("ripple model must be an FOPDT (K, T, L)")
+        for name, lo, hi in (("adapt_s", 0.05, 600.0), ("tacho_filter_s", 0.0, 1.0), ("max_fraction", 0.0, 0.5),
+                             ("rpm_per_volt", 1e-3, 1e6)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+                raise ValueError(f"ripple {name} must be a number in [{lo:g}, {hi:g}], got {v!r}")
+
+    def to_dict(self) -> dict:
+        """The ``ripple`` object of a controller file's ``compensation``."""
+        return {"pulses_per_rev": self.pulses_per_rev, "adapt_s": self.adapt_s, "tacho_filter_s": self.tacho_filter_s,
+                "max_fraction": self.max_fraction, "rpm_per_volt": self.rpm_per_volt, "model": self.model.to_dict()}
+
+    @classmethod
+    def from_dict(cls, data: Any, where: str = "controller") -> RippleCanceller:
+        """Read a ``ripple`` object (``InputError`` naming ``where`` when invalid).
+
+        Parameters
+        ----------
+        data : object
+            The JSON value.
+        where : str
+            The file named in errors.
+
+        Returns
+        -------
+        RippleCanceller
+        """
+        if not isinstance(data, dict) or not {"pulses_per_rev", "model"} <= set(data):
+            raise InputError(f"{where}: 'compensation.ripple' must be an object with pulses_per_rev and model")
+        unknown = sorted(set(data) - set(RIPPLE_KEYS))
+        if unknown:
+            raise InputError(f"{where}: 'compensation.ripple' has unknown key(s) {', '.join(unknown)}")
+        try:
+            model = FopdtModel.from_dict(data["model"])
+            p = data["pulses_per_rev"]
+            if isinstance(p, float) and p.is_integer():
+                p = int(p)
+            return cls(p, model, **{k: data[k] for k in RIPPLE_KEYS[1:-1] if k in data})
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:
+            raise InputError(f"{where}: 'compensation.ripple': {exc}") from None
+
+
+class RippleState(NamedTuple):
+    """The inner controller's state, the angle and the speed (ripple cancelled) at the last sample, the weight,
+    the model's state and the last differences."""
+
+    inner: Any
+    angle_rad: float
+    last_y_v: float
+    weight: complex
+    model: Any
+    last_error_v: float
+    last_reference: complex
+    power: float
+
+
+@dataclass(frozen=True)
+class RippleCancelledController:
+    """A controller on the step contract that reads the measurement with its ripple cancelled.
+
+    Parameters
+    ----------
+    inner : RangedController
+        Any controller with ``initial_state``, ``step``, ``sample_time_s``, ``u_min_v``, ``u_max_v``.
+    canceller : RippleCanceller
+    """
+
+    inner: RangedController
+    canceller: RippleCanceller
+
+    @property
+    def sample_time_s(self) -> float:
+        return self.inner.sample_time_s
+
+    @property
+    def u_min_v(self) -> float:
+        return self.inner.u_min_v
+
+    @property
+    def u_max_v(self) -> float:
+        return self.inner.u_max_v
+
+    @functools.cached_property
+    def _plant(self) -> FopdtPlant:
+        return FopdtPlant(self.canceller.model, self.sample_time_s)
+
+    def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> RippleState:
+        """The inner controller's bumpless state; the weight 0, the model settled at ``u``."""
+        return RippleState(self.inner.initial_state(r, y, u), 0.0, float(y), 0j,
+                           self._plant.initial_state(float(u)), 0.0, 0j, 0.0)
+
+    def reference(self, y_v: float, angle_rad: float) -> complex:
+        """y·H(p·ω)·exp(j·p·θ): the regressor whose imaginary part, times W, is the ripple [V]."""
+        c = self.canceller
+        p = c.pulses_per_rev
+        w = y_v * c.rpm_per_volt * (2.0 * math.pi / 60.0)  # rad/s
+        h = 1.0 / complex(1.0, p * w * c.tacho_filter_s)  # signed: backwards, the harmonic turns the other way
+        return y_v * h * cmath.exp(1j * p * (angle_rad + c.tacho_filter_s * w))
+
+    def step(self, state: RippleState, r: Any, y: Any) -> tuple[float, RippleState]:
+        """Cancel, step the inner controller on y − r̂, adapt W, advance the model and the angle."""
+        c = self.canceller
+        ts = self.sample_time_s
+        y = float(y)
+        # The angle at this instant: the trapezoidal integral of the speed with its ripple
+        # cancelled (the sampled ripple is folded to a low frequency, and integrated raw it would
+        # swing the angle's phase by p·a·n/f_folded), predicted with the last speed, then corrected.
+        scale = 0.5 * ts * c.rpm_per_volt * (2.0 * math.pi / 60.0)
+        angle = state.angle_rad + 2.0 * scale * state.last_y_v
+        ripple = (state.weight * self.reference(y, angle)).imag
+        angle = math.fmod(state.angle_rad + scale * (state.last_y_v + y - ripple), 2.0 * math.pi)  # p is whole
+        ref = self.reference(y, angle)
+        ripple = (state.weight * ref).imag
+        u, inner = self.inner.step(state.inner, r, y - ripple)
+        u = min(max(float(u), self.inner.u_min_v), self.inner.u_max_v)
+        plant = self._plant
+        error = y - plant.output_v(state.model)  # the ripple, plus what the FOPDT misses (slow)
+        d_ref = ref - state.last_reference
+        d_err = (error - state.last_error_v) - (state.weight * d_ref).imag
+        mu = 2.0 * ts / c.adapt_s
+        power = state.power + mu * (abs(d_ref) ** 2 - state.power)
+        floor = POWER_FLOOR * (y * y + 0.01)
+        # Im(W·z) = Re(W)·Im(z) + Im(W)·Re(z): the gradient of ½·d_err² in (Re W, Im W).
+        weight = state.weight + mu * d_err * complex(d_ref.imag, d_ref.real) / (power + floor)
+        if abs(weight) > c.max_fraction:
+            weight *= c.max_fraction / abs(weight)
+        return u, RippleState(inner, angle, y - ripple, weight, plant.step(state.model, u), error, ref, power)
