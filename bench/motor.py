@@ -37,16 +37,15 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
-from servotune.autotune import AutotuneSettings, autotune
+from servotune.autotune import AutotuneSettings, autotune, held_steps
 from servotune.design.envelope import Envelope, default_envelope, envelope_steps
 from servotune.design.metrics import response_metrics, segment_metrics
-from servotune.kernel.controller_file import controller_from_dict
-from servotune.kernel.model import RPM_PER_VOLT
+from servotune.kernel.controller_file import controller_from_dict, write_controller_file
 from servotune.kernel.motor import MotorPlant, random_motor, small_signal_fopdt
-from servotune.kernel.scenarios import Scenario
 from servotune.kernel.simulate import simulate_closed_loop, simulate_open_loop
 from servotune.runtime.backends import SimBackend
 from servotune.runtime.compensation import compensated_from_file
@@ -57,8 +56,6 @@ from servotune.sysid.static_curve import fit_static_curve
 
 TS = 0.01
 NOISE_RPM = 0.5
-PRE_S = 6.0  # held before each envelope step: twelve time constants of the ripple canceller's adaptation
-SEGMENT_S = 4.0  # each step watched as long as the envelope check watches it
 
 
 def step(plant: MotorPlant, lo: float, hi: float, seed: int):
@@ -74,6 +71,7 @@ def main() -> int:
     parser.add_argument("--autotune", type=int, default=0, metavar="M", help="also autotune the first M motors")
     parser.add_argument("--setpoint", type=float, default=200.0, metavar="RPM", help="the autotune's set-point")
     parser.add_argument("--first", type=int, default=1, metavar="SEED", help="the first motor --autotune tunes")
+    parser.add_argument("--save", metavar="DIR", help="write each final controller file to DIR/motorN.json")
     args = parser.parse_args()
     stairs = StaircaseExperiment()
     u_s = stairs.input_v()
@@ -125,7 +123,7 @@ def main() -> int:
               "the profile and on every envelope step, |predicted - true| <= 1.5 points, sse <= 1 % + 2 RPM")
     rows = []
     for seed in range(args.first, args.first + args.autotune):
-        rows.append(autotune_motor(seed, args.setpoint))
+        rows.append(autotune_motor(seed, args.setpoint, args.save))
         print_autotune(rows[-1])
     if rows:
         print(f"controllers written: {sum(r['written'] for r in rows)} of {len(rows)}; every target met: "
@@ -145,31 +143,13 @@ class TruthBackend(SimBackend):
         return super().read_y()
 
 
-def held_step(controller, motor, from_rpm: float, to_rpm: float) -> dict:
-    """One envelope step on the motor from the steady state before it, reached from rest as a run
-    reaches it: ``PRE_S`` at ``from_rpm`` (the ripple canceller, if any, adapts on the way), then
-    ``SEGMENT_S`` at ``to_rpm``. The overshoot and the steady-state error as the envelope check
-    defines them (``servotune.design.envelope``), on the true output; the true speed's oscillation
-    (half its peak-to-peak) over the last second before the step and of the segment [RPM]."""
-    scenario = Scenario("held step", PRE_S + SEGMENT_S, ((0.0, from_rpm), (PRE_S, to_rpm)))
-    res = simulate_closed_loop(controller, motor, scenario, u_min_v=controller.u_min_v, u_max_v=controller.u_max_v)
-    y = res.y_v * RPM_PER_VOLT
-    k = int(round(PRE_S / TS))
-    seg, second = y[k:], int(round(1.0 / TS))
-    direction = 1.0 if to_rpm > from_rpm else -1.0
-    tail = seg[-max(1, int(np.ceil(0.1 * seg.size))):]
-    return {"from": from_rpm, "to": to_rpm,
-            "os": max(0.0, float(np.max(direction * (seg - to_rpm)))) / abs(to_rpm - from_rpm) * 100.0,
-            "sse": abs(float(np.mean(tail)) - to_rpm), "osc_before": 0.5 * float(np.ptp(y[k - second:k])),
-            "osc_after": 0.5 * float(np.ptp(seg[-second:]))}
-
-
 def true_envelope(controller, data: dict, motor) -> dict:
-    """The controller on the motor over every step of its design's envelope (:func:`held_step`):
-    the worst true overshoot and its step, the worst steady-state error excess."""
+    """The controller on the motor over every step of its design's envelope, each from the steady
+    state before it reached from rest (``servotune.autotune.held_steps``): the worst true
+    overshoot and its step, the worst steady-state error excess."""
     env = Envelope.from_dict(data["envelope"]) if "envelope" in data else default_envelope(
         [small_signal_fopdt(motor)], -controller.u_min_v)
-    rows = [held_step(controller, motor, s.from_rpm, s.to_rpm) for s in envelope_steps(env)]
+    rows = held_steps(controller, motor, [(s.from_rpm, s.to_rpm) for s in envelope_steps(env)])
     worst = max(rows, key=lambda r: r["os"])
     large = [r for r in rows if abs(r["to"] - r["from"]) >= 50.0]
     return {"os": worst["os"], "step": (worst["from"], worst["to"]), "steps": len(rows),
@@ -181,7 +161,7 @@ def true_envelope(controller, data: dict, motor) -> dict:
             "sse": max(r["sse"] - 0.01 * abs(r["to"]) for r in rows)}
 
 
-def autotune_motor(seed: int, setpoint_rpm: float = 200.0) -> dict:
+def autotune_motor(seed: int, setpoint_rpm: float = 200.0, save: str | None = None) -> dict:
     """Autotune random motor ``seed`` as ``servotune autotune`` does (envelope designs); judge it on the truth."""
     motor = random_motor(seed)
     settings = AutotuneSettings(setpoint_rpm=setpoint_rpm, envelope=True)
@@ -199,6 +179,9 @@ def autotune_motor(seed: int, setpoint_rpm: float = 200.0) -> dict:
     if result.final_index is None:
         return row
     final = result.iterations[result.final_index - 1]
+    if save:
+        Path(save).mkdir(parents=True, exist_ok=True)
+        write_controller_file(Path(save) / f"motor{seed}.json", result.final_data)
     # As `servotune run` loads the file: with its compensation (the ripple canceller, if any).
     controller = compensated_from_file(controller_from_dict(result.final_data), result.final_data)
     cancelled = "ripple" in (result.final_data.get("compensation") or {})
@@ -216,7 +199,10 @@ def autotune_motor(seed: int, setpoint_rpm: float = 200.0) -> dict:
     env = true_envelope(controller, result.final_data, motor)
     # The same design without the canceller: what the folded ripple does to it (the baseline).
     plain = true_envelope(controller.inner, result.final_data, motor) if cancelled else env
-    env_predicted = predicted.get("structure_envelope", predicted.get("envelope", {})).get("overshoot_percent")
+    # The autotune's envelope prediction: on the identified plant with its ripple when it named one,
+    # else on the structure model, else on the box's centre.
+    env_predicted = predicted.get("ripple_envelope", predicted.get("structure_envelope", predicted.get(
+        "envelope", {}))).get("overshoot_percent")
     row.update(final=final.index, true_os=max(m.overshoot_percent or 0.0 for m in sim_steps),
                predicted_os=predicted["predicted_overshoot_percent"],
                run_true_os=max(m.overshoot_percent or 0.0 for m in run_steps), measured_os=final.overshoot_percent,

@@ -45,9 +45,31 @@ from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.plant import FopdtPlant
 
 RIPPLE_KEYS = ("pulses_per_rev", "adapt_s", "tacho_filter_s", "max_fraction", "rpm_per_volt", "model")
-# The LMS's normalising power never falls below this share of y² (plus a floor at 0.1 V): at a
-# ripple folded to near 0 Hz the differenced reference vanishes, and the weight must then hold.
-POWER_FLOOR = 1e-3
+# The RLS's covariance at the start and at most [1/V²]: W's prior spread, a ripple fraction of
+# about 1/(y·√P_MAX) at y volts of speed; the data of a few samples outweigh it.
+P_MAX = 100.0
+# The share of y² below which the differenced reference's power counts as telling little: a
+# ripple folded below about 2 Hz (4·sin²(π·f·Ts) = 0.02).
+POWER_FLOOR = 0.02
+# The estimate fades out where the ripple folds below about FADE_HZ (see _fade), and P grows back
+# to P_MAX within RELEARN_S there.
+FADE_HZ = 0.5
+RELEARN_S = 0.5
+
+
+def _fade(advance_rad: float, sample_time_s: float) -> float:
+    """s/(s + s₀), s = 4·sin²(Δ/2) of the harmonic's advance Δ over a sample, s₀ the same at FADE_HZ.
+
+    At a speed where the ripple folds to exactly 0 Hz it is a constant in the samples: no
+    canceller can tell its phase, and a loop given a fixed estimate there has an equilibrium that
+    is unstable for half of the phases (the true speed moves by the estimate's error, the shaft's
+    phase slips with it, the error grows; it settles where the estimate and the ripple agree with
+    the phase mirrored, which then doubles the ripple once the speed moves on). Faded out, the
+    loop settles where the folded ripple crosses zero, and the angle stays the shaft's.
+    """
+    s = 4.0 * math.sin(0.5 * advance_rad) ** 2
+    s0 = 4.0 * math.sin(math.pi * FADE_HZ * sample_time_s) ** 2
+    return s / (s + s0)
 
 
 @dataclass(frozen=True)
@@ -135,7 +157,7 @@ class RippleState(NamedTuple):
     model: Any
     last_error_v: float
     last_reference: complex
-    power: float
+    p: tuple  # the RLS covariance (P00, P01, P11) [1/V²]
 
 
 @dataclass(frozen=True)
@@ -171,7 +193,7 @@ class RippleCancelledController:
     def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> RippleState:
         """The inner controller's bumpless state; the weight 0, the model settled at ``u``."""
         return RippleState(self.inner.initial_state(r, y, u), 0.0, float(y), 0j,
-                           self._plant.initial_state(float(u)), 0.0, 0j, 0.0)
+                           self._plant.initial_state(float(u)), 0.0, 0j, (P_MAX, 0.0, P_MAX))
 
     def reference(self, y_v: float, angle_rad: float) -> complex:
         """y·H(p·ω)·exp(j·p·θ): the regressor whose imaginary part, times W, is the ripple [V]."""
@@ -191,21 +213,42 @@ class RippleCancelledController:
         # swing the angle's phase by p·a·n/f_folded), predicted with the last speed, then corrected.
         scale = 0.5 * ts * c.rpm_per_volt * (2.0 * math.pi / 60.0)
         angle = state.angle_rad + 2.0 * scale * state.last_y_v
-        ripple = (state.weight * self.reference(y, angle)).imag
-        angle = math.fmod(state.angle_rad + scale * (state.last_y_v + y - ripple), 2.0 * math.pi)  # p is whole
+        fade = _fade(c.pulses_per_rev * (angle - state.angle_rad), ts)
+        ripple = (state.weight * self.reference(y, angle)).imag * fade
+        angle = state.angle_rad + scale * (state.last_y_v + y - ripple)
+        fade = _fade(c.pulses_per_rev * (angle - state.angle_rad), ts)
+        angle = math.fmod(angle, 2.0 * math.pi)  # p is whole
         ref = self.reference(y, angle)
-        ripple = (state.weight * ref).imag
+        ripple = (state.weight * ref).imag * fade
         u, inner = self.inner.step(state.inner, r, y - ripple)
         u = min(max(float(u), self.inner.u_min_v), self.inner.u_max_v)
         plant = self._plant
         error = y - plant.output_v(state.model)  # the ripple, plus what the FOPDT misses (slow)
         d_ref = ref - state.last_reference
         d_err = (error - state.last_error_v) - (state.weight * d_ref).imag
-        mu = 2.0 * ts / c.adapt_s
-        power = state.power + mu * (abs(d_ref) ** 2 - state.power)
-        floor = POWER_FLOOR * (y * y + 0.01)
-        # Im(W·z) = Re(W)·Im(z) + Im(W)·Re(z): the gradient of ½·d_err² in (Re W, Im W).
-        weight = state.weight + mu * d_err * complex(d_ref.imag, d_ref.real) / (power + floor)
+        # Recursive least squares on (Re W, Im W), forgetting over adapt_s: Im(W·Δz) is
+        # Re(W)·Im(Δz) + Im(W)·Re(Δz). It learns W within a few samples of the first informative
+        # ones (on the way up from rest), where an LMS would take adapt_s. It forgets in
+        # proportion to how much the sample tells (|Δz|² against a floor of POWER_FLOOR·y²): where
+        # the ripple folds to near 0 Hz Δz vanishes, and W and P hold instead of P winding up
+        # until the sensor noise alone moves W.
+        f0, f1 = d_ref.imag, d_ref.real
+        told = f0 * f0 + f1 * f1
+        lam = 1.0 - ts / c.adapt_s * told / (told + POWER_FLOOR * (y * y + 0.01))
+        p00, p01, p11 = state.p
+        g0, g1 = p00 * f0 + p01 * f1, p01 * f0 + p11 * f1
+        den = lam + f0 * g0 + f1 * g1
+        k0, k1 = g0 / den, g1 / den
+        weight = state.weight + complex(k0 * d_err, k1 * d_err)
+        p00, p01, p11 = (p00 - k0 * g0) / lam, (p01 - k0 * g1) / lam, (p11 - k1 * g1) / lam
+        # Where the ripple folds to near 0 Hz the shaft's phase against the angle is not seen, and
+        # it slips (the loop locks the folded ripple's zero crossing): W is then uncertain, P grows
+        # back towards P_MAX within RELEARN_S, and W is learnt again when the fold moves away.
+        grow = (1.0 - fade) * P_MAX * ts / RELEARN_S
+        p00, p11 = p00 + grow, p11 + grow
+        trace = p00 + p11
+        if trace > 2.0 * P_MAX:
+            p00, p01, p11 = (v * 2.0 * P_MAX / trace for v in (p00, p01, p11))
         if abs(weight) > c.max_fraction:
             weight *= c.max_fraction / abs(weight)
-        return u, RippleState(inner, angle, y - ripple, weight, plant.step(state.model, u), error, ref, power)
+        return u, RippleState(inner, angle, y - ripple, weight, plant.step(state.model, u), error, ref, (p00, p01, p11))

@@ -81,7 +81,7 @@ from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
 from servotune.runtime.experiment import StaircaseExperiment, StepExperiment
 from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller
 from servotune.sysid.p2d import fit_p2d, second_lag_report
-from servotune.sysid.ripple import record_ripple
+from servotune.sysid.ripple import record_ripple, ripple_filter_s
 
 AUTOTUNE_SCHEMA = "servotune.autotune/1"
 PARAMETERS = ("K", "T", "L")
@@ -591,7 +591,7 @@ def _profile_overshoots(controller: Any, plants: Sequence[Any], fopdt: Sequence[
 
 
 def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings,
-                      structure: P2dModel | None = None) -> dict:
+                      structure: P2dModel | None = None, ripple: dict | None = None) -> dict:
     """Simulate the profile on every model of ``box``; the worst overshoot [%] and settling ratio.
 
     ``ok`` (the design is *verified*) holds the robust design's contract on the run's profile:
@@ -651,12 +651,22 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
         # The whole envelope on the box's centre at the nominal targets: what the written
         # controller promises beyond the run's own profile (reported; the profile decides ok).
         env = default_envelope(models, settings.u_limit_v)
-        check = check_envelope(controller, box.centre, env)
+        # (A ripple canceller is inert on the ripple-free FOPDT it takes its error against, the
+        # centre: tests/runtime/test_ripple_canceller.py. The check steps every step at once in
+        # arrays, which the canceller's float recursion does not take, so it runs without it.)
+        inner = controller.inner if isinstance(controller, RippleCancelledController) else controller
+        check = check_envelope(inner, box.centre, env)
         out["envelope"] = {"ok": check.ok, **check.worst()}
         if structure is not None:
             # On the structure model the envelope is required too: nothing else sees that plant.
             out["structure_envelope"] = structure_envelope(controller, box.centre, structure, env)
             ok = ok and out["structure_envelope"]["overshoot_percent"] <= settings.structure_overshoot_percent
+        if ripple and ripple.get("pulses_per_rev"):
+            # With the tacho's ripple named, the envelope on the identified plant with that ripple
+            # (reported: what is left of the ripple in the true speed is the canceller's doing).
+            centre = box.centre if structure is None else FopdtModel(
+                box.centre.gain, structure.lag1_s, structure.dead_time_s + structure.lag2_s)
+            out["ripple_envelope"] = ripple_envelope(controller, centre, ripple, env)
     out["ok"] = bool(ok)
     return out
 
@@ -687,6 +697,78 @@ def structure_envelope(controller: Any, model: FopdtModel, structure: Any, env: 
             "misses": sum(not r.ok for r in rows), "steps": len(rows)}
 
 
+HELD_PRE_S = 6.0  # held before each step of held_steps: twelve of the ripple canceller's RIPPLE_ADAPT_S
+
+
+def held_steps(controller: Any, plant: Any, steps: Sequence[tuple[float, float]], pre_s: float = HELD_PRE_S,
+               segment_s: float = 4.0) -> list[dict]:
+    """Each (from, to) step [RPM] from the steady state before it, reached from rest as a run reaches it.
+
+    The loop starts at rest, holds ``from`` for ``pre_s`` (a ripple canceller adapts on the way
+    there; on a plant with ripple a start settled at ``from`` with a fresh canceller is no steady
+    state), then ``to`` for ``segment_s``. The overshoot and steady-state error as
+    ``servotune.design.envelope`` defines them, on the plant's true output (a motor's noise- and
+    ripple-free tacho).
+
+    Parameters
+    ----------
+    controller : step-contract controller
+    plant : FopdtModel, P2dModel, Ce110Motor or Plant
+    steps : sequence of (float, float)
+        (from_rpm, to_rpm) pairs.
+    pre_s, segment_s : float
+        The hold before the step and the watch after it [s].
+
+    Returns
+    -------
+    list of dict
+        Per step: ``from``, ``to`` [RPM], ``os`` [% of the step], ``sse`` (|mean of the last 10 %
+        − to| [RPM]), ``osc_before`` and ``osc_after`` (half the true speed's peak-to-peak over
+        the last second before the step and of the segment [RPM]).
+    """
+    from servotune.kernel.scenarios import Scenario
+    from servotune.kernel.simulate import simulate_closed_loop
+
+    ts = controller.sample_time_s
+    k, second = int(round(pre_s / ts)), int(round(1.0 / ts))
+    out = []
+    for a, b in steps:
+        scenario = Scenario("held step", pre_s + segment_s, ((0.0, a), (pre_s, b)))
+        res = simulate_closed_loop(controller, plant, scenario, u_min_v=controller.u_min_v,
+                                   u_max_v=controller.u_max_v)
+        y = np.asarray(res.y_v) * RPM_PER_VOLT
+        seg = y[k:]
+        tail = seg[-max(1, int(math.ceil(0.1 * seg.size))):]
+        direction = 1.0 if b > a else -1.0
+        out.append({"from": a, "to": b, "os": max(0.0, float(np.max(direction * (seg - b)))) / abs(b - a) * 100.0,
+                    "sse": abs(float(np.mean(tail)) - b), "osc_before": 0.5 * float(np.ptp(y[max(0, k - second):k])),
+                    "osc_after": 0.5 * float(np.ptp(seg[-second:]))})
+    return out
+
+
+def ripple_envelope(controller: Any, model: FopdtModel, ripple: dict, env: Any) -> dict:
+    """The envelope's steps (:func:`held_steps`) on the identified plant with the identified ripple.
+
+    The plant is :func:`servotune.kernel.motor.motor_with_ripple` of ``model`` and ``ripple``
+    (:attr:`StepModel.ripple`): what the autotune knows of the tacho, so that its prediction holds
+    the part of the ripple a canceller leaves (or, without one, what the loop makes of it).
+
+    Returns
+    -------
+    dict
+        ``overshoot_percent`` (worst), ``worst_step`` [from_rpm, to_rpm], ``sse_rpm`` (largest)
+        and ``steps``.
+    """
+    from servotune.kernel.motor import motor_with_ripple
+
+    plant = motor_with_ripple(model, int(ripple["pulses_per_rev"]), float(ripple.get("source_fraction") or 0.0),
+                              float(ripple.get("tacho_filter_s", 0.0)))
+    rows = held_steps(controller, plant, [(s.from_rpm, s.to_rpm) for s in envelope_steps(env)])
+    worst = max(rows, key=lambda r: r["os"])
+    return {"overshoot_percent": worst["os"], "worst_step": [worst["from"], worst["to"]],
+            "sse_rpm": max(r["sse"] for r in rows), "steps": len(rows)}
+
+
 def _interrupt_signal(exc: KeyboardInterrupt) -> int:
     """The signal behind a KeyboardInterrupt: SIGTERM, SIGHUP, SIGQUIT (``servotune.interrupts``) or SIGINT."""
     from servotune.interrupts import interrupt_signal
@@ -704,7 +786,7 @@ def _design(designer: Designer, model: FopdtModel, box: ModelBox, robust: bool, 
     try:
         ctrl, data = designer(model, box, robust, settings, progress)
         ctrl, data = ripple_cancelled(ctrl, data, model, ripple or {})
-        predicted = predicted_metrics(ctrl, box, settings, structure)
+        predicted = predicted_metrics(ctrl, box, settings, structure, ripple)
     except KeyboardInterrupt:
         raise
     except Exception as exc:
@@ -1163,10 +1245,20 @@ def _step_ripple(t, u, y, structure: P2dModel | None) -> dict:
         report = record_ripple(t, u, y)
     except ValueError:
         return {}
-    # A tacho filter is the second lag the P2D test finds (the armature's is far below a sample).
-    tau = 0.0 if structure is None else float(min(structure.lag2_s, 0.2))
-    return {"pulses_per_rev": report.pulses_per_rev, "ripple_fraction": report.ripple_fraction,
-            "tacho_filter_s": tau}
+    # The canceller needs the tacho filter τ (its phase and gain at the ripple's frequency): the
+    # second lag the P2D test finds, else what the ripple's fraction at the levels' speeds says.
+    pulses = report.pulses_per_rev
+    if not pulses:
+        return {"pulses_per_rev": None, "ripple_fraction": report.ripple_fraction, "tacho_filter_s": 0.0}
+    tau, fraction = ripple_filter_s(report, pulses)
+    if structure is not None:
+        tau = float(min(structure.lag2_s, 0.1))
+        fraction = float(np.median([r["amplitude_v"] / abs(r["y_v"]) * math.hypot(1.0, pulses * r["y_v"] * tau
+                                    * RPM_PER_VOLT * 2.0 * math.pi / 60.0)
+                                    for r in report.levels if r["significant"] and abs(r["y_v"]) > 0.0]))
+    # ripple_fraction: as the tacho's filter passes it at the levels; source_fraction: before it.
+    return {"pulses_per_rev": pulses, "ripple_fraction": report.ripple_fraction, "tacho_filter_s": tau,
+            "source_fraction": fraction}
 
 
 def ripple_cancelled(controller: Any, data: dict, model: FopdtModel, ripple: dict) -> tuple[Any, dict]:

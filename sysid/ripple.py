@@ -244,6 +244,43 @@ def record_ripple(t_s, u_v, y_v) -> RippleReport:
     return RippleReport(math.sqrt(noise_ss / dof), math.sqrt(raw_ss / dof), fraction, pulses, tuple(rows))
 
 
+def ripple_filter_s(report: RippleReport, pulses_per_rev: int, filter_max_s: float = 0.1) -> tuple[float, float]:
+    """The tacho filter τ that explains how the ripple's fraction falls with speed across the levels.
+
+    A first-order filter passes the ripple at p·ω with gain 1/√(1 + (p·ω·τ)²), so the fraction
+    a_i = A_i/|y_i| of the levels is a·|H(p·ω_i)|: the τ (on a grid of 0.1 ms) and a of least
+    squares. Two levels of different speed suffice (the autotune's step experiment has them).
+
+    Parameters
+    ----------
+    report : RippleReport
+        :func:`record_ripple` of the record.
+    pulses_per_rev : int
+        p.
+    filter_max_s : float
+        Largest τ considered [s].
+
+    Returns
+    -------
+    (float, float)
+        τ [s] and the ripple fraction a before the filter; (0, the median fraction) with fewer
+        than two levels of significant ripple at different speeds, (0, 0) with none.
+    """
+    rows = [r for r in report.levels if r["significant"] and abs(r["y_v"]) > 0.0]
+    speeds = np.array([abs(r["y_v"]) * RPM_PER_VOLT * 2.0 * math.pi / 60.0 for r in rows])  # rad/s
+    fractions = np.array([r["amplitude_v"] / abs(r["y_v"]) for r in rows])
+    if len(rows) < 2 or np.ptp(speeds) < 0.2 * float(speeds.max()):
+        return 0.0, float(np.median(fractions)) if rows else 0.0
+    best, best_a, best_ssr = 0.0, 0.0, math.inf
+    for tau in np.arange(0.0, filter_max_s + 1e-12, 1e-4):
+        h = 1.0 / np.sqrt(1.0 + (pulses_per_rev * speeds * tau) ** 2)
+        a = float(h @ fractions / (h @ h))
+        ssr = float(np.sum((fractions - a * h) ** 2))
+        if ssr < best_ssr:
+            best, best_a, best_ssr = float(tau), a, ssr
+    return best, best_a
+
+
 def residual_ripple(t_s, u_v, residual_v) -> dict | None:
     """:func:`record_ripple` of a fit's residual, as a report entry (None without a long held level).
 

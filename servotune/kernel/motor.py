@@ -40,7 +40,7 @@ from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
 from servotune.kernel.plant import expm
 
 __all__ = ["DEFAULT_MOTOR", "MOTOR_KIND", "Ce110Motor", "MotorPlant", "MotorState", "motor_for",
-           "random_motor", "small_signal_fopdt", "small_signal_p2d"]
+           "motor_with_ripple", "random_motor", "small_signal_fopdt", "small_signal_p2d"]
 
 MOTOR_KIND = "ce110-motor"
 # The tacho: 1 V per 200 RPM, as volts per rad/s.
@@ -346,6 +346,35 @@ def random_motor(seed: int) -> Ce110Motor:
         DEFAULT_MOTOR, coulomb_friction_v=coulomb, static_friction_v=coulomb * float(rng.uniform(1.0, 1.3)),
         drive_offset_v=float(rng.uniform(-0.05, 0.05)), tacho_filter_s=float(rng.uniform(0.0, 0.03)),
         ripple_fraction=float(rng.uniform(0.0, 0.02)), ripple_pulses_per_rev=int(rng.integers(8, 17)))
+
+
+def motor_with_ripple(model: FopdtModel, pulses_per_rev: int, ripple_fraction: float,
+                      tacho_filter_s: float = 0.0) -> Ce110Motor:
+    """A frictionless motor whose small-signal FOPDT is ``model``, with this tacho filter and ripple.
+
+    What an identification knows of a servo whose tacho ripples (``servotune.sysid.ripple``): K,
+    T, L, the pulses per revolution, the ripple's fraction before the filter and the filter. The
+    filter and the armature lag are taken out of L into their own lags (L is at least their sum).
+
+    Parameters
+    ----------
+    model : FopdtModel
+        K, T [s], L [s] while moving.
+    pulses_per_rev : int
+    ripple_fraction : float
+        a, in [0, 1).
+    tacho_filter_s : float
+        τ [s].
+
+    Returns
+    -------
+    Ce110Motor
+        Converters, drive and friction of the defaults but no friction and no offset.
+    """
+    base = motor_for(model.gain, model.time_constant_s, tacho_filter_s=float(tacho_filter_s),
+                     ripple_fraction=float(ripple_fraction), ripple_pulses_per_rev=int(pulses_per_rev))
+    _, t2, rest = _lags(base)
+    return dataclasses.replace(base, drive_delay_s=max(0.0, model.dead_time_s - t2 - rest))
 
 
 def _quantise(value: float, bits: int, range_v: float) -> float:
