@@ -55,6 +55,8 @@ POWER_FLOOR = 0.02
 # to P_MAX within RELEARN_S there.
 FADE_HZ = 0.5
 RELEARN_S = 0.5
+# The share of the model's own change over a sample that a model error may put into the error.
+MISMATCH = 0.1
 
 
 def _fade(advance_rad: float, sample_time_s: float) -> float:
@@ -232,7 +234,15 @@ class RippleCancelledController:
         # proportion to how much the sample tells (|Δz|² against a floor of POWER_FLOOR·y²): where
         # the ripple folds to near 0 Hz Δz vanishes, and W and P hold instead of P winding up
         # until the sensor noise alone moves W.
-        f0, f1 = d_ref.imag, d_ref.real
+        # A transient of the model's own (the speed changing fast) holds what the FOPDT misses of
+        # it (a K, T or L a little off, friction), which can dwarf the ripple: such samples are
+        # weighted down in proportion, (|Δz|·max_fraction)² against (MISMATCH·|Δŷ|)².
+        next_model = plant.step(state.model, u)
+        d_model = plant.output_v(next_model) - plant.output_v(state.model)
+        ripple_size = c.max_fraction * abs(d_ref)
+        trust = ripple_size * ripple_size / (ripple_size * ripple_size + (MISMATCH * d_model) ** 2 + 1e-30)
+        f0, f1 = d_ref.imag * math.sqrt(trust), d_ref.real * math.sqrt(trust)
+        d_err *= math.sqrt(trust)
         told = f0 * f0 + f1 * f1
         lam = 1.0 - ts / c.adapt_s * told / (told + POWER_FLOOR * (y * y + 0.01))
         p00, p01, p11 = state.p
@@ -240,7 +250,16 @@ class RippleCancelledController:
         den = lam + f0 * g0 + f1 * g1
         k0, k1 = g0 / den, g1 / den
         weight = state.weight + complex(k0 * d_err, k1 * d_err)
-        p00, p01, p11 = (p00 - k0 * g0) / lam, (p01 - k0 * g1) / lam, (p11 - k1 * g1) / lam
+        p00, p01, p11 = p00 - k0 * g0, p01 - k0 * g1, p11 - k1 * g1
+        # Directional forgetting (Hägglund): P grows by 1/λ only along the direction this sample
+        # informs. At a ripple folded to exactly fs/2 the harmonic only alternates in sign and tells
+        # one component of W; uniform forgetting would wind P up in the other, and the first
+        # transient after would throw W there.
+        h0, h1 = p00 * f0 + p01 * f1, p01 * f0 + p11 * f1
+        seen = f0 * h0 + f1 * h1
+        if seen > 1e-30:
+            extra = (1.0 / lam - 1.0) / seen
+            p00, p01, p11 = p00 + extra * h0 * h0, p01 + extra * h0 * h1, p11 + extra * h1 * h1
         # Where the ripple folds to near 0 Hz the shaft's phase against the angle is not seen, and
         # it slips (the loop locks the folded ripple's zero crossing): W is then uncertain, P grows
         # back towards P_MAX within RELEARN_S, and W is learnt again when the fold moves away.
@@ -251,4 +270,4 @@ class RippleCancelledController:
             p00, p01, p11 = (v * 2.0 * P_MAX / trace for v in (p00, p01, p11))
         if abs(weight) > c.max_fraction:
             weight *= c.max_fraction / abs(weight)
-        return u, RippleState(inner, angle, y - ripple, weight, plant.step(state.model, u), error, ref, (p00, p01, p11))
+        return u, RippleState(inner, angle, y - ripple, weight, next_model, error, ref, (p00, p01, p11))

@@ -1283,8 +1283,12 @@ def ripple_cancelled(controller: Any, data: dict, model: FopdtModel, ripple: dic
     """
     if not ripple.get("pulses_per_rev"):
         return controller, data
+    # |W| at most 2.5 times the fraction found (and 5 %): a guard against a weight thrown by a
+    # transient the model misses, with room for the fraction's error.
+    fraction = float(ripple.get("source_fraction") or 0.02)
     canceller = RippleCanceller(int(ripple["pulses_per_rev"]), model, adapt_s=RIPPLE_ADAPT_S,
-                                tacho_filter_s=float(ripple.get("tacho_filter_s", 0.0)))
+                                tacho_filter_s=float(ripple.get("tacho_filter_s", 0.0)),
+                                max_fraction=min(0.05, 2.5 * fraction))
     comp = {**(data.get("compensation") or {}), "ripple": canceller.to_dict()}
     return RippleCancelledController(controller, canceller), {**data, "compensation": comp}
 
