@@ -60,7 +60,9 @@ MISMATCH = 0.1
 
 
 def _fade(advance_rad: float, sample_time_s: float) -> float:
-    """s/(s + s₀), s = 4·sin²(Δ/2) of the harmonic's advance Δ over a sample, s₀ the same at FADE_HZ.
+    """s²/(s² + s₀²), s = 4·sin²(Δ/2) of the harmonic's advance Δ over a sample, s₀ the same at FADE_HZ.
+
+    (Squared, so that the fade is sharp: 0.5 at FADE_HZ, 0.94 at twice it, 0.06 at half.)
 
     At a speed where the ripple folds to exactly 0 Hz it is a constant in the samples: no
     canceller can tell its phase, and a loop given a fixed estimate there has an equilibrium that
@@ -69,8 +71,8 @@ def _fade(advance_rad: float, sample_time_s: float) -> float:
     the phase mirrored, which then doubles the ripple once the speed moves on). Faded out, the
     loop settles where the folded ripple crosses zero, and the angle stays the shaft's.
     """
-    s = 4.0 * math.sin(0.5 * advance_rad) ** 2
-    s0 = 4.0 * math.sin(math.pi * FADE_HZ * sample_time_s) ** 2
+    s = (4.0 * math.sin(0.5 * advance_rad) ** 2) ** 2
+    s0 = (4.0 * math.sin(math.pi * FADE_HZ * sample_time_s) ** 2) ** 2
     return s / (s + s0)
 
 

@@ -78,6 +78,9 @@ from servotune.design.envelope import (
 )
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
+from servotune.kernel.motor import motor_with_ripple
+from servotune.kernel.scenarios import Scenario
+from servotune.kernel.simulate import simulate_closed_loop
 from servotune.runtime.experiment import StaircaseExperiment, StepExperiment
 from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller
 from servotune.sysid.p2d import fit_p2d, second_lag_report
@@ -726,9 +729,6 @@ def held_steps(controller: Any, plant: Any, steps: Sequence[tuple[float, float]]
         − to| [RPM]), ``osc_before`` and ``osc_after`` (half the true speed's peak-to-peak over
         the last second before the step and of the segment [RPM]).
     """
-    from servotune.kernel.scenarios import Scenario
-    from servotune.kernel.simulate import simulate_closed_loop
-
     ts = controller.sample_time_s
     k, second = int(round(pre_s / ts)), int(round(1.0 / ts))
     out = []
@@ -753,14 +753,22 @@ def ripple_envelope(controller: Any, model: FopdtModel, ripple: dict, env: Any) 
     (:attr:`StepModel.ripple`): what the autotune knows of the tacho, so that its prediction holds
     the part of the ripple a canceller leaves (or, without one, what the loop makes of it).
 
+    Parameters
+    ----------
+    controller : step-contract controller
+        As it runs (with its ripple canceller, if any).
+    model : FopdtModel
+        The identified plant (with a structure model: its FOPDT with the second lag in L).
+    ripple : dict
+        :attr:`StepModel.ripple` with ``pulses_per_rev``.
+    env : servotune.design.envelope.Envelope
+
     Returns
     -------
     dict
         ``overshoot_percent`` (worst), ``worst_step`` [from_rpm, to_rpm], ``sse_rpm`` (largest)
         and ``steps``.
     """
-    from servotune.kernel.motor import motor_with_ripple
-
     plant = motor_with_ripple(model, int(ripple["pulses_per_rev"]), float(ripple.get("source_fraction") or 0.0),
                               float(ripple.get("tacho_filter_s", 0.0)))
     rows = held_steps(controller, plant, [(s.from_rpm, s.to_rpm) for s in envelope_steps(env)])

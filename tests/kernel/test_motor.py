@@ -15,6 +15,7 @@ from servotune.kernel.motor import (
     Ce110Motor,
     MotorPlant,
     motor_for,
+    motor_with_ripple,
     random_motor,
     small_signal_fopdt,
     small_signal_p2d,
@@ -221,3 +222,15 @@ def test_plant_kinds_are_a_registry():
         register_plant_kind(PlantKind("ce110-motor", Ce110Motor, MOTOR_PLANT.from_dict, MOTOR_PLANT.small_signal))
     with pytest.raises(TypeError, match="not a registered plant kind"):
         plant_kind_of(object())
+
+
+@pytest.mark.parametrize("tau_s", [0.0, 0.003, 0.012])
+def test_the_motor_with_an_identified_ripple_has_the_identified_fopdt(tau_s):
+    model = PAPER_MODEL
+    motor = motor_with_ripple(model, 15, 0.012, tau_s)
+    small = small_signal_fopdt(motor)
+    assert small.gain == pytest.approx(model.gain, rel=1e-9)
+    assert small.time_constant_s == pytest.approx(model.time_constant_s, rel=1e-6)
+    assert small.dead_time_s == pytest.approx(model.dead_time_s, abs=1e-9)
+    assert (motor.ripple_pulses_per_rev, motor.ripple_fraction, motor.tacho_filter_s) == (15, 0.012, tau_s)
+    assert motor.coulomb_friction_v == 0.0 and motor.drive_offset_v == 0.0

@@ -9,7 +9,13 @@ from servotune.kernel.motor import DEFAULT_MOTOR, MotorPlant, random_motor
 from servotune.kernel.simulate import simulate_open_loop
 from servotune.runtime.experiment import StaircaseExperiment
 from servotune.sysid.identify import identify
-from servotune.sysid.ripple import apparent_frequency_hz, estimate_ripple, record_ripple, remove_ripple
+from servotune.sysid.ripple import (
+    apparent_frequency_hz,
+    estimate_ripple,
+    record_ripple,
+    remove_ripple,
+    ripple_filter_s,
+)
 
 TS = 0.01
 
@@ -101,3 +107,27 @@ def test_the_structure_factor_is_one_for_white_noise_and_grows_with_a_slow_misfi
     t = np.arange(n) * TS
     misfit = 0.015 * np.exp(-((t - 5.5) / 0.8) ** 2)  # a slow bump the model misses, 15 mV
     assert structure_factor(r, white + misfit, TS) > 1.2
+
+
+@pytest.mark.parametrize("seed", [2, 4, 10, 12])
+def test_the_tacho_filter_is_read_from_the_ripples_fall_with_speed(seed):
+    # Two held levels, as the autotune's step experiment holds them: the ripple's fraction falls
+    # with speed as the tacho filter's gain at p·ω, which gives τ and the fraction before it.
+    motor = random_motor(seed)
+    t = np.arange(1700) * TS
+    u = np.where((t // 3.4) % 2 == 0, 1.14, 2.28)
+    _, y = simulate_open_loop(MotorPlant(motor, TS), u, noise_rpm=0.5, seed=seed)
+    report = record_ripple(t, u, y)
+    assert report.pulses_per_rev == motor.ripple_pulses_per_rev
+    tau, fraction = ripple_filter_s(report, report.pulses_per_rev)
+    assert tau == pytest.approx(motor.tacho_filter_s, abs=1e-3)
+    assert fraction == pytest.approx(motor.ripple_fraction, rel=0.15)
+
+
+def test_without_two_speeds_the_filter_is_not_guessed():
+    motor = random_motor(2)
+    t = np.arange(700) * TS
+    u = np.full(t.size, 1.5)
+    _, y = simulate_open_loop(MotorPlant(motor, TS), u, noise_rpm=0.5, seed=1)
+    tau, fraction = ripple_filter_s(record_ripple(t, u, y), motor.ripple_pulses_per_rev)
+    assert tau == 0.0 and fraction > 0.0
