@@ -21,15 +21,22 @@ For each motor, in the same run:
 With ``--autotune M`` motors ``--first`` .. ``--first`` + M − 1 are also tuned by ``autotune`` as
 ``servotune autotune --backend sim`` does (the motor as the sim backend's plant, envelope designs,
 set-point ``--setpoint``, 0.5 RPM noise), and judged on the truth (the noise- and ripple-free
-tacho): the final controller re-simulated over the profile and over every step of its design's
-envelope (from the steady state before each step), against the autotune's predicted overshoot
-(the structure model's when a second lag was found, else the box centre's); the run the autotune
-judged, on the true output the backend kept, against its measured overshoot; the worst
-steady-state error excess over 1 % of the set-point. The issue's targets: true overshoot <= 3 %,
-|predicted − true| <= 1.5 points, steady-state error <= 1 % + 2 RPM. Where the worst envelope
-step is a small one at a speed where the ripple folds (sampled at 100 Hz) to a few Hz, the loop
-follows the folded ripple: the line says at which frequency, and the worst of the steps of
-50 RPM or more.
+tacho). The final controller is loaded as ``servotune run`` loads its file, with its
+compensation (the ripple canceller, ``servotune.runtime.ripple_canceller``, when the autotune
+named the ripple's pulses per revolution); it is re-simulated over the profile and over every
+step of its design's envelope, each from the steady state before it reached from rest
+(``servotune.autotune.held_steps``: 6 s at the step's start, then 4 s at its end; a start settled
+at the first speed with a fresh canceller would be no steady state of a plant with ripple).
+Against that: the autotune's predicted overshoot (the profile: the structure model's when a
+second lag was found, else the box centre's; the envelope: on the identified plant with the
+identified ripple when it named one, else the structure model's or the centre's); the run the
+autotune judged, on the true output the backend kept, against its measured overshoot; the worst
+steady-state error excess over 1 % of the set-point. The same envelope is also run with the
+design alone, without the canceller (the baseline), with the frequency to which the 100 Hz
+sampling folds the ripple at the worst step's end speed and the true speed's oscillation there
+(half its peak-to-peak, before or after the step). The issue's targets: true overshoot <= 3 %,
+|predicted − true| <= 1.5 points, steady-state error <= 1 % + 2 RPM. ``--save DIR`` writes each
+final controller file.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Commutator-ripple cancelling in the loop: an LMS on the shaft angle's harmonics (numpy only).
+"""Commutator-ripple cancelling in the loop: W on the shaft angle's harmonic, by RLS (numpy only).
 
 A DC tacho's ripple is a function of the shaft angle θ: y = g·ω·(1 + a·sin(p·θ + φ)) through
 the tacho's filter. Sampled at fs it folds to |p·n/60 − m·fs|, which at some speeds is a few
@@ -11,24 +11,27 @@ synthesised reference (Widrow et al., Proc. IEEE 63(12), 1975): the ripple at ea
     r̂ = Im(W · y · H(p·ω) · exp(j·p·θ̂)),
 
 the speed y times the tacho filter's response H at the ripple's own frequency times the angle's
-harmonic, with one complex weight W (the ripple fraction and its phase) adapted by a normalised
-LMS. The reference is computed at the sampling instants, so it folds exactly as the ripple does.
-The controller is given y − r̂.
+harmonic, with one complex weight W (the ripple fraction and its phase). The reference is
+computed at the sampling instants, so it folds exactly as the ripple does. The controller is
+given y − r̂. Each choice below was made because its alternative failed on random motors
+(``docs/guide/physical-motor.md``):
 
-Two choices keep the adaptation out of the loop's way:
+- **The fit's error is not the loop's output.** In closed loop the measured speed holds the
+  loop's own answer to the ripple; a fit on it is biased by the loop's sensitivity (whose phase
+  passes 90° inside the band, where an LMS diverges). The canceller runs the controller file's
+  FOPDT on the controller's command and fits the measurement minus that prediction: what the
+  loop did is in both and cancels, the ripple is left.
+- **On first differences**, because what the FOPDT misses (a dead band, a K error) is slow; and
+  samples of a fast transient of the model are weighted down (a model error shows there).
+- **Recursive least squares** with directional forgetting (:func:`_rls_step`).
+- **The angle** θ̂ is the integral of the speed with the ripple cancelled (integrated raw, the
+  folded ripple swings the angle's phase), plus τ·ω (the tacho filter's lag undone), τ the
+  ``tacho_filter_s``.
+- **Faded out near the 0 Hz fold** (:func:`_fade`), where the ripple's phase cannot be seen.
 
-- **The LMS error is not the loop's output.** In closed loop the measured speed holds the loop's
-  own answer to the ripple; an LMS on it is biased by the loop's sensitivity (whose phase passes
-  90° inside the band, where the LMS then diverges). The canceller runs the controller file's
-  FOPDT on the controller's command and adapts on the measurement minus that prediction: what
-  the loop did is in both and cancels, the ripple is left.
-- **On first differences.** What the FOPDT misses (a dead band, a K error) is slow; differencing
-  removes it, and with it a ripple folded to near 0 Hz, which is indistinguishable from a speed
-  error there: at such speeds the weight is held (it is not learnt from a DC error).
-
-The angle θ̂ is the integral of the measured speed plus τ·ω (the tacho filter's lag undone), τ
-the tacho filter of ``tacho_filter_s``. |W| is kept below ``max_fraction`` (a guard: a weight that
-runs away would inject a sinusoid into the loop).
+|W| is kept below ``max_fraction`` (a guard: a weight that runs away would inject a sinusoid
+into the loop). The canceller only changes what the controller reads: the loop's guard and its
+0 V on any fault are the runtime's, as without it.
 """
 
 from __future__ import annotations
@@ -55,8 +58,10 @@ POWER_FLOOR = 0.02
 # to P_MAX within RELEARN_S there.
 FADE_HZ = 0.5
 RELEARN_S = 0.5
-# The share of the model's own change over a sample that a model error may put into the error.
-MISMATCH = 0.1
+# How much of the model's own change over a sample a model error may put into the error (a
+# corner of the autotune's box is 10 % off in K and T, 20 % in L: this much keeps the canceller
+# from learning their first step as ripple, measured on random motor 4's first design).
+MISMATCH = 1.0
 
 
 def _fade(advance_rad: float, sample_time_s: float) -> float:
@@ -230,46 +235,50 @@ class RippleCancelledController:
         error = y - plant.output_v(state.model)  # the ripple, plus what the FOPDT misses (slow)
         d_ref = ref - state.last_reference
         d_err = (error - state.last_error_v) - (state.weight * d_ref).imag
-        # Recursive least squares on (Re W, Im W), forgetting over adapt_s: Im(W·Δz) is
-        # Re(W)·Im(Δz) + Im(W)·Re(Δz). It learns W within a few samples of the first informative
-        # ones (on the way up from rest), where an LMS would take adapt_s. It forgets in
-        # proportion to how much the sample tells (|Δz|² against a floor of POWER_FLOOR·y²): where
-        # the ripple folds to near 0 Hz Δz vanishes, and W and P hold instead of P winding up
-        # until the sensor noise alone moves W.
         # A transient of the model's own (the speed changing fast) holds what the FOPDT misses of
         # it (a K, T or L a little off, friction), which can dwarf the ripple: such samples are
         # weighted down in proportion, (|Δz|·max_fraction)² against (MISMATCH·|Δŷ|)².
         next_model = plant.step(state.model, u)
         d_model = plant.output_v(next_model) - plant.output_v(state.model)
         ripple_size = c.max_fraction * abs(d_ref)
-        trust = ripple_size * ripple_size / (ripple_size * ripple_size + (MISMATCH * d_model) ** 2 + 1e-30)
-        f0, f1 = d_ref.imag * math.sqrt(trust), d_ref.real * math.sqrt(trust)
-        d_err *= math.sqrt(trust)
-        told = f0 * f0 + f1 * f1
-        lam = 1.0 - ts / c.adapt_s * told / (told + POWER_FLOOR * (y * y + 0.01))
-        p00, p01, p11 = state.p
-        g0, g1 = p00 * f0 + p01 * f1, p01 * f0 + p11 * f1
-        den = lam + f0 * g0 + f1 * g1
-        k0, k1 = g0 / den, g1 / den
-        weight = state.weight + complex(k0 * d_err, k1 * d_err)
-        p00, p01, p11 = p00 - k0 * g0, p01 - k0 * g1, p11 - k1 * g1
-        # Directional forgetting (Hägglund): P grows by 1/λ only along the direction this sample
-        # informs. At a ripple folded to exactly fs/2 the harmonic only alternates in sign and tells
-        # one component of W; uniform forgetting would wind P up in the other, and the first
-        # transient after would throw W there.
-        h0, h1 = p00 * f0 + p01 * f1, p01 * f0 + p11 * f1
-        seen = f0 * h0 + f1 * h1
-        if seen > 1e-30:
-            extra = (1.0 / lam - 1.0) / seen
-            p00, p01, p11 = p00 + extra * h0 * h0, p01 + extra * h0 * h1, p11 + extra * h1 * h1
-        # Where the ripple folds to near 0 Hz the shaft's phase against the angle is not seen, and
-        # it slips (the loop locks the folded ripple's zero crossing): W is then uncertain, P grows
-        # back towards P_MAX within RELEARN_S, and W is learnt again when the fold moves away.
-        grow = (1.0 - fade) * P_MAX * ts / RELEARN_S
-        p00, p11 = p00 + grow, p11 + grow
-        trace = p00 + p11
-        if trace > 2.0 * P_MAX:
-            p00, p01, p11 = (v * 2.0 * P_MAX / trace for v in (p00, p01, p11))
+        trust = math.sqrt(ripple_size ** 2 / (ripple_size ** 2 + (MISMATCH * d_model) ** 2 + 1e-30))
+        weight, p = _rls_step(state.weight, state.p, d_ref * trust, d_err * trust, y, fade, ts / c.adapt_s, ts)
         if abs(weight) > c.max_fraction:
             weight *= c.max_fraction / abs(weight)
-        return u, RippleState(inner, angle, y - ripple, weight, next_model, error, ref, (p00, p01, p11))
+        return u, RippleState(inner, angle, y - ripple, weight, next_model, error, ref, p)
+
+
+def _rls_step(weight: complex, p: tuple, d_ref: complex, d_err: float, y_v: float, fade: float,
+              forget: float, sample_time_s: float) -> tuple[complex, tuple]:
+    """One recursive-least-squares step of W on d_err ≈ Im(W·Δz) = Re(W)·Im(Δz) + Im(W)·Re(Δz).
+
+    It learns W within a few samples of the first informative ones (on the way up from rest),
+    where an LMS would take adapt_s. It forgets (``forget`` = Ts/adapt_s) in proportion to how
+    much the sample tells (|Δz|² against POWER_FLOOR·y²) and only along the direction it informs
+    (directional forgetting, Hägglund): at a ripple folded to exactly fs/2 the harmonic only
+    alternates in sign and tells one component of W, and uniform forgetting would wind P up in
+    the other until the first transient threw W there. Where the ripple folds to near 0 Hz
+    (``fade`` → 0) the shaft's phase against the angle is not seen and slips (the loop locks the
+    folded ripple's zero crossing): P grows back towards P_MAX within RELEARN_S, so that W is
+    learnt again once the fold moves away.
+    """
+    f0, f1 = d_ref.imag, d_ref.real
+    told = f0 * f0 + f1 * f1
+    lam = 1.0 - forget * told / (told + POWER_FLOOR * (y_v * y_v + 0.01))
+    p00, p01, p11 = p
+    g0, g1 = p00 * f0 + p01 * f1, p01 * f0 + p11 * f1
+    den = lam + f0 * g0 + f1 * g1
+    k0, k1 = g0 / den, g1 / den
+    weight = weight + complex(k0 * d_err, k1 * d_err)
+    p00, p01, p11 = p00 - k0 * g0, p01 - k0 * g1, p11 - k1 * g1
+    h0, h1 = p00 * f0 + p01 * f1, p01 * f0 + p11 * f1
+    seen = f0 * h0 + f1 * h1
+    if seen > 1e-30:
+        extra = (1.0 / lam - 1.0) / seen
+        p00, p01, p11 = p00 + extra * h0 * h0, p01 + extra * h0 * h1, p11 + extra * h1 * h1
+    grow = (1.0 - fade) * P_MAX * sample_time_s / RELEARN_S
+    p00, p11 = p00 + grow, p11 + grow
+    trace = p00 + p11
+    if trace > 2.0 * P_MAX:
+        p00, p01, p11 = (v * 2.0 * P_MAX / trace for v in (p00, p01, p11))
+    return weight, (p00, p01, p11)
