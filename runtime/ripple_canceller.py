@@ -64,6 +64,28 @@ RELEARN_S = 0.5
 MISMATCH = 1.0
 
 
+def at_fold(speed_rpm: float, pulses_per_rev: int, sample_time_s: float) -> bool:
+    """Whether the ripple at ``speed_rpm`` folds below 2·FADE_HZ, where the canceller fades out.
+
+    There the sampled ripple is all but a constant, whose phase no canceller can tell: the loop
+    settles within the folded ripple's amplitude of the set-point (where it crosses zero), and a
+    step to or from such a speed can move the true speed by up to that amplitude.
+
+    Parameters
+    ----------
+    speed_rpm : float
+    pulses_per_rev : int
+    sample_time_s : float
+
+    Returns
+    -------
+    bool
+    """
+    f = abs(pulses_per_rev * speed_rpm / 60.0)
+    fs = 1.0 / sample_time_s
+    return abs(speed_rpm) > 0.0 and abs(f - fs * round(f / fs)) < 2.0 * FADE_HZ
+
+
 def _fade(advance_rad: float, sample_time_s: float) -> float:
     """s²/(s² + s₀²), s = 4·sin²(Δ/2) of the harmonic's advance Δ over a sample, s₀ the same at FADE_HZ.
 

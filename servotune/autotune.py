@@ -82,7 +82,7 @@ from servotune.kernel.motor import motor_with_ripple
 from servotune.kernel.scenarios import Scenario
 from servotune.kernel.simulate import simulate_closed_loop
 from servotune.runtime.experiment import StaircaseExperiment, StepExperiment
-from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller
+from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller, at_fold
 from servotune.sysid.p2d import fit_p2d, second_lag_report
 from servotune.sysid.ripple import record_ripple, ripple_filter_s
 
@@ -766,15 +766,21 @@ def ripple_envelope(controller: Any, model: FopdtModel, ripple: dict, env: Any) 
     Returns
     -------
     dict
-        ``overshoot_percent`` (worst), ``worst_step`` [from_rpm, to_rpm], ``sse_rpm`` (largest)
-        and ``steps``.
+        ``overshoot_percent`` (worst), ``worst_step`` [from_rpm, to_rpm], the same of the steps
+        that neither start nor end where the ripple folds to 0 Hz
+        (:func:`servotune.runtime.ripple_canceller.at_fold`: ``overshoot_percent_off_fold``,
+        ``worst_step_off_fold``), ``sse_rpm`` (largest), ``steps`` and ``fold_steps``.
     """
     plant = motor_with_ripple(model, int(ripple["pulses_per_rev"]), float(ripple.get("source_fraction") or 0.0),
                               float(ripple.get("tacho_filter_s", 0.0)))
     rows = held_steps(controller, plant, [(s.from_rpm, s.to_rpm) for s in envelope_steps(env)])
     worst = max(rows, key=lambda r: r["os"])
+    p, ts = int(ripple["pulses_per_rev"]), controller.sample_time_s
+    off = [r for r in rows if not (at_fold(r["from"], p, ts) or at_fold(r["to"], p, ts))] or rows
+    worst_off = max(off, key=lambda r: r["os"])
     return {"overshoot_percent": worst["os"], "worst_step": [worst["from"], worst["to"]],
-            "sse_rpm": max(r["sse"] for r in rows), "steps": len(rows)}
+            "overshoot_percent_off_fold": worst_off["os"], "worst_step_off_fold": [worst_off["from"], worst_off["to"]],
+            "sse_rpm": max(r["sse"] for r in rows), "steps": len(rows), "fold_steps": len(rows) - len(off)}
 
 
 def _interrupt_signal(exc: KeyboardInterrupt) -> int:
