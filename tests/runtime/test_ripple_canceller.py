@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from servotune.autotune import held_steps
 from servotune.cli import main
 from servotune.kernel.controller_file import controller_to_dict, write_controller_file
 from servotune.kernel.errors import InputError
@@ -15,8 +16,9 @@ from servotune.kernel.motor import MotorPlant, random_motor, small_signal_fopdt
 from servotune.kernel.pid import PidController
 from servotune.kernel.scenarios import Scenario
 from servotune.kernel.simulate import simulate_closed_loop
+from servotune.runtime import ripple_canceller
 from servotune.runtime.compensation import CompensatedController, compensated_from_file
-from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller
+from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller, at_fold
 from servotune.sysid.ripple import apparent_frequency_hz
 
 TS = 0.01
@@ -138,3 +140,34 @@ def test_servotune_simulate_runs_a_ripple_cancelled_file_on_a_random_motor(tmp_p
     assert main(["simulate", str(tmp_path / "m.json"), str(tmp_path / "bad.json")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and "pulses_per_rev" in err and "Traceback" not in err
+
+
+def test_the_0_hz_fold_is_where_the_ripple_folds_below_twice_the_fade():
+    # 15 pulses at 100 Hz: the ripple folds to 0 Hz at 400, 800, 1200 RPM; 4 RPM off, to 1 Hz.
+    for rpm in (400.0, 800.0, 1203.0, -800.0):
+        assert at_fold(rpm, 15, TS)
+    for rpm in (0.0, 405.0, 815.0, 200.0):
+        assert not at_fold(rpm, 15, TS)
+
+
+def test_at_the_0_hz_fold_the_loop_settles_within_the_folded_ripple_and_keeps_its_angle():
+    # Motor 2 held at 800 RPM, where its ripple folds to 0 Hz: the estimate fades out, the loop
+    # locks where the folded ripple crosses zero (no mirrored-phase lock), and a 10 RPM step
+    # after it is cancelled again (7.0 % here; the same loop without the fade: 22 %, ±0.9 RPM).
+    motor = random_motor(2)
+    c = cancelled(motor)
+    y = held(c, motor, 800.0, 8.0)
+    assert abs(float(np.mean(y[-100:])) - 800.0) < 0.5
+    step = held_steps(c, motor, [(800.0, 810.0)])[0]
+    assert step["os"] < 10.0
+    assert step["osc_after"] < 0.15
+
+
+def test_without_the_fade_the_0_hz_fold_locks_to_a_mirrored_phase(monkeypatch):
+    # The same loop with the estimate kept at the fold: the phase slips to the mirrored lock, and
+    # the step after it overshoots (22 % here) with the ripple doubled, not cancelled.
+    monkeypatch.setattr(ripple_canceller, "FADE_HZ", 1e-9)
+    motor = random_motor(2)
+    step = held_steps(cancelled(motor), motor, [(800.0, 810.0)])[0]
+    assert step["os"] > 15.0
+    assert step["osc_after"] > 0.5
