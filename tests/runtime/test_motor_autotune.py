@@ -1,5 +1,7 @@
 """The autotune with a physical motor as its plant (slow: a whole autotune)."""
 
+import math
+
 import pytest
 
 from servotune.autotune import AutotuneSettings, autotune, held_steps
@@ -10,6 +12,7 @@ from servotune.kernel.motor import random_motor, small_signal_fopdt
 from servotune.kernel.simulate import simulate_closed_loop
 from servotune.runtime.backends import SimBackend
 from servotune.runtime.compensation import compensated_from_file
+from servotune.runtime.ripple_canceller import at_fold
 
 TS = 0.01
 
@@ -56,7 +59,16 @@ def test_the_autotune_cancels_a_ripple_that_folds_into_the_loop_and_its_envelope
     env = Envelope.from_dict(result.final_data["envelope"])
     pairs = [(s.from_rpm, s.to_rpm) for s in envelope_steps(env)]
     rows = held_steps(controller, motor, pairs)
-    assert max(r["os"] for r in rows) <= 3.0
+    p = motor.ripple_pulses_per_rev
+    fold = [r for r in rows if at_fold(r["from"], p, TS) or at_fold(r["to"], p, TS)]
+    # Off the 0 Hz fold every step within 3 %; at it (the ripple's phase unobservable) within 3 %
+    # plus the folded ripple's amplitude over the step (bench/motor.py's judgement).
+    assert max(r["os"] for r in rows if r not in fold) <= 3.0
+    for r in fold:
+        amplitude = max(motor.ripple_fraction * abs(n) / math.hypot(1.0, p * abs(n) * 2 * math.pi / 60
+                                                                    * motor.tacho_filter_s)
+                        for n in (r["from"], r["to"]) if at_fold(n, p, TS))
+        assert r["os"] <= 3.0 + 100.0 * amplitude / abs(r["to"] - r["from"])
     assert max(r["sse"] - 0.01 * abs(r["to"]) for r in rows) <= 2.0
     plain = held_steps(controller.inner, motor, [(825.0, 815.0)])[0]
     assert plain["os"] > 10.0  # the same design without the canceller: the loop follows the ripple
