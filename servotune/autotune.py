@@ -78,11 +78,19 @@ from servotune.design.envelope import (
 )
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
+from servotune.kernel.motor import motor_with_ripple
+from servotune.kernel.scenarios import Scenario
+from servotune.kernel.simulate import simulate_closed_loop
 from servotune.runtime.experiment import StaircaseExperiment, StepExperiment
+from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller, at_fold
 from servotune.sysid.p2d import fit_p2d, second_lag_report
+from servotune.sysid.ripple import record_ripple, ripple_filter_s
 
 AUTOTUNE_SCHEMA = "servotune.autotune/1"
 PARAMETERS = ("K", "T", "L")
+# The ripple canceller's adaptation time constant [s]: about ten periods of a ripple folded to
+# 5 Hz, short enough to learn the ripple on the way up to a speed where it folds to near 0 Hz.
+RIPPLE_ADAPT_S = 0.5
 Progress = Callable[[str], None] | None
 
 
@@ -598,7 +606,8 @@ def _profile_overshoots(controller: Any, plants: Sequence[Any], fopdt: Sequence[
     scenario = settings.profile()
     u = settings.u_limit_v
     responses = []
-    if all(isinstance(p, FopdtModel) for p in plants):
+    if all(isinstance(p, FopdtModel) for p in plants) and not isinstance(controller, RippleCancelledController):
+        # (A ripple canceller steps in floats: its loops run one plant at a time, below.)
         resp = simulate_closed_loop(controller, list(plants), scenario, u_min_v=-u, u_max_v=u)
         y, uu = np.atleast_2d(resp.y_v), np.atleast_2d(resp.u_v)
         responses = [(resp.t_s, resp.r_v, y[i], uu[i]) for i in range(len(plants))]
@@ -611,7 +620,7 @@ def _profile_overshoots(controller: Any, plants: Sequence[Any], fopdt: Sequence[
 
 
 def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings,
-                      structure: P2dModel | None = None) -> dict:
+                      structure: P2dModel | None = None, ripple: dict | None = None) -> dict:
     """Simulate the profile on every model of ``box``; the worst overshoot [%] and settling ratio.
 
     ``ok`` (the design is *verified*) holds the robust design's contract on the run's profile:
@@ -671,12 +680,22 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
         # The whole envelope on the box's centre at the nominal targets: what the written
         # controller promises beyond the run's own profile (reported; the profile decides ok).
         env = default_envelope(models, settings.u_limit_v)
-        check = check_envelope(controller, box.centre, env)
+        # (A ripple canceller is inert on the ripple-free FOPDT it takes its error against, the
+        # centre: tests/runtime/test_ripple_canceller.py. The check steps every step at once in
+        # arrays, which the canceller's float recursion does not take, so it runs without it.)
+        inner = controller.inner if isinstance(controller, RippleCancelledController) else controller
+        check = check_envelope(inner, box.centre, env)
         out["envelope"] = {"ok": check.ok, **check.worst()}
         if structure is not None:
             # On the structure model the envelope is required too: nothing else sees that plant.
             out["structure_envelope"] = structure_envelope(controller, box.centre, structure, env)
             ok = ok and out["structure_envelope"]["overshoot_percent"] <= settings.structure_overshoot_percent
+        if ripple and ripple.get("pulses_per_rev"):
+            # With the tacho's ripple named, the envelope on the identified plant with that ripple
+            # (reported: what is left of the ripple in the true speed is the canceller's doing).
+            centre = box.centre if structure is None else FopdtModel(
+                box.centre.gain, structure.lag1_s, structure.dead_time_s + structure.lag2_s)
+            out["ripple_envelope"] = ripple_envelope(controller, centre, ripple, env)
     out["ok"] = bool(ok)
     return out
 
@@ -707,6 +726,89 @@ def structure_envelope(controller: Any, model: FopdtModel, structure: Any, env: 
             "misses": sum(not r.ok for r in rows), "steps": len(rows)}
 
 
+HELD_PRE_S = 6.0  # held before each step of held_steps: twelve of the ripple canceller's RIPPLE_ADAPT_S
+
+
+def held_steps(controller: Any, plant: Any, steps: Sequence[tuple[float, float]], pre_s: float = HELD_PRE_S,
+               segment_s: float = 4.0) -> list[dict]:
+    """Each (from, to) step [RPM] from the steady state before it, reached from rest as a run reaches it.
+
+    The loop starts at rest, holds ``from`` for ``pre_s`` (a ripple canceller adapts on the way
+    there; on a plant with ripple a start settled at ``from`` with a fresh canceller is no steady
+    state), then ``to`` for ``segment_s``. The overshoot and steady-state error as
+    ``servotune.design.envelope`` defines them, on the plant's true output (a motor's noise- and
+    ripple-free tacho).
+
+    Parameters
+    ----------
+    controller : step-contract controller
+    plant : FopdtModel, P2dModel, Ce110Motor or Plant
+    steps : sequence of (float, float)
+        (from_rpm, to_rpm) pairs.
+    pre_s, segment_s : float
+        The hold before the step and the watch after it [s].
+
+    Returns
+    -------
+    list of dict
+        Per step: ``from``, ``to`` [RPM], ``os`` [% of the step], ``sse`` (|mean of the last 10 %
+        − to| [RPM]), ``osc_before`` and ``osc_after`` (half the true speed's peak-to-peak over
+        the last second before the step and of the segment [RPM]).
+    """
+    ts = controller.sample_time_s
+    k, second = int(round(pre_s / ts)), int(round(1.0 / ts))
+    out = []
+    for a, b in steps:
+        scenario = Scenario("held step", pre_s + segment_s, ((0.0, a), (pre_s, b)))
+        res = simulate_closed_loop(controller, plant, scenario, u_min_v=controller.u_min_v,
+                                   u_max_v=controller.u_max_v)
+        y = np.asarray(res.y_v) * RPM_PER_VOLT
+        seg = y[k:]
+        tail = seg[-max(1, int(math.ceil(0.1 * seg.size))):]
+        direction = 1.0 if b > a else -1.0
+        out.append({"from": a, "to": b, "os": max(0.0, float(np.max(direction * (seg - b)))) / abs(b - a) * 100.0,
+                    "sse": abs(float(np.mean(tail)) - b), "osc_before": 0.5 * float(np.ptp(y[max(0, k - second):k])),
+                    "osc_after": 0.5 * float(np.ptp(seg[-second:]))})
+    return out
+
+
+def ripple_envelope(controller: Any, model: FopdtModel, ripple: dict, env: Any) -> dict:
+    """The envelope's steps (:func:`held_steps`) on the identified plant with the identified ripple.
+
+    The plant is :func:`servotune.kernel.motor.motor_with_ripple` of ``model`` and ``ripple``
+    (:attr:`StepModel.ripple`): what the autotune knows of the tacho, so that its prediction holds
+    the part of the ripple a canceller leaves (or, without one, what the loop makes of it).
+
+    Parameters
+    ----------
+    controller : step-contract controller
+        As it runs (with its ripple canceller, if any).
+    model : FopdtModel
+        The identified plant (with a structure model: its FOPDT with the second lag in L).
+    ripple : dict
+        :attr:`StepModel.ripple` with ``pulses_per_rev``.
+    env : servotune.design.envelope.Envelope
+
+    Returns
+    -------
+    dict
+        ``overshoot_percent`` (worst), ``worst_step`` [from_rpm, to_rpm], the same of the steps
+        that neither start nor end where the ripple folds to 0 Hz
+        (:func:`servotune.runtime.ripple_canceller.at_fold`: ``overshoot_percent_off_fold``,
+        ``worst_step_off_fold``), ``sse_rpm`` (largest), ``steps`` and ``fold_steps``.
+    """
+    plant = motor_with_ripple(model, int(ripple["pulses_per_rev"]), float(ripple.get("source_fraction") or 0.0),
+                              float(ripple.get("tacho_filter_s", 0.0)))
+    rows = held_steps(controller, plant, [(s.from_rpm, s.to_rpm) for s in envelope_steps(env)])
+    worst = max(rows, key=lambda r: r["os"])
+    p, ts = int(ripple["pulses_per_rev"]), controller.sample_time_s
+    off = [r for r in rows if not (at_fold(r["from"], p, ts) or at_fold(r["to"], p, ts))] or rows
+    worst_off = max(off, key=lambda r: r["os"])
+    return {"overshoot_percent": worst["os"], "worst_step": [worst["from"], worst["to"]],
+            "overshoot_percent_off_fold": worst_off["os"], "worst_step_off_fold": [worst_off["from"], worst_off["to"]],
+            "sse_rpm": max(r["sse"] for r in rows), "steps": len(rows), "fold_steps": len(rows) - len(off)}
+
+
 def _interrupt_signal(exc: KeyboardInterrupt) -> int:
     """The signal behind a KeyboardInterrupt: SIGTERM, SIGHUP, SIGQUIT (``servotune.interrupts``) or SIGINT."""
     from servotune.interrupts import interrupt_signal
@@ -715,7 +817,7 @@ def _interrupt_signal(exc: KeyboardInterrupt) -> int:
 
 
 def _design(designer: Designer, model: FopdtModel, box: ModelBox, robust: bool, settings: AutotuneSettings,
-            progress: Progress, stage: str, structure: P2dModel | None = None) -> Design:
+            progress: Progress, stage: str, structure: P2dModel | None = None, ripple: dict | None = None) -> Design:
     import signal
 
     from servotune.interrupts import Terminated, received_signal
@@ -723,7 +825,8 @@ def _design(designer: Designer, model: FopdtModel, box: ModelBox, robust: bool, 
     t0 = time.perf_counter()
     try:
         ctrl, data = designer(model, box, robust, settings, progress)
-        predicted = predicted_metrics(ctrl, box, settings, structure)
+        ctrl, data = ripple_cancelled(ctrl, data, model, ripple or {})
+        predicted = predicted_metrics(ctrl, box, settings, structure, ripple)
     except KeyboardInterrupt:
         raise
     except Exception as exc:
@@ -980,12 +1083,19 @@ class StepModel:
         the FOPDT folds into T and L): the verification and the prediction use it as well.
     second_lag : dict
         :func:`servotune.sysid.p2d.second_lag_report` of that test (empty if not run).
+    ripple : dict
+        The tacho's commutator ripple on the record's held levels
+        (:func:`servotune.sysid.ripple.record_ripple`): ``pulses_per_rev`` (None unless named),
+        ``ripple_fraction`` and the ``tacho_filter_s`` the canceller models (the structure
+        model's second lag, else 0). With ``pulses_per_rev``, every design runs with the ripple
+        cancelled (:func:`ripple_cancelled`).
     """
 
     identification: Any
     plan: StepPlan
     structure: P2dModel | None = None
     second_lag: dict = field(default_factory=dict)
+    ripple: dict = field(default_factory=dict)
 
     @property
     def model(self) -> FopdtModel:
@@ -994,7 +1104,8 @@ class StepModel:
     def to_dict(self) -> dict:
         return {**self.identification.to_dict(), "step_experiment": dict(self.plan.__dict__),
                 "second_lag": dict(self.second_lag),
-                "structure": None if self.structure is None else self.structure.to_dict()}
+                "structure": None if self.structure is None else self.structure.to_dict(),
+                "ripple": dict(self.ripple)}
 
 
 @dataclass(frozen=True)
@@ -1164,7 +1275,62 @@ def identify_step(result: Any, plan: StepPlan, settings: AutotuneSettings) -> St
         fit = fit_p2d(t[keep], u[keep], y[keep], ident.model, lag_max_s)
     ssr = float(ident.residuals["rms_v"]) ** 2 * int(keep.sum())
     report = second_lag_report(int(keep.sum()), ssr, settings.sample_time_s, fit)
-    return StepModel(ident, plan, fit.model if report["significant"] else None, report)
+    structure = fit.model if report["significant"] else None
+    return StepModel(ident, plan, structure, report, _step_ripple(t[keep], u[keep], y[keep], structure))
+
+
+def _step_ripple(t, u, y, structure: P2dModel | None) -> dict:
+    """The ripple of the step experiment's held levels, as :class:`StepModel` keeps it."""
+    try:
+        report = record_ripple(t, u, y)
+    except ValueError:
+        return {}
+    # The canceller needs the tacho filter τ (its phase and gain at the ripple's frequency): the
+    # second lag the P2D test finds, else what the ripple's fraction at the levels' speeds says.
+    pulses = report.pulses_per_rev
+    if not pulses:
+        return {"pulses_per_rev": None, "ripple_fraction": report.ripple_fraction, "tacho_filter_s": 0.0}
+    tau, fraction = ripple_filter_s(report, pulses)
+    if structure is not None:
+        tau = float(min(structure.lag2_s, 0.1))
+        fraction = float(np.median([r["amplitude_v"] / abs(r["y_v"]) * math.hypot(1.0, pulses * r["y_v"] * tau
+                                    * RPM_PER_VOLT * 2.0 * math.pi / 60.0)
+                                    for r in report.levels if r["significant"] and abs(r["y_v"]) > 0.0]))
+    # ripple_fraction: as the tacho's filter passes it at the levels; source_fraction: before it.
+    return {"pulses_per_rev": pulses, "ripple_fraction": report.ripple_fraction, "tacho_filter_s": tau,
+            "source_fraction": fraction}
+
+
+def ripple_cancelled(controller: Any, data: dict, model: FopdtModel, ripple: dict) -> tuple[Any, dict]:
+    """``controller`` with the tacho's ripple cancelled, and its file object, when ``ripple`` names
+    the pulses per revolution (else both unchanged).
+
+    Parameters
+    ----------
+    controller : step-contract controller
+    data : dict
+        Its controller-file object.
+    model : FopdtModel
+        The design model: what the canceller's LMS takes its error against.
+    ripple : dict
+        :attr:`StepModel.ripple`.
+
+    Returns
+    -------
+    (controller, data)
+        Wrapped in :class:`servotune.runtime.ripple_canceller.RippleCancelledController`, the
+        file with ``compensation.ripple`` (``servotune run`` and ``simulate`` apply it).
+    """
+    if not ripple.get("pulses_per_rev"):
+        return controller, data
+    # |W| at most 2.5 times the fraction found (and 5 %): a guard against a weight thrown by a
+    # transient the model misses, with room for the fraction's error.
+    fraction = float(ripple.get("source_fraction") or 0.02)
+    canceller = RippleCanceller(int(ripple["pulses_per_rev"]), model, adapt_s=RIPPLE_ADAPT_S,
+                                tacho_filter_s=float(ripple.get("tacho_filter_s", 0.0)),
+                                max_fraction=min(0.05, 2.5 * fraction))
+    comp = {**(data.get("compensation") or {}), "ripple": canceller.to_dict()}
+    return RippleCancelledController(controller, canceller), {**data, "compensation": comp}
 
 
 def fit_profile(settings: AutotuneSettings, step: StepModel) -> AutotuneSettings:
@@ -1216,7 +1382,7 @@ def first_design(designer: Designer, step: StepModel, settings: AutotuneSettings
     say("robust design over " + ", ".join(f"{p} [{lo:.4g}, {hi:.4g}]" for p, (lo, hi) in box.intervals.items())
         + ("" if step.structure is None else f"; verified on the P2D too (T2 {step.structure.lag2_s:.3g} s)"))
     try:  # nothing is driven while a design runs: an interrupt ends the tuning with what was done
-        design = _design(designer, step.model, box, True, settings, progress, "robust", step.structure)
+        design = _design(designer, step.model, box, True, settings, progress, "robust", step.structure, step.ripple)
     except KeyboardInterrupt as exc:
         return Tuning(box, None, stopped="interrupted during the first design", signum=_interrupt_signal(exc))
     stopped = "" if design.predicted["ok"] else "the first design failed its verification in simulation"
@@ -1247,7 +1413,11 @@ def reidentify(signals: tuple, design: Design, settings: AutotuneSettings) -> Cl
     t0 = time.perf_counter()
     try:
         t, r, y, u = signals
-        fit = fit_closed_loop(t, r, y, design.controller, u_v=u, start=design.model,
+        # The fit simulates the loop without the tacho's ripple: a ripple canceller there has
+        # nothing to cancel, and the controller it wraps is the loop's (and steps many models at once).
+        known = design.controller.inner if isinstance(design.controller, RippleCancelledController) \
+            else design.controller
+        fit = fit_closed_loop(t, r, y, known, u_v=u, start=design.model,
                               noise_draws=settings.closed_loop_noise_draws)
         ci = {k: (float(lo), float(hi)) for k, (lo, hi) in fit.ci95.items()}
         ci = _structure_widened(ci, fit.model, fit.residual_v, signals[1], settings.sample_time_s)
@@ -1500,11 +1670,12 @@ def redesign(designer: Designer, tuning: Tuning, box: ModelBox, step: StepModel,
         With the new design as ``current``; stopped if it fails its verification or is interrupted.
     """
     try:
-        candidate = _design(designer, box.centre, box, False, settings, progress, "nominal", step.structure)
+        candidate = _design(designer, box.centre, box, False, settings, progress, "nominal", step.structure,
+                            step.ripple)
         if not candidate.predicted["ok"]:
             say("the nominal redesign fails its verification on the narrowed set: robust design over it")
             robust = _design(designer, box.centre, box, True, settings, progress, "robust (nominal not verified)",
-                             step.structure)
+                             step.structure, step.ripple)
             candidate = replace(robust, time_s=robust.time_s + candidate.time_s)
     except KeyboardInterrupt as exc:
         return replace(tuning, box=box, signum=_interrupt_signal(exc), stopped=f"interrupted during redesign {number}")
@@ -1626,6 +1797,9 @@ def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, 
     m = step.model
     say(f"identified K {m.gain:.4g}, T {m.time_constant_s:.4g} s, L {m.dead_time_s:.4g} s"
         + ("" if step.structure is None else f"; a second lag T2 {step.structure.lag2_s:.3g} s is significant"))
+    if step.ripple.get("pulses_per_rev"):
+        say(f"tacho ripple at {step.ripple['pulses_per_rev']} pulses per revolution "
+            f"({100 * (step.ripple['ripple_fraction'] or 0.0):.2g} %): every design runs with it cancelled")
     settings = fit_profile(settings, step)
     if settings.profile_top_rpm is not None:
         say(f"the profile's middle set-point is {settings.profile_top_rpm:g} RPM: what the model set holds")
