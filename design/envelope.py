@@ -35,6 +35,7 @@ import numpy as np
 from servotune.design.metrics import BAND_FRACTION, STEADY_FRACTION, _settled_from
 from servotune.design.zoh_limit import zoh_settling_limit
 from servotune.kernel.errors import InputError
+from servotune.kernel.jsonfile import JsonObject
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.rig import CE110, Rig
 from servotune.kernel.scenarios import DEFAULT_LOAD_V, Scenario
@@ -316,7 +317,7 @@ def envelope_in_rig_units(data: Any, rig: Rig) -> Any:
         return [envelope_in_rig_units(v, rig) for v in data]
     if not isinstance(data, dict):
         return data
-    out: dict[str, Any] = {}
+    out: JsonObject = {}
     for key, value in data.items():
         if key.endswith("_rpm") and isinstance(value, (int, float)) and not isinstance(value, bool):
             out[key[:-4] + "_y"] = value / to_frame

@@ -24,10 +24,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
+from servotune.kernel.contract import FloatOrArray, RangedController
 from servotune.kernel.errors import InputError
 from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller
+
+if TYPE_CHECKING:  # the rig path needs numpy only: the sysid type is for the checker
+    from servotune.sysid.static_curve import StaticCurve
 
 COMPENSATION_KEYS = ("offset_v", "dead_band_v", "smooth_v", "fraction")
 
@@ -68,7 +72,8 @@ class DeadBandCompensation:
             raise ValueError(f"compensation fraction must be in [0, 1], got {self.fraction}")
 
     @classmethod
-    def from_static_curve(cls, curve: Any, smooth_v: float = 0.05, fraction: float = 1.0) -> DeadBandCompensation:
+    def from_static_curve(cls, curve: StaticCurve, smooth_v: float = 0.05,
+                          fraction: float = 1.0) -> DeadBandCompensation:
         """The compensation of a fitted static curve (``servotune.sysid.static_curve.StaticCurve``).
 
         Parameters
@@ -125,7 +130,7 @@ class DeadBandCompensation:
                 "fraction": self.fraction}
 
     @classmethod
-    def from_dict(cls, data: Any, where: str = "controller") -> DeadBandCompensation:
+    def from_dict(cls, data: object, where: str = "controller") -> DeadBandCompensation:
         """Read a ``compensation`` object (``InputError`` naming ``where`` when invalid).
 
         Parameters
@@ -161,7 +166,7 @@ class CompensatedController:
     compensation : DeadBandCompensation
     """
 
-    inner: Any
+    inner: RangedController
     compensation: DeadBandCompensation
 
     @property
@@ -176,18 +181,18 @@ class CompensatedController:
     def u_max_v(self) -> float:
         return self.inner.u_max_v
 
-    def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> Any:
+    def initial_state(self, r: FloatOrArray = 0.0, y: FloatOrArray = 0.0, u: FloatOrArray = 0.0) -> object:
         """The inner controller's state, started bumplessly at the v that gives the command ``u``."""
         return self.inner.initial_state(r, y, self.compensation.virtual_v(float(u)) if u else 0.0)
 
-    def step(self, state: Any, r: Any, y: Any) -> tuple[float, Any]:
+    def step(self, state: object, r: FloatOrArray, y: FloatOrArray) -> tuple[float, object]:
         """v from the inner controller, then u = command_v(v) clipped to the range."""
         v, state = self.inner.step(state, r, y)
         u = self.compensation.command_v(float(v))
         return min(max(u, self.inner.u_min_v), self.inner.u_max_v), state
 
 
-def compensated_from_file(controller: Any, data: dict, where: str = "controller") -> Any:
+def compensated_from_file(controller: RangedController, data: dict, where: str = "controller") -> RangedController:
     """``controller`` wrapped in the compensation the file's ``compensation`` object names, if any.
 
     Parameters

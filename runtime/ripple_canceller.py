@@ -40,12 +40,12 @@ import cmath
 import functools
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
-from servotune.kernel.contract import RangedController
+from servotune.kernel.contract import FloatOrArray, RangedController
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
-from servotune.kernel.plant import FopdtPlant
+from servotune.kernel.plant import FopdtPlant, PlantState
 
 RIPPLE_KEYS = ("pulses_per_rev", "adapt_s", "tacho_filter_s", "max_fraction", "rpm_per_volt", "model")
 # The RLS's covariance at the start and at most [1/V²]: W's prior spread, a ripple fraction of
@@ -148,7 +148,7 @@ class RippleCanceller:
                 "max_fraction": self.max_fraction, "rpm_per_volt": self.rpm_per_volt, "model": self.model.to_dict()}
 
     @classmethod
-    def from_dict(cls, data: Any, where: str = "controller") -> RippleCanceller:
+    def from_dict(cls, data: object, where: str = "controller") -> RippleCanceller:
         """Read a ``ripple`` object (``InputError`` naming ``where`` when invalid).
 
         Parameters
@@ -181,11 +181,11 @@ class RippleState(NamedTuple):
     """The inner controller's state, the angle and the speed (ripple cancelled) at the last sample, the weight,
     the model's state and the last differences."""
 
-    inner: Any
+    inner: object  # the inner controller's own state, opaque here
     angle_rad: float
     last_y_v: float
     weight: complex
-    model: Any
+    model: PlantState
     last_error_v: float
     last_reference: complex
     p: tuple  # the RLS covariance (P00, P01, P11) [1/V²]
@@ -221,7 +221,7 @@ class RippleCancelledController:
     def _plant(self) -> FopdtPlant:
         return FopdtPlant(self.canceller.model, self.sample_time_s)
 
-    def initial_state(self, r: Any = 0.0, y: Any = 0.0, u: Any = 0.0) -> RippleState:
+    def initial_state(self, r: FloatOrArray = 0.0, y: FloatOrArray = 0.0, u: FloatOrArray = 0.0) -> RippleState:
         """The inner controller's bumpless state; the weight 0, the model settled at ``u``."""
         return RippleState(self.inner.initial_state(r, y, u), 0.0, float(y), 0j,
                            self._plant.initial_state(float(u)), 0.0, 0j, (P_MAX, 0.0, P_MAX))
@@ -234,7 +234,7 @@ class RippleCancelledController:
         h = 1.0 / complex(1.0, p * w * c.tacho_filter_s)  # signed: backwards, the harmonic turns the other way
         return y_v * h * cmath.exp(1j * p * (angle_rad + c.tacho_filter_s * w))
 
-    def step(self, state: RippleState, r: Any, y: Any) -> tuple[float, RippleState]:
+    def step(self, state: RippleState, r: FloatOrArray, y: FloatOrArray) -> tuple[float, RippleState]:
         """Cancel, step the inner controller on y − r̂, adapt W, advance the model and the angle."""
         c = self.canceller
         ts = self.sample_time_s

@@ -64,26 +64,35 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from servotune.design.envelope import (
     TRACKING_GAIN,
+    Envelope,
     check_envelope,
     default_envelope,
     envelope_steps,
     simulate_steps,
     top_speed_rpm,
 )
+from servotune.kernel.contract import Controller, RangedController
 from servotune.kernel.errors import InputError
+from servotune.kernel.jsonfile import JsonObject
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
 from servotune.kernel.motor import motor_with_ripple
 from servotune.kernel.scenarios import Scenario
-from servotune.kernel.simulate import simulate_closed_loop
+from servotune.kernel.simulate import PlantLike, simulate_closed_loop
 from servotune.runtime.experiment import StaircaseExperiment, StepExperiment
 from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller, at_fold
 from servotune.sysid.p2d import fit_p2d, second_lag_report
+
+if TYPE_CHECKING:
+    from servotune.design.metrics import SegmentMetrics
+    from servotune.runtime.backends import Backend
+    from servotune.runtime.loop import RunResult
+    from servotune.sysid.identify import IdentificationResult
 from servotune.sysid.ripple import record_ripple, ripple_filter_s
 
 AUTOTUNE_SCHEMA = "servotune.autotune/1"
@@ -337,7 +346,7 @@ def narrowed_box(previous: ModelBox, new: ModelBox) -> tuple[ModelBox, bool]:
 class Design:
     """A designed controller: the controller, its file object and how it was obtained."""
 
-    controller: Any
+    controller: RangedController
     data: dict
     stage: str  # "robust", "nominal" or "robust (nominal not verified)"
     model: FopdtModel
@@ -430,7 +439,7 @@ class RigStepFailed(Exception):
     when the output was set to 0 V).
     """
 
-    def __init__(self, what: str, result: Any, steps: Sequence = ()) -> None:
+    def __init__(self, what: str, result: RunResult, steps: Sequence = ()) -> None:
         self.what, self.result, self.steps = what, result, tuple(steps)
         self.output_may_be_v = None if result.safe_stop_ok else float(result.u_v[-1])
         if result.ended == "completed" and not result.safe_stop_ok:
@@ -439,7 +448,7 @@ class RigStepFailed(Exception):
             super().__init__(f"the {what} ended early: {result.reason}")
 
 
-def rig_step_record(step: str, log: str, result: Any) -> dict:
+def rig_step_record(step: str, log: str, result: RunResult) -> dict:
     """What ``autotune.json`` and ``report.md`` record of one rig step: how it ended and its final write.
 
     Parameters
@@ -464,7 +473,7 @@ def rig_step_record(step: str, log: str, result: Any) -> dict:
             "output_may_be_v": None if ok else float(result.u_v[-1])}
 
 
-def check_rig_step(step: str, log: str, result: Any, steps: list) -> bool:
+def check_rig_step(step: str, log: str, result: RunResult, steps: list) -> bool:
     """Record a rig step in ``steps``; whether its final 0 V write succeeded (the next step may run).
 
     Parameters
@@ -490,7 +499,7 @@ def _finite(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
 
-def _signal_number(result: Any) -> int | None:
+def _signal_number(result: RunResult) -> int | None:
     if getattr(result, "ended", None) != "signal":
         return None
     import signal
@@ -596,8 +605,8 @@ def design_pid(model: FopdtModel, box: ModelBox, robust: bool, settings: Autotun
     return controller_from_dict(data, "the autotune's design"), data
 
 
-def _profile_overshoots(controller: Any, plants: Sequence[Any], fopdt: Sequence[FopdtModel],
-                        settings: AutotuneSettings) -> list[list[Any]]:
+def _profile_overshoots(controller: Controller, plants: Sequence[PlantLike], fopdt: Sequence[FopdtModel],
+                        settings: AutotuneSettings) -> list[list[SegmentMetrics]]:
     """The set-point steps' metrics (``SegmentMetrics``) of the profile on each plant, judged against
     the limit of the matching FOPDT of ``fopdt``."""
     from servotune.design.metrics import segment_metrics
@@ -608,7 +617,8 @@ def _profile_overshoots(controller: Any, plants: Sequence[Any], fopdt: Sequence[
     responses = []
     if all(isinstance(p, FopdtModel) for p in plants) and not isinstance(controller, RippleCancelledController):
         # (A ripple canceller steps in floats: its loops run one plant at a time, below.)
-        resp = simulate_closed_loop(controller, list(plants), scenario, u_min_v=-u, u_max_v=u)
+        fopdts = [p for p in plants if isinstance(p, FopdtModel)]  # all of them (the test above)
+        resp = simulate_closed_loop(controller, fopdts, scenario, u_min_v=-u, u_max_v=u)
         y, uu = np.atleast_2d(resp.y_v), np.atleast_2d(resp.u_v)
         responses = [(resp.t_s, resp.r_v, y[i], uu[i]) for i in range(len(plants))]
     else:
@@ -619,7 +629,7 @@ def _profile_overshoots(controller: Any, plants: Sequence[Any], fopdt: Sequence[
              if s.kind == "setpoint"] for (t, r, y, uu), m in zip(responses, fopdt, strict=True)]
 
 
-def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings,
+def predicted_metrics(controller: RangedController, box: ModelBox, settings: AutotuneSettings,
                       structure: P2dModel | None = None, ripple: dict | None = None) -> dict:
     """Simulate the profile on every model of ``box``; the worst overshoot [%] and settling ratio.
 
@@ -667,7 +677,7 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
                 centre_os = max(centre_os, os_)
     ceiling = settings.overshoot_ceiling_percent
     ok = first_os <= ceiling and centre_os <= ceiling and math.isfinite(worst_ratio)
-    out: dict[str, Any] = {"models": len(models), "worst_overshoot_percent": worst_os,
+    out: JsonObject = {"models": len(models), "worst_overshoot_percent": worst_os,
                            "first_step_overshoot_percent": first_os, "centre_overshoot_percent": centre_os,
                            "worst_settling_ratio": _finite(worst_ratio), "predicted_overshoot_percent": centre_os}
     if structure is not None:
@@ -700,7 +710,7 @@ def predicted_metrics(controller: Any, box: ModelBox, settings: AutotuneSettings
     return out
 
 
-def structure_envelope(controller: Any, model: FopdtModel, structure: Any, env: Any) -> dict:
+def structure_envelope(controller: Controller, model: FopdtModel, structure: PlantLike, env: Envelope) -> dict:
     """The envelope's steps simulated on ``structure`` (any plant), judged as the nominal check.
 
     Parameters
@@ -729,8 +739,8 @@ def structure_envelope(controller: Any, model: FopdtModel, structure: Any, env: 
 HELD_PRE_S = 6.0  # held before each step of held_steps: twelve of the ripple canceller's RIPPLE_ADAPT_S
 
 
-def held_steps(controller: Any, plant: Any, steps: Sequence[tuple[float, float]], pre_s: float = HELD_PRE_S,
-               segment_s: float = 4.0) -> list[dict]:
+def held_steps(controller: RangedController, plant: PlantLike, steps: Sequence[tuple[float, float]],
+               pre_s: float = HELD_PRE_S, segment_s: float = 4.0) -> list[dict]:
     """Each (from, to) step [RPM] from the steady state before it, reached from rest as a run reaches it.
 
     The loop starts at rest, holds ``from`` for ``pre_s`` (a ripple canceller adapts on the way
@@ -772,7 +782,7 @@ def held_steps(controller: Any, plant: Any, steps: Sequence[tuple[float, float]]
     return out
 
 
-def ripple_envelope(controller: Any, model: FopdtModel, ripple: dict, env: Any) -> dict:
+def ripple_envelope(controller: RangedController, model: FopdtModel, ripple: dict, env: Envelope) -> dict:
     """The envelope's steps (:func:`held_steps`) on the identified plant with the identified ripple.
 
     The plant is :func:`servotune.kernel.motor.motor_with_ripple` of ``model`` and ``ripple``
@@ -845,12 +855,13 @@ def _design(designer: Designer, model: FopdtModel, box: ModelBox, robust: bool, 
 # Rig steps
 
 
-def _rest(backend: Any, settings: AutotuneSettings, sleep: Callable[[float], None]) -> None:
+def _rest(backend: Backend, settings: AutotuneSettings, sleep: Callable[[float], None]) -> None:
     if getattr(backend, "name", "") != "sim" and settings.rest_s > 0:
         sleep(settings.rest_s)  # the output is at 0 V: let the motor stop, so the record starts from rest
 
 
-def _open_loop(rig: RigSession, index: int, experiment: Any, log_name: str, model: FopdtModel | None = None):
+def _open_loop(rig: RigSession, index: int, experiment: StepExperiment | StaircaseExperiment, log_name: str,
+               model: FopdtModel | None = None):
     from servotune.runtime.experiment import run_step_experiment
 
     backend = rig.factory(index)
@@ -870,7 +881,8 @@ def _identify_record(result, dead_time_max_s: float | None = None, from_s: float
                     check_second_lag=False, dead_time_max_s=dead_time_max_s)
 
 
-def _closed_loop_run(rig: RigSession, index: int, controller: Any, log_name: str, model: FopdtModel | None = None):
+def _closed_loop_run(rig: RigSession, index: int, controller: RangedController, log_name: str,
+                     model: FopdtModel | None = None):
     from servotune.runtime.loop import LoopSettings, run
 
     settings = rig.settings
@@ -1021,7 +1033,7 @@ class RigSession:
         The files written, and the ``rig_step_record`` of each rig step.
     """
 
-    factory: Callable[[int], Any]
+    factory: Callable[[int], Backend]
     settings: AutotuneSettings
     out: Path
     sleep: Callable[[float], None]
@@ -1060,7 +1072,7 @@ class StepPlan:
     fit_from_s: float
     steps: int = 1
 
-    def experiment(self, sample_time_s: float) -> Any:
+    def experiment(self, sample_time_s: float) -> StepExperiment | StaircaseExperiment:
         """The open-loop schedule (``servotune.runtime.experiment``)."""
         if self.steps == 1:
             return StepExperiment(self.from_v, self.to_v, self.at_s, self.duration_s, sample_time_s)
@@ -1091,7 +1103,7 @@ class StepModel:
         cancelled (:func:`ripple_cancelled`).
     """
 
-    identification: Any
+    identification: IdentificationResult
     plan: StepPlan
     structure: P2dModel | None = None
     second_lag: dict = field(default_factory=dict)
@@ -1223,7 +1235,7 @@ def plan_step(probe: Probe, settings: AutotuneSettings) -> StepPlan:
     return StepPlan(low_v, high_v, hold_s, (steps + 1) * hold_s, hold_s - max(0.5, 2.0 * settle_s), steps)
 
 
-def step_experiment(rig: RigSession, probe: Probe, plan: StepPlan) -> Any:
+def step_experiment(rig: RigSession, probe: Probe, plan: StepPlan) -> RunResult:
     """*Step*: run the planned step experiment (the follow check on the probe's model).
 
     Parameters
@@ -1250,7 +1262,7 @@ def step_experiment(rig: RigSession, probe: Probe, plan: StepPlan) -> Any:
     return result
 
 
-def identify_step(result: Any, plan: StepPlan, settings: AutotuneSettings) -> StepModel:
+def identify_step(result: RunResult, plan: StepPlan, settings: AutotuneSettings) -> StepModel:
     """*Identify*: the FOPDT of the step experiment's record from ``plan.fit_from_s`` on, with its 95 %
     intervals, and (between moving levels) the P2D test of a second lag on the same record.
 
@@ -1301,7 +1313,8 @@ def _step_ripple(t, u, y, structure: P2dModel | None) -> dict:
             "source_fraction": fraction}
 
 
-def ripple_cancelled(controller: Any, data: dict, model: FopdtModel, ripple: dict) -> tuple[Any, dict]:
+def ripple_cancelled(controller: RangedController, data: dict, model: FopdtModel,
+                     ripple: dict) -> tuple[RangedController, dict]:
     """``controller`` with the tacho's ripple cancelled, and its file object, when ``ripple`` names
     the pulses per revolution (else both unchanged).
 
@@ -1482,7 +1495,8 @@ def _current(tuning: Tuning) -> Design:
     return tuning.current
 
 
-def _ended_early(tuning: Tuning, index: int, result: Any, signals: tuple, times_s: dict, rig: RigSession) -> Tuning:
+def _ended_early(tuning: Tuning, index: int, result: RunResult, signals: tuple, times_s: dict,
+                 rig: RigSession) -> Tuning:
     """A run that did not end normally, or whose final 0 V write failed: not judged, not accepted."""
     name, design, best = f"iter{index}_run.csv", _current(tuning), tuning.best
     signum = _signal_number(result)
@@ -1738,7 +1752,7 @@ def _final_result(rig: RigSession, probe: Probe, step: StepModel, tuning: Tuning
 # The autotune
 
 
-def autotune(backend_factory: Callable[[int], Any], settings: AutotuneSettings, out_dir,
+def autotune(backend_factory: Callable[[int], Backend], settings: AutotuneSettings, out_dir,
              designer: Designer | None = None, progress: Progress = None,
              sleep: Callable[[float], None] = time.sleep, rig_steps: list | None = None) -> AutotuneResult:
     """Tune a PIDNN on the plant behind ``backend_factory`` (see the module docstring).

@@ -19,7 +19,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("servotune", "sysid", "design", "runtime")
 
-NOT_YET = "not reviewed yet: changed by another branch this session (issue 23 follow-up)"
 DYNAMIC = "a PEP 562 / delegating __getattr__: the attribute's type is the looked-up object's"
 # file -> (uses of Any allowed, reason)
 ALLOWED: dict[str, tuple[int, str]] = {
@@ -33,10 +32,8 @@ ALLOWED: dict[str, tuple[int, str]] = {
     "design/metrics.py": (1, "keyword arguments shared by SegmentMetrics' two constructions (str and float fields)"),
     "design/learning_bound.py": (1, "casadi's stubs type nlpsol's problem dict for SX only; this NLP is MX"),
     "runtime/daq_backend.py": (1, "nidaqmx's error code: an int or an enum with .value, by version"),
-    "servotune/autotune.py": (23, NOT_YET),
-    "runtime/compensation.py": (13, NOT_YET),
-    "design/envelope.py": (3, NOT_YET),
-    "servotune/kernel/controller_file.py": (2, NOT_YET),
+    "design/envelope.py": (2, "envelope_in_rig_units takes any JSON value and returns the same kind"),
+    "servotune/kernel/controller_file.py": (1, "controller_to_dict's extra file keys: any JSON value"),
 }
 
 

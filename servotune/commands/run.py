@@ -469,7 +469,7 @@ def _controller_to_run(controller, data: dict, args):
 
         if args.learn:
             raise InputError(f"{args.controller} has a dead-band compensation; online learning does not take one")
-        controller_run = compensated_from_file(controller_run, data, args.controller)
+        controller_run = compensated_from_file(controller, data, args.controller)  # (no learning, above)
     return controller_run
 
 

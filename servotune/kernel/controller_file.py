@@ -19,7 +19,7 @@ from typing import Any
 
 from servotune.kernel.contract import Controller, RangedController
 from servotune.kernel.errors import InputError
-from servotune.kernel.jsonfile import read_json, write_json
+from servotune.kernel.jsonfile import JsonObject, read_json, write_json
 from servotune.kernel.kinds import MAGNITUDE_MAX, Common, kind_named, kind_of
 from servotune.kernel.kinds import file_number as _number
 from servotune.kernel.model import FopdtModel, check_plausible
@@ -92,7 +92,7 @@ def controller_to_dict(controller: Controller, method: str, model: FopdtModel | 
     dict
     """
     kind = kind_of(controller)
-    out: dict[str, Any] = {"method": method, "sample_time_s": controller.sample_time_s,
+    out: JsonObject = {"method": method, "sample_time_s": controller.sample_time_s,
                            "u_min_v": controller.u_min_v, "u_max_v": controller.u_max_v}  # type: ignore[attr-defined]
     out.update(kind.to_dict(controller, form))
     if model is not None:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import collections
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, TypeAlias
 
 import numpy as np
 import numpy.typing as npt
@@ -38,6 +38,9 @@ from servotune.kernel.plant import (
     fopdt_next,
 )
 from servotune.kernel.saturation import FLOATS, clip
+
+# What the simulator runs as one plant: a model (sampled here) or a sampled plant.
+PlantLike: TypeAlias = FopdtModel | P2dModel | Ce110Motor | Plant
 
 
 class ScenarioSignals(Protocol):
