@@ -24,14 +24,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from servotune.kernel.contract import FloatOrArray, RangedController
 from servotune.kernel.errors import InputError
 from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller
 
-if TYPE_CHECKING:  # the rig path needs numpy only: the sysid type is for the checker
-    from servotune.sysid.static_curve import StaticCurve
+
+class StaticCurveLike(Protocol):
+    """What the compensation reads of a fitted static curve (``servotune.sysid.static_curve.StaticCurve``;
+    the runtime does not import sysid)."""
+
+    @property
+    def dead_band_v(self) -> float | None: ...
+
+    @property
+    def offset_v(self) -> float | None: ...
 
 COMPENSATION_KEYS = ("offset_v", "dead_band_v", "smooth_v", "fraction")
 
@@ -72,7 +80,7 @@ class DeadBandCompensation:
             raise ValueError(f"compensation fraction must be in [0, 1], got {self.fraction}")
 
     @classmethod
-    def from_static_curve(cls, curve: StaticCurve, smooth_v: float = 0.05,
+    def from_static_curve(cls, curve: StaticCurveLike, smooth_v: float = 0.05,
                           fraction: float = 1.0) -> DeadBandCompensation:
         """The compensation of a fitted static curve (``servotune.sysid.static_curve.StaticCurve``).
 
