@@ -165,7 +165,7 @@ def run(args) -> int:
 def _designer(name: str):
     from servotune.autotune import design_pid, design_pidnn
 
-    return {"pid": design_pid, "pidnn": design_pidnn}[name]
+    return {"pid": design_pid, "pidnn": design_pidnn}[name]  # "pid" is also the library's default
 
 
 def _driven_line(what: str, value: float) -> str:
@@ -186,8 +186,9 @@ def _tune(args, factory, settings, out: Path, priority) -> int:
     steps: list = []
     try:
         with priority, WindowsTimerResolution():
-            result = autotune(factory, settings, out, designer=_designer(args.design), progress=progress,
-                              rig_steps=steps)
+            # The default designer (the 2-DOF PID over the envelope) is the library's own default.
+            extra = {} if args.design == "pid" else {"designer": _designer(args.design)}
+            result = autotune(factory, settings, out, progress=progress, rig_steps=steps, **extra)
     except KeyboardInterrupt as exc:  # between rig steps (a run or a design stops on its own)
         from servotune.interrupts import interrupt_signal
 

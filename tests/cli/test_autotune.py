@@ -614,3 +614,24 @@ def test_the_command_tunes_the_envelope_pid_at_any_setpoint(tmp_path, setpoint, 
     assert isinstance(ctrl, PidController) and ctrl.anti_windup == "back-calculation"
     check = check_envelope(ctrl, truth, Envelope.from_dict(data["envelope"]))
     assert check.ok, check.worst()
+
+
+@pytest.mark.parametrize("flag, expected", [([], None), (["--design", "pid"], None),
+                                            (["--design", "pidnn"], "design_pidnn")])
+def test_the_design_option_picks_the_designer(tmp_path, plant_file, monkeypatch, flag, expected):
+    # Without --design pidnn the library's default designer runs (the 2-DOF PID over the envelope).
+    import servotune.autotune
+
+    seen = {}
+
+    def capture(factory, settings, out, **kwargs):
+        seen.update(kwargs, envelope=settings.envelope)
+        raise KeyboardInterrupt  # stop before any rig step: only the call is under test
+
+    monkeypatch.setattr(servotune.autotune, "autotune", capture)
+    rc = main(["autotune", "--backend", "sim", "--model", str(plant_file), "--setpoint", "200",
+               "-o", str(tmp_path / "o")] + flag)
+    assert rc == 130  # the interrupt, as a user's Ctrl-C between rig steps
+    designer = seen.get("designer")
+    assert seen["envelope"] is True
+    assert (designer is None) if expected is None else (designer.__name__ == expected)
