@@ -33,11 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from servotune.design.envelope import box_corners
 from servotune.design.margins import pid_ms
-from servotune.design.prefilter_bound import PrefilterBound, prefilter_lp, requirements_for
+from servotune.design.prefilter_bound import PrefilterBound, grid_and_corners, prefilter_lp, requirements_for
 from servotune.design.problem import MS_MAX_CORNER, MS_MAX_NOMINAL
-from servotune.design.windows import robust_model_set
 from servotune.sysid.identify import identify
 from servotune.sysid.records import read_step_record
 
@@ -54,11 +52,7 @@ FULL = {**LP, "thin_after_s": 10.0}
 def _setup():
     rec = read_step_record(str(DATA))
     nominal = identify(rec.t_s, rec.u_v, rec.y_v).model
-    models = robust_model_set(nominal)
-    corners = box_corners(nominal)
-    corner_idx = [int(np.argmin([abs(m.gain - c.gain) + abs(m.time_constant_s - c.time_constant_s)
-                                 + abs(m.dead_time_s - c.dead_time_s) for m in models])) for c in corners]
-    return nominal, models, models.index(nominal), corner_idx
+    return (nominal, *grid_and_corners(nominal))
 
 
 def _ms(gains: np.ndarray, models, ni: int, corner_idx) -> tuple[np.ndarray, np.ndarray]:

@@ -35,8 +35,7 @@ from servotune.design.envelope import (
     held_input_limit_s,
     simulate_steps,
 )
-from servotune.design.prefilter_bound import prefilter_lp, requirements_for
-from servotune.design.windows import robust_model_set
+from servotune.design.prefilter_bound import grid_and_corners, prefilter_lp, requirements_for
 from servotune.sysid.identify import identify
 from servotune.sysid.records import read_step_record
 
@@ -83,11 +82,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rec = read_step_record(str(DATA))
     nominal = identify(rec.t_s, rec.u_v, rec.y_v).model
-    models = robust_model_set(nominal)
+    models, nominal_index, corner_idx = grid_and_corners(nominal)
     corners = box_corners(nominal)
-    corner_idx = [int(np.argmin([abs(m.gain - c.gain) + abs(m.time_constant_s - c.time_constant_s)
-                                 + abs(m.dead_time_s - c.dead_time_s) for m in models])) for c in corners]
-    reqs = requirements_for(models, models.index(nominal), corner_idx, args.level, TS)
+    reqs = requirements_for(models, nominal_index, corner_idx, args.level, TS)
     t0 = time.perf_counter()
     lp = prefilter_lp(GAINS, models, reqs, horizon_s=4.0, sample_time_s=TS, thin_after_s=10.0, command_limit_v=10.0,
                       path_length_s=args.path_s)

@@ -33,14 +33,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from servotune.design.envelope import EnvelopeTargets, held_input_limit_s
+from servotune.design.envelope import EnvelopeTargets, box_corners, held_input_limit_s
+from servotune.design.windows import robust_model_set
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.pid import PidController
 from servotune.kernel.scenarios import Scenario
 from servotune.kernel.simulate import simulate_closed_loop
 
-__all__ = ["BAND", "PrefilterBound", "StepRequirement", "feedback_responses", "path_response", "prefilter_lp",
-           "requirements_for"]
+__all__ = ["BAND", "PrefilterBound", "StepRequirement", "feedback_responses", "grid_and_corners", "path_response",
+           "prefilter_lp", "requirements_for"]
 
 BAND = 0.02  # the ±2 % settling band of every target (servotune.design.metrics)
 _LINEAR_V = 1e9  # the actuator range of the linear loop: never reached
@@ -82,6 +83,26 @@ class PrefilterBound:
     violation: float
     binding: tuple[str, ...]
     taps: np.ndarray | None
+
+
+def grid_and_corners(nominal: FopdtModel) -> tuple[list[FopdtModel], int, list[int]]:
+    """The 27-model grid around ``nominal`` (K ±20 %, T ±20 %, L ±30 %), the nominal model's index
+    in it and the indices of the box's 8 corners.
+
+    Parameters
+    ----------
+    nominal : FopdtModel
+
+    Returns
+    -------
+    (models, nominal_index, corner_indices)
+    """
+    models = robust_model_set(nominal)
+    def distance(m: FopdtModel, c: FopdtModel) -> float:
+        return abs(m.gain - c.gain) + abs(m.time_constant_s - c.time_constant_s) + abs(m.dead_time_s - c.dead_time_s)
+
+    corners = [int(np.argmin([distance(m, c) for m in models])) for c in box_corners(nominal)]
+    return models, models.index(nominal), corners
 
 
 def requirements_for(models: Sequence[FopdtModel], nominal_index: int, corner_indices: Sequence[int],

@@ -26,7 +26,7 @@ import math
 from dataclasses import dataclass
 from typing import Protocol
 
-from servotune.kernel.contract import FloatOrArray, RangedController
+from servotune.kernel.contract import FloatOrArray, InnerRange, RangedController
 from servotune.kernel.errors import InputError
 from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller
 
@@ -164,7 +164,7 @@ class DeadBandCompensation:
 
 
 @dataclass(frozen=True)
-class CompensatedController:
+class CompensatedController(InnerRange):
     """A controller on the step contract whose output passes the dead-band compensation.
 
     Parameters
@@ -176,18 +176,6 @@ class CompensatedController:
 
     inner: RangedController
     compensation: DeadBandCompensation
-
-    @property
-    def sample_time_s(self) -> float:
-        return self.inner.sample_time_s
-
-    @property
-    def u_min_v(self) -> float:
-        return self.inner.u_min_v
-
-    @property
-    def u_max_v(self) -> float:
-        return self.inner.u_max_v
 
     def initial_state(self, r: FloatOrArray = 0.0, y: FloatOrArray = 0.0, u: FloatOrArray = 0.0) -> object:
         """The inner controller's state, started bumplessly at the v that gives the command ``u``."""

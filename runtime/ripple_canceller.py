@@ -42,9 +42,10 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from servotune.kernel.contract import FloatOrArray, RangedController
+from servotune.kernel.contract import FloatOrArray, InnerRange, RangedController
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
+from servotune.kernel.motor import apparent_frequency_hz
 from servotune.kernel.plant import FopdtPlant, PlantState
 
 RIPPLE_KEYS = ("pulses_per_rev", "adapt_s", "tacho_filter_s", "max_fraction", "rpm_per_volt", "model")
@@ -81,9 +82,7 @@ def at_fold(speed_rpm: float, pulses_per_rev: int, sample_time_s: float) -> bool
     -------
     bool
     """
-    f = abs(pulses_per_rev * speed_rpm / 60.0)
-    fs = 1.0 / sample_time_s
-    return abs(speed_rpm) > 0.0 and abs(f - fs * round(f / fs)) < 2.0 * FADE_HZ
+    return abs(speed_rpm) > 0.0 and apparent_frequency_hz(speed_rpm, pulses_per_rev, sample_time_s) < 2.0 * FADE_HZ
 
 
 def _fade(advance_rad: float, sample_time_s: float) -> float:
@@ -192,7 +191,7 @@ class RippleState(NamedTuple):
 
 
 @dataclass(frozen=True)
-class RippleCancelledController:
+class RippleCancelledController(InnerRange):
     """A controller on the step contract that reads the measurement with its ripple cancelled.
 
     Parameters
@@ -204,18 +203,6 @@ class RippleCancelledController:
 
     inner: RangedController
     canceller: RippleCanceller
-
-    @property
-    def sample_time_s(self) -> float:
-        return self.inner.sample_time_s
-
-    @property
-    def u_min_v(self) -> float:
-        return self.inner.u_min_v
-
-    @property
-    def u_max_v(self) -> float:
-        return self.inner.u_max_v
 
     @functools.cached_property
     def _plant(self) -> FopdtPlant:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from servotune.kernel.model import RPM_PER_VOLT
+from servotune.kernel.motor import apparent_frequency_hz
 from servotune.sysid.static_curve import settled_windows
 
 SIGNIFICANCE = 1e-3  # Fisher's g test, the chance that white noise alone gives such a peak
@@ -143,25 +144,6 @@ def remove_ripple(y_v, sample_time_s: float) -> tuple[np.ndarray, RippleEstimate
     trend = np.polyval(np.polyfit(k, y, 1), k)
     _, resid = _sinusoid_fit(y - trend, k, est.frequency_hz, float(sample_time_s))
     return trend + resid, est
-
-
-def apparent_frequency_hz(speed_rpm: float, pulses_per_rev: int, sample_time_s: float) -> float:
-    """The frequency at which a ripple of ``pulses_per_rev`` at ``speed_rpm`` appears when sampled.
-
-    Parameters
-    ----------
-    speed_rpm : float
-    pulses_per_rev : int
-    sample_time_s : float
-
-    Returns
-    -------
-    float
-        p·|n|/60 folded into [0, fs/2] [Hz].
-    """
-    fs = 1.0 / sample_time_s
-    f = abs(pulses_per_rev * speed_rpm / 60.0)
-    return abs(f - fs * round(f / fs))
 
 
 @dataclass(frozen=True)

@@ -95,3 +95,25 @@ class RangedController(Controller[State], Protocol[State]):
 
     @property
     def u_max_v(self) -> float: ...  # highest command [V]
+
+
+class InnerRange:
+    """For a wrapper of an ``inner`` controller (a compensation, a canceller): its sample time and
+    actuator range are the inner controller's."""
+
+    inner: RangedController
+
+    @property
+    def sample_time_s(self) -> float:
+        """Ts [s] of the inner controller."""
+        return self.inner.sample_time_s
+
+    @property
+    def u_min_v(self) -> float:
+        """The inner controller's lowest command [V]."""
+        return self.inner.u_min_v
+
+    @property
+    def u_max_v(self) -> float:
+        """The inner controller's highest command [V]."""
+        return self.inner.u_max_v

@@ -39,8 +39,8 @@ import numpy as np
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel, P2dModel
 from servotune.kernel.plant import expm
 
-__all__ = ["DEFAULT_MOTOR", "MOTOR_KIND", "Ce110Motor", "MotorPlant", "MotorState", "motor_for",
-           "motor_with_ripple", "random_motor", "small_signal_fopdt", "small_signal_p2d"]
+__all__ = ["DEFAULT_MOTOR", "MOTOR_KIND", "Ce110Motor", "MotorPlant", "MotorState", "apparent_frequency_hz",
+           "motor_for", "motor_with_ripple", "random_motor", "small_signal_fopdt", "small_signal_p2d"]
 
 MOTOR_KIND = "ce110-motor"
 # The tacho: 1 V per 200 RPM, as volts per rad/s.
@@ -375,6 +375,25 @@ def motor_with_ripple(model: FopdtModel, pulses_per_rev: int, ripple_fraction: f
                      ripple_fraction=float(ripple_fraction), ripple_pulses_per_rev=int(pulses_per_rev))
     _, t2, rest = _lags(base)
     return dataclasses.replace(base, drive_delay_s=max(0.0, model.dead_time_s - t2 - rest))
+
+
+def apparent_frequency_hz(speed_rpm: float, pulses_per_rev: int, sample_time_s: float) -> float:
+    """The frequency at which a ripple of ``pulses_per_rev`` at ``speed_rpm`` appears when sampled.
+
+    Parameters
+    ----------
+    speed_rpm : float
+    pulses_per_rev : int
+    sample_time_s : float
+
+    Returns
+    -------
+    float
+        p·|n|/60 folded into [0, fs/2] [Hz].
+    """
+    fs = 1.0 / sample_time_s
+    f = abs(pulses_per_rev * speed_rpm / 60.0)
+    return abs(f - fs * round(f / fs))
 
 
 def _quantise(value: float, bits: int, range_v: float) -> float:

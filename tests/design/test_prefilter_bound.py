@@ -109,3 +109,15 @@ def test_an_unstable_feedback_gets_no_path():
 def test_the_responses_need_a_proportional_gain():
     with pytest.raises(ValueError, match="Kp"):
         feedback_responses((0.0, 10.0, 0.0), [FopdtModel(1.0, 0.3, 0.03)], 10)
+
+
+def test_the_grid_holds_the_nominal_model_and_the_box_corners():
+    from servotune.design.envelope import box_corners
+    from servotune.design.prefilter_bound import grid_and_corners
+
+    nominal = FopdtModel(0.9, 0.4, 0.03)
+    models, ni, corners = grid_and_corners(nominal)
+    assert len(models) == 27 and models[ni] == nominal and len(set(corners)) == 8
+    for i, c in zip(corners, box_corners(nominal), strict=True):
+        assert models[i].gain == pytest.approx(c.gain) and models[i].dead_time_s == pytest.approx(c.dead_time_s)
+        assert models[i].time_constant_s == pytest.approx(c.time_constant_s)
