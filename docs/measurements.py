@@ -48,6 +48,8 @@ BENCHES: dict[str, tuple[str, list[str]]] = {
                         "--bisect", "5"]),
     "envelope_path": ("Operating envelope: an LP-designed set-point path on the whole envelope",
                       ["bench/envelope_path.py"]),
+    "motor_autotune": ("The physical motor: the autotune on 8 random motors, judged on the true speed",
+                       ["bench/motor.py", "--seeds", "8", "--autotune", "8"]),
     "autotune_setpoints": ("Autotune at 50, 200, 400 and 800 RPM on the 8 corner plants",
                            ["bench/autotune.py", "--setpoints", "50,200,400,800"]),
     "motor": ("The physical motor: identification, staircase, ripple on 20 random motors", ["bench/motor.py"]),

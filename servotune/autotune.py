@@ -698,7 +698,10 @@ def predicted_metrics(controller: RangedController, box: ModelBox, settings: Aut
         out["envelope"] = {"ok": check.ok, **check.worst()}
         if structure is not None:
             # On the structure model the envelope is required too: nothing else sees that plant.
-            out["structure_envelope"] = structure_envelope(controller, box.centre, structure, env)
+            # Without the canceller: it is judged where the ripple is (ripple_envelope below). On
+            # the ripple-free P2D it would adapt to the second lag its FOPDT misses alone (random
+            # motor 8: 16.9 % there, and no controller, where the true envelope off the fold is 2.3 %).
+            out["structure_envelope"] = structure_envelope(inner, box.centre, structure, env)
             ok = ok and out["structure_envelope"]["overshoot_percent"] <= settings.structure_overshoot_percent
         if ripple and ripple.get("pulses_per_rev"):
             # With the tacho's ripple named, the envelope on the identified plant with that ripple
