@@ -697,10 +697,8 @@ def predicted_metrics(controller: RangedController, box: ModelBox, settings: Aut
         check = check_envelope(inner, box.centre, env)
         out["envelope"] = {"ok": check.ok, **check.worst()}
         if structure is not None:
-            # On the structure model the envelope is required too: nothing else sees that plant.
-            # Without the canceller: it is judged where the ripple is (ripple_envelope below). On
-            # the ripple-free P2D it would adapt to the second lag its FOPDT misses alone (random
-            # motor 8: 16.9 % there, and no controller, where the true envelope off the fold is 2.3 %).
+            # Required on the structure model (nothing else sees that plant), without the canceller
+            # (structure_envelope says why).
             out["structure_envelope"] = structure_envelope(inner, box.centre, structure, env)
             ok = ok and out["structure_envelope"]["overshoot_percent"] <= settings.structure_overshoot_percent
         if ripple and ripple.get("pulses_per_rev"):
@@ -715,6 +713,11 @@ def predicted_metrics(controller: RangedController, box: ModelBox, settings: Aut
 
 def structure_envelope(controller: Controller, model: FopdtModel, structure: PlantLike, env: Envelope) -> dict:
     """The envelope's steps simulated on ``structure`` (any plant), judged as the nominal check.
+
+    The autotune passes the controller without its ripple canceller, which is judged where the
+    ripple is (:func:`ripple_envelope`): on the ripple-free P2D the canceller would adapt to the
+    second lag its FOPDT misses alone (random motor 8: 16.9 % there, and no controller, where the
+    true envelope off the fold is 2.3 %).
 
     Parameters
     ----------
