@@ -28,6 +28,7 @@ from typing import Protocol
 
 from servotune.kernel.contract import FloatOrArray, InnerRange, RangedController
 from servotune.kernel.errors import InputError
+from servotune.kernel.jsonfile import object_with_keys
 from servotune.runtime.ripple_canceller import RippleCancelledController, RippleCanceller
 
 
@@ -152,11 +153,7 @@ class DeadBandCompensation:
         -------
         DeadBandCompensation
         """
-        if not isinstance(data, dict) or not {"offset_v", "dead_band_v"} <= set(data):
-            raise InputError(f"{where}: 'compensation' must be an object with offset_v and dead_band_v")
-        unknown = sorted(set(data) - set(COMPENSATION_KEYS))
-        if unknown:
-            raise InputError(f"{where}: 'compensation' has unknown key(s) {', '.join(unknown)}")
+        data = object_with_keys(data, ("offset_v", "dead_band_v"), COMPENSATION_KEYS, "'compensation'", where)
         try:
             return cls(**{k: data[k] for k in COMPENSATION_KEYS if k in data})
         except (TypeError, ValueError) as exc:

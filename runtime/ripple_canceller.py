@@ -44,6 +44,7 @@ from typing import NamedTuple
 
 from servotune.kernel.contract import FloatOrArray, InnerRange, RangedController
 from servotune.kernel.errors import InputError
+from servotune.kernel.jsonfile import object_with_keys
 from servotune.kernel.model import RPM_PER_VOLT, FopdtModel
 from servotune.kernel.motor import apparent_frequency_hz
 from servotune.kernel.plant import FopdtPlant, PlantState
@@ -161,11 +162,7 @@ class RippleCanceller:
         -------
         RippleCanceller
         """
-        if not isinstance(data, dict) or not {"pulses_per_rev", "model"} <= set(data):
-            raise InputError(f"{where}: 'compensation.ripple' must be an object with pulses_per_rev and model")
-        unknown = sorted(set(data) - set(RIPPLE_KEYS))
-        if unknown:
-            raise InputError(f"{where}: 'compensation.ripple' has unknown key(s) {', '.join(unknown)}")
+        data = object_with_keys(data, ("pulses_per_rev", "model"), RIPPLE_KEYS, "'compensation.ripple'", where)
         try:
             model = FopdtModel.from_dict(data["model"])
             p = data["pulses_per_rev"]

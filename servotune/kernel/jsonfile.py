@@ -208,3 +208,35 @@ def _nesting_depth(text: str) -> int:
         elif ch in "]}":
             depth -= 1
     return deepest
+
+
+def object_with_keys(data: object, required: tuple[str, ...], allowed: tuple[str, ...], what: str,
+                     where: str) -> JsonObject:
+    """``data`` as a JSON object holding every ``required`` key and no key outside ``allowed``.
+
+    Parameters
+    ----------
+    data : object
+        The JSON value read.
+    required, allowed : tuple of str
+        Keys that must be there (named in this order in the error), and keys that may.
+    what : str
+        The object's name in errors (``'compensation.ripple'``).
+    where : str
+        The file named in errors.
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    InputError
+        One line naming ``where`` and ``what``.
+    """
+    if not isinstance(data, dict) or not set(required) <= set(data):
+        raise InputError(f"{where}: {what} must be an object with {' and '.join(required)}")
+    unknown = sorted(set(data) - set(allowed))
+    if unknown:
+        raise InputError(f"{where}: {what} has unknown key(s) {', '.join(unknown)}")
+    return data
