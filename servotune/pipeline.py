@@ -26,6 +26,7 @@ refused unless ``force`` (which replaces only the files above and leaves any oth
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -60,6 +61,7 @@ from servotune.kernel.pidnn import PidnnController
 from servotune.kernel.rig import Rig, metrics_in_rig_units
 from servotune.kernel.scenarios import DEFAULT_LOAD_V
 from servotune.plots.envelope import save_envelope_figure
+from servotune.side_process import SideProcess, cores_available
 
 if TYPE_CHECKING:
     from servotune.design.search import SearchSettings
@@ -687,26 +689,46 @@ def design_all(found: Identified, plan: DesignPlan, options: PipelineOptions, fo
     from servotune.design.export_mat import write_mat
     from servotune.kernel.controller_file import controller_from_dict, write_controller_file
 
-    def design(key: str, method: str, design_options: MethodOptions | None, extra: Mapping = {}) -> None:
-        t1 = time.perf_counter()
-        data = {**design_on_rig(found.model, found.rig, method, plan.loop, design_options, progress=progress),
-                **extra}
+    def store(key: str, data: dict, t1: float) -> None:
         write_mat(folder / f"{key}.mat", data)
         write_controller_file(folder / f"{key}.json", data)
         designs[key] = data
         timing[f"design_{key}_s"] = time.perf_counter() - t1
 
+    def design(key: str, method: str, design_options: MethodOptions | None, extra: Mapping = {}) -> None:
+        t1 = time.perf_counter()
+        store(key, {**design_on_rig(found.model, found.rig, method, plan.loop, design_options, progress=progress),
+                    **extra}, t1)
+
     designs: dict[str, dict] = {}
-    for key, method in DESIGNED.items():
-        if progress is not None:
-            progress(f"designing {method}")
-        design(key, method, _design_options(method, options, plan.env_nominal))
     env = plan.env_robust
-    if not options.nominal and env is not None:
-        if progress is not None:
-            progress(f"designing pid-opt robust over {uncertainty_label(options.spreads)} and the envelope")
-        design("pid_robust", "pid-opt", PidOptOptions(robust=True, model_set=plan.model_set, envelope=env),
-               {"uncertainty": uncertainty_label(options.spreads)})
+    robust_pid = PidOptOptions(robust=True, model_set=plan.model_set, envelope=env) \
+        if not options.nominal and env is not None else None
+    with contextlib.ExitStack() as stack:
+        side = None
+        if robust_pid is not None and cores_available() >= 2:
+            # The robust PID shares nothing with the nominal designs: on a second core it runs
+            # while they do (the pipeline then takes about the longer of the two, not their sum).
+            if progress is not None:
+                progress(f"designing pid-opt robust over {uncertainty_label(options.spreads)} and the envelope "
+                         "(in a second process)")
+            t_side = time.perf_counter()
+            side = stack.enter_context(SideProcess(design_on_rig, found.model, found.rig, "pid-opt", plan.loop,
+                                                   robust_pid))
+        for key, method in DESIGNED.items():
+            if progress is not None:
+                progress(f"designing {method}")
+            design(key, method, _design_options(method, options, plan.env_nominal))
+        if side is not None:
+            data, lines = side.result()
+            for line in lines if progress is not None else ():
+                progress(line)
+            store("pid_robust", {**cast(dict, data), "uncertainty": uncertainty_label(options.spreads)},
+                  t_side)
+        elif robust_pid is not None:
+            if progress is not None:
+                progress(f"designing pid-opt robust over {uncertainty_label(options.spreads)} and the envelope")
+            design("pid_robust", "pid-opt", robust_pid, {"uncertainty": uncertainty_label(options.spreads)})
     if not options.nominal and (env is None or options.robust_pidnn):
         if progress is not None:
             progress(f"designing pidnn-opt robust over {uncertainty_label(options.spreads)}")

@@ -23,8 +23,8 @@ DATA = Path(__file__).resolve().parents[2] / "data"
 STOP_S = 2.5
 
 
-def _start(argv, cwd):
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+def _start(argv, cwd, **extra_env):
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **extra_env)
     return subprocess.Popen([sys.executable, "-m", "servotune", *argv], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -74,18 +74,34 @@ def test_design_stops_promptly_and_writes_nothing(model_file, tmp_path, sig, cod
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["model.json"]
 
 
+def _processes_with(marker: str) -> list[int]:
+    """The processes whose environment holds ``marker`` (a spawned child inherits its parent's)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and marker.encode() in (entry / "environ").read_bytes():
+                found.append(int(entry.name))
+        except OSError:  # gone, or not ours
+            continue
+    return found
+
+
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129),
                                        pytest.param(signal.SIGQUIT, 131, marks=pytest.mark.slow),
                                        pytest.param(signal.SIGINT, 130, marks=pytest.mark.slow)],
                          ids=["sigterm", "sighup", "sigquit", "sigint"])
 def test_pipeline_stops_promptly_and_removes_its_staging_folder(tmp_path, sig, code):
     out = tmp_path / "run"
-    proc = _start(["pipeline", str(DATA / "ce110_step.csv"), "--out", str(out)], tmp_path)
+    marker = f"{os.getpid()}-{time.monotonic_ns()}"
+    proc = _start(["pipeline", str(DATA / "ce110_step.csv"), "--out", str(out)], tmp_path,
+                  SERVOTUNE_TEST_MARKER=marker)
     rc, err, took = _signal_when(proc, "designing pidnn-opt", sig)
     assert rc == code, err
     assert took < STOP_S, took
     assert "Traceback" not in err
     assert list(tmp_path.iterdir()) == []  # neither OUT nor the hidden .run.*.partial/ staging folder
+    if Path("/proc/self/environ").exists():  # the robust PID's second process ended with it
+        assert _processes_with("SERVOTUNE_TEST_MARKER=" + marker) == []
 
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGHUP, 129), pytest.param(signal.SIGQUIT, 131, marks=pytest.mark.slow),
