@@ -26,6 +26,7 @@ import numpy as np
 
 from servotune.kernel.contract import Symbolic
 from servotune.kernel.model import FopdtModel
+from servotune.kernel.path_pid import PathPidController
 from servotune.kernel.pid import PidController
 from servotune.kernel.pidnn import PidnnController
 from servotune.kernel.plant import discretise
@@ -68,9 +69,10 @@ def controller_polynomials(controller) -> tuple[np.ndarray, np.ndarray]:
     """
     c = getattr(controller, "inner", controller)
     ts = c.sample_time_s
-    if isinstance(c, PidController):
+    if isinstance(c, (PidController, PathPidController)):
+        # (the path PID's feedback is a PID on −y with no derivative filter; its path is outside the loop)
         kp, ki, kd = c.kp, c.ki_per_s, c.kd_s
-        tf = c._filter_time_s()
+        tf = c._filter_time_s() if isinstance(c, PidController) else 0.0
         # Kp + Ki·Ts/(1 − q) + Kd·(1 − q)/(Tf + Ts − Tf·q), q = z⁻¹, over the common denominator.
         den_i = np.array([1.0, -1.0])
         den_d = np.array([tf + ts, -tf])

@@ -17,9 +17,11 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING, Generic, Self, TypeVar, cast
 
-from servotune.design.envelope import Envelope, box_corners, check_envelope
+from servotune.design.envelope import Envelope, box_corners, check_envelope, default_envelope
 from servotune.design.margins import margins_over
+from servotune.design.path_design import design_path_pid, path_verification
 from servotune.design.search import SearchSettings
+from servotune.design.windows import robust_model_set
 from servotune.kernel.contract import Controller
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import FopdtModel
@@ -31,8 +33,8 @@ if TYPE_CHECKING:  # imported where they are used (the builders)
 
 __all__ = ["CONTROLLER_TYPES", "METHODS", "METHOD_NAMES", "PID_ENVELOPE_CANDIDATES", "PID_ENVELOPE_STAGES",
            "PID_ENVELOPE_STARTS", "DesignLoop", "DesignMethod", "Designed", "ImcOptions", "KuhnOptions",
-           "MethodOptions", "NoOptions", "PidOptOptions", "PidnnOptOptions", "RuleOptions", "SimcOptions",
-           "design_controller_file", "design_method"]
+           "MethodOptions", "NoOptions", "PidOptOptions", "PidPathOptions", "PidnnOptOptions", "RuleOptions",
+           "SimcOptions", "design_controller_file", "design_method"]
 
 Progress = Callable[[str], None] | None
 CONTROLLER_TYPES = ("pi", "pid")
@@ -254,7 +256,31 @@ def _mirrored_set(options: _Set) -> _Set:
 
 
 # The options of some method of the registry (each method names its own class).
-MethodOptions = NoOptions | RuleOptions | PidnnOptOptions | PidOptOptions
+@dataclass(frozen=True)
+class PidPathOptions:
+    """The PID with a designed set-point path and a reference governor (``pid-path``;
+    :mod:`servotune.design.path_design`). It is always robust: its path is designed over a model set.
+
+    Attributes
+    ----------
+    ci95 : mapping or None
+        Without ``model_set``: the model file's 95 % intervals of K, T, L (else the default grid).
+    model_set : tuple of FopdtModel or None
+        The robust set (the nominal model is added when missing).
+    envelope : Envelope or None
+        The envelope the file records and its nominal check judges; None: the default over the set.
+    """
+
+    ci95: Mapping[str, Sequence[float]] | None = None
+    model_set: tuple[FopdtModel, ...] | None = None
+    envelope: Envelope | None = None
+
+    def __post_init__(self) -> None:
+        if self.model_set is not None:
+            object.__setattr__(self, "model_set", tuple(self.model_set))
+
+
+MethodOptions = NoOptions | RuleOptions | PidnnOptOptions | PidOptOptions | PidPathOptions
 
 
 @dataclass(frozen=True)
@@ -409,6 +435,17 @@ def _build_pid_opt(model: FopdtModel, loop: DesignLoop, options: PidOptOptions, 
     return Designed(result.controller, "parallel", extra)
 
 
+def _build_pid_path(model: FopdtModel, loop: DesignLoop, options: PidPathOptions, progress: Progress) -> Designed:
+    models = list(options.model_set) if options.model_set is not None else \
+        robust_model_set(model, None if options.ci95 is None else dict(options.ci95))
+    design = design_path_pid(model, models, loop.sample_time_s, loop.u_min_v, loop.u_max_v, progress=progress)
+    env = options.envelope or default_envelope(models, loop.u_max_v)
+    extra: dict = {"path_design": design.to_dict(), "envelope": env.to_dict(),
+                   "verification": path_verification(design.controller, model, models, env, loop.u_min_v,
+                                                     loop.u_max_v)}
+    return Designed(design.controller, "parallel", extra)
+
+
 def _shape_options(options: PidnnOptOptions) -> dict:
     # Only what is set: a paper-only design makes the very call it always made (tests/golden).
     given = {"envelope": options.envelope, "tracking_gain": options.tracking_gain or None,
@@ -447,6 +484,10 @@ def _registry() -> dict[str, DesignMethod]:
                                   "2-DOF PID (set-point weights; with an envelope, back-calculation anti-windup, "
                                   "Åström & Hägglund) with gains optimised on the exact hard-saturation loop",
                                   PidOptOptions, _build_pid_opt)
+    out["pid-path"] = DesignMethod("pid-path", "pid-path", ("PID",),
+                                   "PID feedback with a set-point path designed by linear programming over the "
+                                   "robust set and a reference governor (servotune.design.path_design)",
+                                   PidPathOptions, _build_pid_path)
     return out
 
 

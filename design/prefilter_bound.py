@@ -50,12 +50,14 @@ _LINEAR_V = 1e9  # the actuator range of the linear loop: never reached
 @dataclass(frozen=True)
 class StepRequirement:
     """One linear-regime target of one model: a unit step's response must stay at or below
-    ``1 + overshoot_fraction`` (None: not judged) and inside ±2 % from ``settle_by_s`` on."""
+    ``1 + overshoot_fraction`` (None: not judged) and inside ±2 % from ``settle_by_s`` on, its command
+    within the LP's limit when ``command_limited``."""
 
     model_index: int
     settle_by_s: float
     overshoot_fraction: float | None
     label: str
+    command_limited: bool = False  # its command is kept within ``prefilter_lp``'s command_limit_v
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.settle_by_s) and self.settle_by_s >= 0.0):
@@ -107,7 +109,8 @@ def grid_and_corners(nominal: FopdtModel) -> tuple[list[FopdtModel], int, list[i
 
 def requirements_for(models: Sequence[FopdtModel], nominal_index: int, corner_indices: Sequence[int],
                      ratio_level: float, sample_time_s: float = 0.01, u_limit_v: float = 10.0,
-                     small_step_rpm: float = 10.0, paper_step_rpm: float = 200.0) -> list[StepRequirement]:
+                     small_step_rpm: float = 10.0, paper_step_rpm: float = 200.0,
+                     paper_overshoot_fraction: float | None = None) -> list[StepRequirement]:
     """The issue's linear-regime requirements on ``models``.
 
     Parameters
@@ -124,6 +127,8 @@ def requirements_for(models: Sequence[FopdtModel], nominal_index: int, corner_in
         Ts [s] and the actuator range ±u [V] of the held-input limits.
     small_step_rpm, paper_step_rpm : float
         The envelope's smallest step and the paper's step [RPM].
+    paper_overshoot_fraction : float, optional
+        Also bound the paper step's overshoot on every model (the robust design's 5 %).
 
     Returns
     -------
@@ -134,7 +139,8 @@ def requirements_for(models: Sequence[FopdtModel], nominal_index: int, corner_in
         limit = held_input_limit_s(m, 0.0, paper_step_rpm, sample_time_s, -u_limit_v, u_limit_v)
         if limit is None:
             raise ValueError(f"model {i}: the paper step cannot be held within ±{u_limit_v:g} V")
-        out.append(StepRequirement(i, ratio_level * limit, None, f"paper step, model {i}"))
+        out.append(StepRequirement(i, ratio_level * limit, paper_overshoot_fraction, f"paper step, model {i}",
+                                   command_limited=True))
     for i, targets, name in [(nominal_index, EnvelopeTargets(), "nominal")] + \
             [(j, EnvelopeTargets.robust(), "corner") for j in corner_indices]:
         limit = held_input_limit_s(models[i], 0.0, small_step_rpm, sample_time_s, -u_limit_v, u_limit_v)
@@ -213,8 +219,8 @@ def prefilter_lp(gains: Sequence[float], models: Sequence[FopdtModel], requireme
         After ``thin_after_s`` only every ``thin_every``-th sample is judged (fewer rows: still a
         relaxation, so still a bound).
     command_limit_v : float, optional
-        Also keep the command of every requirement without an overshoot target (the paper step)
-        within ±this [V]: the LP then covers exactly the controllers that do not saturate there.
+        Also keep the command of every ``command_limited`` requirement (the paper step) within
+        ±this [V]: the LP then covers exactly the controllers that do not saturate there.
     path_length_s : float, optional
         Only the path's first taps over this time may be non-zero (its step response is constant
         after): a path a controller can hold, judged over the whole horizon. This restricts the
@@ -252,7 +258,7 @@ def prefilter_lp(gains: Sequence[float], models: Sequence[FopdtModel], requireme
         add(-big[band], -(1.0 - BAND) + y0[band], req.label)
         if req.overshoot_fraction is not None:
             add(big[judged], 1.0 + req.overshoot_fraction - y0[judged], req.label)
-        elif command_limit_v is not None:
+        if req.command_limited and command_limit_v is not None:
             big_u = _toeplitz(g_u[req.model_index])[:, :m]
             add(big_u, command_limit_v - u_i[req.model_index], req.label + " command", slack=False)
             add(-big_u, command_limit_v + u_i[req.model_index], req.label + " command", slack=False)
@@ -264,10 +270,11 @@ def prefilter_lp(gains: Sequence[float], models: Sequence[FopdtModel], requireme
         return PrefilterBound(_gains(gains), math.inf, ("command limit",), None)
     if res.status != 0:
         raise RuntimeError(f"the prefilter LP did not solve: {res.message}")
-    slack_left = b - a @ res.x
+    x = res.x
+    slack_left = b - a @ x
     active = sorted({lab for lab, sl in zip(labels, slack_left, strict=True) if sl <= 1e-7})
     taps = np.zeros(n)
-    taps[:m] = res.x[:-1]
+    taps[:m] = x[:-1]
     return PrefilterBound(_gains(gains), float(res.x[-1]), tuple(active), taps)
 
 

@@ -49,7 +49,14 @@ from servotune.design.envelope import (
     envelope_in_rig_units,
 )
 from servotune.design.margins import margins_over
-from servotune.design.methods import DesignLoop, MethodOptions, PidnnOptOptions, PidOptOptions, design_controller_file
+from servotune.design.methods import (
+    DesignLoop,
+    MethodOptions,
+    PidnnOptOptions,
+    PidOptOptions,
+    PidPathOptions,
+    design_controller_file,
+)
 from servotune.design.on_rig import controller_in_frame, design_on_rig
 from servotune.design.reproduce import SIMULINK_FILTER_N
 from servotune.kernel.contract import Controller
@@ -86,6 +93,7 @@ CONTROLLERS = {
     "pidnn_opt": ("PIDNN optimised", "pidnn"),
     "pidnn_robust": ("PIDNN optimised, robust", "pidnn"),
     "pid_robust": ("2-DOF PID optimised, robust over the envelope", "pid111"),
+    "pid_path": ("PID with a designed set-point path and a governor, robust", "pid-path"),
 }
 DESIGNED = {"kuhn": "kuhn", "pidnn_init": "pidnn", "pidnn_opt": "pidnn-opt"}  # key → design method
 
@@ -100,7 +108,10 @@ def _file_names() -> list[str]:
                                        "report.md"]
 
 
-ROBUST_FILES = ("pidnn_robust.json", "pidnn_robust.mat", "pid_robust.json", "pid_robust.mat")
+ROBUST_FILES = ("pidnn_robust.json", "pidnn_robust.mat", "pid_robust.json", "pid_robust.mat", "pid_path.json",
+                "pid_path.mat")
+# The designs every robust judgement of the run covers (those it made).
+JUDGED = ("kuhn", "pidnn_opt", "pidnn_robust", "pid_robust", "pid_path")
 FILES = tuple(_file_names())  # every file a run can write; --force replaces exactly these
 # The trade-off designs: label → relative spreads of K, T, L (None: the identified 95 % intervals).
 TRADE_OFF_MARGINS = {"ci95": None, "±5 %": 0.05, "±10 %": 0.10, "±20 %": 0.20}
@@ -702,33 +713,26 @@ def design_all(found: Identified, plan: DesignPlan, options: PipelineOptions, fo
 
     designs: dict[str, dict] = {}
     env = plan.env_robust
-    robust_pid = PidOptOptions(robust=True, model_set=plan.model_set, envelope=env) \
-        if not options.nominal and env is not None else None
+    robust = not options.nominal and env is not None
+    label = uncertainty_label(options.spreads)
     with contextlib.ExitStack() as stack:
         side = None
-        if robust_pid is not None and cores_available() >= 2:
-            # The robust PID shares nothing with the nominal designs: on a second core it runs
-            # while they do (the pipeline then takes about the longer of the two, not their sum).
+        if robust and cores_available() >= 2:
+            # The robust designs share nothing with the nominal ones: on a second core they run
+            # while the nominal ones do (the pipeline then takes about the longer of the two, not their sum).
             if progress is not None:
-                progress(f"designing pid-opt robust over {uncertainty_label(options.spreads)} and the envelope "
-                         "(in a second process)")
-            t_side = time.perf_counter()
-            side = stack.enter_context(SideProcess(design_on_rig, found.model, found.rig, "pid-opt", plan.loop,
-                                                   robust_pid))
+                progress(f"designing pid-opt and pid-path robust over {label} and the envelope (in a second process)")
+            side = stack.enter_context(SideProcess(robust_designs, found.model, found.rig, plan.loop,
+                                                   plan.model_set, env))
         for key, method in DESIGNED.items():
             if progress is not None:
                 progress(f"designing {method}")
             design(key, method, _design_options(method, options, plan.env_nominal))
-        if side is not None:
-            data, lines = side.result()
-            for line in lines if progress is not None else ():
-                progress(line)
-            store("pid_robust", {**cast(dict, data), "uncertainty": uncertainty_label(options.spreads)},
-                  t_side)
-        elif robust_pid is not None:
-            if progress is not None:
-                progress(f"designing pid-opt robust over {uncertainty_label(options.spreads)} and the envelope")
-            design("pid_robust", "pid-opt", robust_pid, {"uncertainty": uncertainty_label(options.spreads)})
+        if robust:
+            for key, data in _robust_files(side, found, plan, label, progress).items():
+                design_s = data.pop("_design_s")
+                store(key, {**data, "uncertainty": label}, time.perf_counter())
+                timing[f"design_{key}_s"] = design_s  # its own time (the two robust designs run in turn)
     if not options.nominal and (env is None or options.robust_pidnn):
         if progress is not None:
             progress(f"designing pidnn-opt robust over {uncertainty_label(options.spreads)}")
@@ -741,6 +745,57 @@ def design_all(found: Identified, plan: DesignPlan, options: PipelineOptions, fo
                                tracking_gain=TRACKING_GAIN if env else 0.0, initial=initial),
                {"uncertainty": uncertainty_label(options.spreads)})
     return designs
+
+
+def _robust_files(side: SideProcess | None, found: Identified, plan: DesignPlan, label: str,
+                  progress: Progress) -> dict[str, dict]:
+    """:func:`robust_designs`' files: from the second process (its progress lines printed now), or made here."""
+    if side is not None:
+        files, lines = side.result()
+        for line in lines if progress is not None else ():
+            progress(line)
+        return cast(dict, files)
+    if progress is not None:
+        progress(f"designing pid-opt and pid-path robust over {label} and the envelope")
+    assert plan.env_robust is not None  # (only robust runs come here)
+    return robust_designs(found.model, found.rig, plan.loop, plan.model_set, plan.env_robust, progress)
+
+
+def robust_designs(model: FopdtModel, rig: Rig, loop: DesignLoop, model_set: tuple, env: Envelope,
+                   progress: Progress = None) -> dict[str, dict]:
+    """The two robust envelope designs, ``pid_robust`` (the 2-DOF PID's search) and ``pid_path``
+    (the LP-designed set-point path with its governor), as controller-file objects in ``rig``'s units.
+
+    Module level, so that :class:`servotune.side_process.SideProcess` can run it in a second
+    process; each object carries its design time as ``_design_s`` (the caller removes it).
+
+    Parameters
+    ----------
+    model : FopdtModel
+        The identified model, in the rig's units.
+    rig : Rig
+    loop : DesignLoop
+    model_set : tuple of FopdtModel
+        The robust set, in the design frame.
+    env : Envelope
+        The robust envelope.
+    progress : callable, optional
+
+    Returns
+    -------
+    dict
+        key → controller-file object.
+    """
+    out = {}
+    for key, method, design_options in (
+            ("pid_robust", "pid-opt", PidOptOptions(robust=True, model_set=model_set, envelope=env)),
+            ("pid_path", "pid-path", PidPathOptions(model_set=model_set, envelope=env))):
+        if progress is not None:
+            progress(f"designing {method} robust")
+        t0 = time.perf_counter()
+        data = design_on_rig(model, rig, method, loop, design_options, progress=progress)
+        out[key] = {**data, "_design_s": time.perf_counter() - t0}
+    return out
 
 
 def write_recommended(folder: Path, designs: Mapping[str, dict], options: PipelineOptions) -> str:
@@ -763,6 +818,8 @@ def write_recommended(folder: Path, designs: Mapping[str, dict], options: Pipeli
     from servotune.kernel.controller_file import write_controller_file
 
     rec_key = "pidnn_opt" if options.nominal else ("pid_robust" if "pid_robust" in designs else "pidnn_robust")
+    if not options.nominal and _path_holds(designs.get("pid_path")):
+        rec_key = "pid_path"
     recommended = dict(designs[rec_key])
     why = ("--nominal: optimised for the identified model alone" if options.nominal else
            f"optimised for the worst case over {uncertainty_label(options.spreads)} around the identified "
@@ -772,9 +829,20 @@ def write_recommended(folder: Path, designs: Mapping[str, dict], options: Pipeli
         why += ("; the 2-DOF PID with back-calculation and a set-point filter, because it holds every step "
                 "of the operating envelope on the box's corners, where the robust PIDNN does not "
                 "(docs: the operating envelope; the robust PIDNN with --robust-pidnn)")
+    if rec_key == "pid_path":
+        why += ("; the PID with a set-point path designed by an LP and a reference governor, because it holds "
+                "every step of the operating envelope on the model and the box's corners and settles the "
+                f"paper step within {designs['pid_path']['verification']['worst_paper_ratio']:.3g} × its limit on "
+                "the robust set (the 2-DOF PID, pid_robust.json, is the fallback when it does not)")
     recommended["recommended"] = {"source": f"{rec_key}.json", "why": why}
     write_controller_file(folder / "recommended.json", recommended)
     return rec_key
+
+
+def _path_holds(data: dict | None) -> bool:
+    # The path design is recommended only where its own checks hold: the envelope on the model
+    # (the file's envelope_check) and on the corners, with a settled paper step on the whole set.
+    return bool(data and data.get("verification", {}).get("ok") and data.get("envelope_check", {}).get("ok"))
 
 
 def frame_controllers(designs: Mapping[str, dict], rig: Rig, options: PipelineOptions) -> dict[str, Controller]:
@@ -860,7 +928,7 @@ def envelope_report(folder: Path, ctrls: Mapping[str, Controller], found: Identi
         return None
     env = plan.env_robust or build_envelope(None, plan.model_set, rig.u_max, rig, rig.u_min)
     say("checking every controller over the operating envelope")
-    keys = [k for k in ("kuhn", "pidnn_opt", "pidnn_robust", "pid_robust") if k in ctrls]
+    keys = [k for k in JUDGED if k in ctrls]
     envelope = envelope_in_rig_units(envelope_summary({k: ctrls[k] for k in keys}, frame, env,
                                                       options.spreads or {}), rig)
     save_envelope_figure(folder / "envelope.png",
@@ -938,7 +1006,8 @@ def _design_options(method: str, options: PipelineOptions, envelope: Envelope | 
     return None  # the method's defaults
 
 
-_COLOR_KEYS = {"kuhn": "kuhn", "pidnn_opt": "pidnn", "pidnn_robust": "pid111", "pid_robust": "pidnn-init"}
+_COLOR_KEYS = {"kuhn": "kuhn", "pidnn_opt": "pidnn", "pidnn_robust": "pid111", "pid_robust": "pidnn-init",
+               "pid_path": "pid-path"}
 
 
 def envelope_summary(ctrls: Mapping[str, Controller], model: FopdtModel, env: Envelope, spreads: Mapping) -> dict:
@@ -1103,7 +1172,7 @@ def robustness_check(ctrls: Mapping[str, Controller], model: FopdtModel, u_min_v
 
     grid = robust_model_set(model)
     out: JsonObject = {"models": [m.to_dict() for m in grid], "controllers": {}}
-    for key in [k for k in ("kuhn", "pidnn_opt", "pidnn_robust", "pid_robust") if k in ctrls]:
+    for key in [k for k in JUDGED if k in ctrls]:
         check = verify(ctrls[key], grid, grid.index(model), u_min_v, u_max_v, load_v)
         out["controllers"][key] = {"nominal": check.nominal(), "worst": check.worst()}
     return out

@@ -22,7 +22,7 @@ TARGET_RECOVERY_S = 0.3
 TARGET_ROBUST_OVERSHOOT_PERCENT = 5.0
 TARGET_ROBUST_SETTLING_RATIO = 4.0
 
-_ORDER = ("kuhn", "pid111", "pidnn_init", "pidnn_opt", "pidnn_robust", "pid_robust")
+_ORDER = ("kuhn", "pid111", "pidnn_init", "pidnn_opt", "pidnn_robust", "pid_robust", "pid_path")
 _CASE_LABELS = {"step": "200 RPM", "accelerate": "accelerate", "decelerate": "decelerate"}
 
 
@@ -351,6 +351,22 @@ def _weights_table(data: dict) -> list[str]:
     return _table(["neuron", "w from r", "w from y", "output weight"], rows)
 
 
+def _path_pid_lines(d: dict) -> list[str]:
+    """The path PID's paragraph and table (``servotune.design.path_design``)."""
+    ver = d.get("verification", {})
+    lines = ["", f"**{d['label']}** — [{d['file']}]({d['file']}), [{d['mat']}]({d['mat']}); "
+                 "u = Kp·(−y) + Ki·∫(g − y) + Kd·d(−y)/dt + Σ h_j·g[k−j] with back-calculation at Kt; "
+                 f"h a {len(d['path_taps'])}-tap set-point path designed by an LP over the robust set "
+                 f"(the paper step by R = {d['path_design']['level']:g} × its limit on every model, "
+                 "the envelope's smallest step on the model and the corners), and g the set-point a "
+                 "reference governor moves towards r as fast as the nominal loop's predicted command "
+                 f"stays within ±{d['governor_limit_v']:g}:", ""]
+    return lines + _table(["Kp", "Ki [1/s]", "Kd [s]", "Kt [1/s]", "LP ε*", "paper step, worst ratio", "verified"],
+                          [[f"{d[k]:.5g}" for k in ("Kp", "Ki", "Kd", "tracking_gain_per_s")]
+                           + [f"{d['path_design']['violation']:+.4f}", _f(ver.get("worst_paper_ratio")),
+                              "yes" if ver.get("ok") else "no"]])
+
+
 def _controllers(summary: dict) -> list[str]:
     s = summary["settings"]
     c = summary["controllers"]
@@ -375,6 +391,8 @@ def _controllers(summary: dict) -> list[str]:
                         [[f"{d[k]:.5g}" for k in ("Kp", "Ki", "Kd", "setpoint_weight_p", "setpoint_weight_d",
                                                   "tracking_gain_per_s")]
                          + [f"{d.get('setpoint_filter_s', 0.0):.4g}", f"{d.get('setpoint_lead', 1.0):.4g}"]])
+    if "pid_path" in c:
+        lines += _path_pid_lines(c["pid_path"])
     for key in [k for k in ("pidnn_init", "pidnn_opt", "pidnn_robust") if k in c]:
         d = c[key]
         lines += ["", f"**{d['label']}** — [{d['file']}]({d['file']}), [{d['mat']}]({d['mat']}); "

@@ -98,7 +98,15 @@ def _random_pidnn():
     return PidnnController(w[:6].reshape(3, 2), w[6:], 0.01, 10.0, 10.0, -10.0, 10.0)
 
 
-@pytest.mark.parametrize("make", [_random_pid, _random_pidnn], ids=["pid", "pidnn"])
+def _random_path():
+    from servotune.kernel.path_pid import PathPidController
+
+    return PathPidController(RNG.uniform(1.0, 5.0), RNG.uniform(1.0, 20.0), RNG.uniform(0.0, 0.1),
+                             RNG.uniform(0.0, 10.0), tuple(RNG.normal(0.0, 1.0, 12)), tuple(RNG.normal(0.0, 1.0, 40)),
+                             RNG.uniform(5.0, 10.0), 0.01, -10.0, 10.0)
+
+
+@pytest.mark.parametrize("make", [_random_pid, _random_pidnn, _random_path], ids=["pid", "pidnn", "pid-path"])
 @pytest.mark.parametrize("form", ["parallel", "ideal"])
 def test_file_round_trip_of_the_registered_kinds(make, form):
     ctrl = make()

@@ -24,13 +24,14 @@ from servotune.kernel.contract import Controller, RangedController
 from servotune.kernel.errors import InputError
 from servotune.kernel.model import FopdtModel
 from servotune.kernel.motor import MOTOR_KIND, Ce110Motor, small_signal_fopdt
+from servotune.kernel.path_pid import PATH_TAPS_MAX, PathPidController
 from servotune.kernel.pid import ANTI_WINDUP, FORMS, PidController
 from servotune.kernel.pidnn import ANTI_WINDUP as PIDNN_ANTI_WINDUP
 from servotune.kernel.pidnn import PidnnController
 
-__all__ = ["FOPDT_PLANT", "MAGNITUDE_MAX", "MOTOR_PLANT", "PID", "PIDNN", "Common", "ControllerKind", "PlantKind",
-           "file_number", "is_learnable", "kind_named", "kind_names", "kind_of", "plant_kind_named", "plant_kind_names",
-           "plant_kind_of", "register_kind", "register_plant_kind", "unregister_kind"]
+__all__ = ["FOPDT_PLANT", "MAGNITUDE_MAX", "MOTOR_PLANT", "PID", "PIDNN", "PID_PATH", "Common", "ControllerKind",
+           "PlantKind", "file_number", "is_learnable", "kind_named", "kind_names", "kind_of", "plant_kind_named",
+           "plant_kind_names", "plant_kind_of", "register_kind", "register_plant_kind", "unregister_kind"]
 
 _C = TypeVar("_C", bound=RangedController)  # a kind's controller class
 _P = TypeVar("_P")  # a plant kind's model class
@@ -380,6 +381,71 @@ PIDNN = register_kind(ControllerKind(
     file_keys=("kind", "input_weights", "output_weights", "y_scale_v", "u_scale_v", "anti_windup", "tracking_gain"),
     parameters_key="weights", parameters=_pidnn_parameters, mat_variables=_pidnn_mat,
     inverted=_pidnn_inverted, scaling_note=_pidnn_scaling, learnable=True, has_form=False))
+
+
+# --- PID with a designed set-point path and a reference governor ---------------------------------
+
+def _number_list(data: dict, key: str, where: str, min_length: int) -> tuple[float, ...]:
+    values = data.get(key, [] if min_length == 0 else None)
+    if not (isinstance(values, list) and min_length <= len(values) <= PATH_TAPS_MAX):
+        raise InputError(f"{where}: '{key}' must be a list of {min_length}..{PATH_TAPS_MAX} numbers")
+    for value in values:
+        if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value))
+                or abs(value) > MAGNITUDE_MAX):
+            raise InputError(f"{where}: '{key}' must hold finite JSON numbers of magnitude <= {MAGNITUDE_MAX:g}, "
+                             f"got {value!r}")
+    return tuple(float(v) for v in values)
+
+
+def _path_from_dict(data: dict, where: str, common: Common) -> PathPidController:
+    kt = file_number(data, "tracking_gain_per_s", where)
+    limit = file_number(data, "governor_limit_v", where, min(abs(common.u_min_v), abs(common.u_max_v)))
+    if kt < 0.0 or limit <= 0.0:
+        raise InputError(f"{where}: 'tracking_gain_per_s' must be >= 0 and 'governor_limit_v' > 0")
+    return PathPidController(file_number(data, "Kp", where), file_number(data, "Ki", where),
+                             file_number(data, "Kd", where), kt, _number_list(data, "path_taps", where, 1),
+                             _number_list(data, "governor_response_v", where, 0), limit, common.sample_time_s,
+                             common.u_min_v, common.u_max_v)
+
+
+def _path_to_dict(controller: PathPidController, form: str) -> dict:
+    return dict(kind="pid-path", Kp=controller.kp, Ki=controller.ki_per_s, Kd=controller.kd_s,
+                tracking_gain_per_s=controller.tracking_gain_per_s, path_taps=list(controller.path_taps),
+                governor_response_v=list(controller.governor_response_v),
+                governor_limit_v=controller.governor_limit_v)
+
+
+def _path_parameters(controller: PathPidController) -> dict:
+    return {"Kp": controller.kp, "Ki": controller.ki_per_s, "Kd": controller.kd_s,
+            "tracking_gain_per_s": controller.tracking_gain_per_s, "path_taps": len(controller.path_taps),
+            "governor_limit_v": controller.governor_limit_v}
+
+
+def _path_mat(controller: PathPidController, data: dict) -> dict:
+    return dict(Kp=controller.kp, Ki=controller.ki_per_s, Kd=controller.kd_s, Kt=controller.tracking_gain_per_s,
+                h=np.asarray(controller.path_taps, dtype=float).reshape(1, -1),
+                U=np.asarray(controller.governor_response_v, dtype=float).reshape(1, -1),
+                u_gov=controller.governor_limit_v, form="pid-path")
+
+
+def _path_inverted(controller: PathPidController, u_min_v: float, u_max_v: float) -> PathPidController:
+    # u = −u': every term of the law changes sign, the prediction of the command with it.
+    return dataclasses.replace(controller.scaled(-1.0), tracking_gain_per_s=controller.tracking_gain_per_s,
+                               u_min_v=u_min_v, u_max_v=u_max_v)
+
+
+def _path_scaling(controller: PathPidController) -> dict:
+    return {"r_y": "tacho volts (1 V = 200 RPM)", "u": "volts",
+            "path_taps": "V of command per V of governed set-point, one per sample",
+            "governor_response_v": "the nominal loop's command per V of set-point step, one per sample"}
+
+
+PID_PATH = register_kind(ControllerKind(
+    name="pid-path", type=PathPidController, from_dict=_path_from_dict, to_dict=_path_to_dict,
+    file_keys=("kind", "Kp", "Ki", "Kd", "tracking_gain_per_s", "path_taps", "governor_response_v",
+               "governor_limit_v"),
+    parameters_key="gains", parameters=_path_parameters, mat_variables=_path_mat, inverted=_path_inverted,
+    scaling_note=_path_scaling, learnable=False, has_form=False))
 
 
 # --- Plant kinds ---------------------------------------------------------------------------------

@@ -346,6 +346,8 @@ def controller_scaled(controller: _C, factor: float) -> _C:
     if not (math.isfinite(factor) and factor > 0):
         raise ValueError(f"scale factor must be positive and finite, got {factor!r}")
     c: Any = controller
+    if callable(getattr(c, "scaled", None)):  # a kind whose other parameters act on y too (the path PID's taps)
+        return c.scaled(factor)
     if hasattr(c, "__dataclass_fields__") and all(hasattr(c, f) for f in ("kp", "ki_per_s", "kd_s")):
         return replace(c, kp=c.kp * factor, ki_per_s=c.ki_per_s * factor, kd_s=c.kd_s * factor)
     if hasattr(c, "__dataclass_fields__") and hasattr(c, "y_scale_v"):

@@ -19,6 +19,7 @@ COLORS = {
     "pid111": "#ff7f0e",
     "pidnn": "#d62728",
     "pidnn-init": "#e377c2",
+    "pid-path": "#8c564b",
     "u": "#17becf",
 }
 FIGSIZE = (9.0, 6.0)

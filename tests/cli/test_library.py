@@ -57,7 +57,8 @@ def test_run_pipeline_writes_its_files_and_report(robust_run):
     result, _ = robust_run
     written = sorted(p.name for p in result.folder.iterdir())
     # Without the envelope there is no 2-DOF PID over it: the robust PIDNN is the robust design.
-    assert written == sorted(set(FILES) - {"tradeoff.png", "pid_robust.json", "pid_robust.mat"})
+    assert written == sorted(set(FILES) - {"tradeoff.png", "pid_robust.json", "pid_robust.mat", "pid_path.json",
+                                           "pid_path.mat"})
     on_disk = json.loads((result.folder / "pipeline.json").read_text())
     assert on_disk == result.summary
     assert result.report_path.read_text(encoding="utf-8").startswith("#")
@@ -196,14 +197,20 @@ def test_the_envelope_pipeline_designs_for_it_and_reports_it(envelope_run):
 
 @pytest.mark.slow
 def test_the_robust_envelope_pipeline_recommends_the_pid_that_holds_the_corners(tmp_path):
-    """The default pipeline (envelope on, robust): the 2-DOF PID over the envelope is designed and
-    recommended, the robust PIDNN only with ``robust_pidnn``, and the recommended file holds the
-    envelope's steps on the model and on the corners (the report's check)."""
+    """The default pipeline (envelope on, robust): the 2-DOF PID and the path PID over the envelope
+    are designed, the robust PIDNN only with ``robust_pidnn``; the path PID is recommended where its
+    own checks hold, and the recommended file holds the envelope's steps on the model and on the
+    corners (the report's check) with the paper step on the 27-grid by 5 × its limit."""
     out = tmp_path / "run"
     result = run_pipeline(DATA / "ce110_step.csv", out, PipelineOptions(search=SMALL))
-    assert (out / "pid_robust.json").exists() and not (out / "pidnn_robust.json").exists()
+    assert (out / "pid_robust.json").exists() and (out / "pid_path.json").exists()
+    assert not (out / "pidnn_robust.json").exists()
     rec = result.controller_file("recommended")
-    assert rec["recommended"]["source"] == "pid_robust.json" and rec["anti_windup"] == "back-calculation"
-    assert result.summary["recommended"]["controller"] == "pid_robust"
-    ok = result.summary["envelope"]["controllers"]["pid_robust"]["ok"]
-    assert ok == {"nominal": True, "corners": True}, result.summary["envelope"]["controllers"]["pid_robust"]["worst"]
+    assert rec["recommended"]["source"] == "pid_path.json" and rec["kind"] == "pid-path"
+    assert rec["verification"]["ok"] and rec["envelope_check"]["ok"]
+    summary = result.summary
+    assert summary["recommended"]["controller"] == "pid_path"
+    assert summary["recommended"]["worst_settling_ratio_default_grid"] <= 5.0
+    for key in ("pid_path", "pid_robust"):
+        ok = summary["envelope"]["controllers"][key]["ok"]
+        assert ok == {"nominal": True, "corners": True}, summary["envelope"]["controllers"][key]["worst"]

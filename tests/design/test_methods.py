@@ -40,10 +40,10 @@ def _parallel_gains(data):
 
 def test_registry_describes_every_method():
     assert set(METHODS) == {"kuhn", "kuhn-fast", "kuhn-pi", "simc", "amigo", "zn", "cohen-coon", "imc",
-                            "pidnn", "pidnn-opt", "pid-opt"}
+                            "pidnn", "pidnn-opt", "pid-opt", "pid-path"}
     for name, spec in METHODS.items():
         assert spec.name == name and spec.reference and spec.structures
-        assert spec.kind == ("pidnn" if "PIDNN" in spec.structures else "pid")
+        assert spec.kind == ("pidnn" if "PIDNN" in spec.structures else "pid-path" if name == "pid-path" else "pid")
         spec.options_type()  # every option has a default
 
 

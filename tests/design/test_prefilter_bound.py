@@ -90,7 +90,7 @@ def test_the_lp_optimum_is_what_its_path_does_and_no_worse_than_a_real_controlle
 
 def test_a_command_limit_only_removes_paths():
     models = _plants(8, 2)
-    reqs = [StepRequirement(0, 0.2, None, "paper"), StepRequirement(1, 0.3, 0.05, "small")]
+    reqs = [StepRequirement(0, 0.2, None, "paper", command_limited=True), StepRequirement(1, 0.3, 0.05, "small")]
     gains = (5.0, 20.0, 0.05)
     free = prefilter_lp(gains, models, reqs, horizon_s=1.0, sample_time_s=TS)
     held = prefilter_lp(gains, models, reqs, horizon_s=1.0, sample_time_s=TS, command_limit_v=3.0)
