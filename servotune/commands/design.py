@@ -42,7 +42,8 @@ def register(subparsers) -> None:
                    help="tuning rule (default kuhn: Kuhn's T-sum PID, normal); pidnn maps the Kuhn "
                         "PID onto the PID-neuron network; pidnn-opt optimises its weights (CasADi)")
     p.add_argument("--robust", action="store_true",
-                   help="pidnn-opt: optimise the worst case over a model set (see --robust-set)")
+                   help="pidnn-opt: optimise the worst case over a model set (see --robust-set); pid-path: "
+                        "always robust, this picks the set")
     p.add_argument("--robust-set", choices=("grid", "ci95"), default="grid",
                    help="with --robust: grid = K ±20%%, T ±20%%, L ±30%% around the model (default; one "
                         "record's 95%% intervals are far narrower than a rig drifts), ci95 = the model "
@@ -86,11 +87,13 @@ def _check_args(args) -> None:
     check_loop_options(args)
     if args.paper_table1 and args.method != "kuhn":
         raise InputError("--paper-table1 applies to --method kuhn only")
-    if args.robust and args.method != "pidnn-opt":
-        raise InputError("--robust applies to --method pidnn-opt only")
-    if args.envelope is not None and args.method != "pidnn-opt":
-        raise InputError("--envelope applies to --method pidnn-opt only (every design's file reports the "
-                         "default envelope's check)")
+    # pid-path is robust by construction (its path is designed over a model set): --robust only
+    # chooses the set, with --robust-set.
+    if args.robust and args.method not in ("pidnn-opt", "pid-path"):
+        raise InputError("--robust applies to --method pidnn-opt and pid-path only")
+    if args.envelope is not None and args.method not in ("pidnn-opt", "pid-path"):
+        raise InputError("--envelope applies to --method pidnn-opt and pid-path only (every design's file "
+                         "reports the default envelope's check)")
     if args.robust_set != "grid" and not args.robust:
         raise InputError("--robust-set applies with --robust only")
     if args.form is not None and not kind_named(REGISTRY[args.method].kind).has_form:

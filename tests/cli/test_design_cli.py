@@ -111,6 +111,34 @@ def test_pidnn_opt_is_wired_to_design_optimise(model_file, capsys, monkeypatch):
     assert calls["ci95"]["K"] == [0.9, 1.0]
 
 
+def test_pid_path_is_robust_by_construction_and_takes_its_set(model_file, tmp_path, capsys, monkeypatch):
+    """``--method pid-path`` designs over the grid by default and over the file's intervals with
+    ``--robust --robust-set ci95``; the file is a pid-path controller (the LP and its checks are
+    replaced here by a fake: tests/design/test_path_design.py runs them)."""
+    import servotune.design.methods as methods
+    from servotune.design.path_design import PathDesign
+    from servotune.kernel.path_pid import PathPidController
+
+    seen = []
+
+    def fake_design(model, models, *args, **kwargs):
+        seen.append(list(models))
+        return PathDesign(PathPidController(8.0, 16.0, 0.08, 5.0, (3.0, -2.0)), 4.5, -0.01, (), 1.7, 3.9, ())
+
+    monkeypatch.setattr(methods, "design_path_pid", fake_design)
+    monkeypatch.setattr(methods, "path_verification", lambda *a, **k: {"ok": True, "worst_paper_ratio": 4.5})
+    out = tmp_path / "path.json"
+    assert main(["design", str(model_file), "--method", "pid-path", "-o", str(out)]) == 0
+    assert main(["design", str(model_file), "--method", "pid-path", "--robust", "--robust-set", "ci95",
+                 "-o", str(tmp_path / "ci.json")]) == 0
+    capsys.readouterr()
+    ctrl, data = load_controller_file(out)
+    assert type(ctrl) is PathPidController and data["kind"] == "pid-path" and data["verification"]["ok"]
+    grid, intervals = seen
+    assert len(grid) == 27 and max(m.gain for m in grid) == pytest.approx(0.946 * 1.2)
+    assert max(m.gain for m in intervals) == pytest.approx(1.0)  # the file's 95 % interval of K
+
+
 def test_mat_export(model_file, tmp_path, capsys):
     from scipy.io import loadmat
 
