@@ -17,7 +17,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING, Generic, Self, TypeVar, cast
 
-from servotune.design.envelope import Envelope, box_corners, check_envelope
+from servotune.design.envelope import Envelope, EnvelopeTargets, box_corners, check_envelope
 from servotune.design.margins import margins_over
 from servotune.design.search import SearchSettings
 from servotune.kernel.contract import Controller
@@ -198,6 +198,9 @@ class PidOptOptions:
         Also hold this operating envelope's steps and steady states; None: the paper's scenarios
         only. For pid-opt: the back-calculation PID with b, c, Kt and a set-point filter
         searched; None: conditional integration, c = 0.
+    envelope_targets : EnvelopeTargets or None
+        pid-opt with an envelope: the nominal model's targets on its steps; None: the envelope's
+        nominal targets (``EnvelopeTargets()``). The autotune designs to tighter ones (a margin).
     """
 
     robust: bool = False
@@ -205,6 +208,7 @@ class PidOptOptions:
     model_set: tuple[FopdtModel, ...] | None = None
     settings: SearchSettings | None = None
     envelope: Envelope | None = None
+    envelope_targets: EnvelopeTargets | None = None
 
     def __post_init__(self) -> None:
         if self.model_set is not None:
@@ -402,7 +406,8 @@ def _build_pid_opt(model: FopdtModel, loop: DesignLoop, options: PidOptOptions, 
                           robust=options.robust, model_set=options.model_set, progress=progress,
                           ci95=None if options.ci95 is None else dict(options.ci95), settings=settings,
                           load_v=DEFAULT_LOAD_V if loop.load_v is None else loop.load_v, envelope=options.envelope,
-                          anti_windup="conditional" if options.envelope is None else "back-calculation")
+                          anti_windup="conditional" if options.envelope is None else "back-calculation",
+                          envelope_targets=options.envelope_targets)
     extra: dict = {"optimisation": result.to_dict()}
     if options.envelope is not None:
         extra["envelope"] = options.envelope.to_dict()

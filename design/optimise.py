@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from servotune.design.envelope import Envelope
+from servotune.design.envelope import Envelope, EnvelopeTargets
 from servotune.design.exact_loop import judge
 from servotune.design.problem import TuningProblem, build_problem
 from servotune.design.search import PID_BC_SPACE, PID_SPACE, PIDNN_SPACE, SearchSettings, run_search
@@ -287,13 +287,13 @@ def _targets_table(problem: TuningProblem, settle_k: np.ndarray) -> tuple:
 def _design(space, model: FopdtModel, sample_time_s: float, u_min_v: float, u_max_v: float, robust: bool,
             model_set, ci95, load_v: float, settings: SearchSettings, progress: Progress, limits: tuple,
             to_controller: Callable, extra: tuple = (), verify_result: bool = True,
-            envelope: Envelope | None = None) -> Optimisation:
+            envelope: Envelope | None = None, envelope_targets: EnvelopeTargets | None = None) -> Optimisation:
     t_start = time.perf_counter()
     _check_inputs(model, sample_time_s, u_min_v, u_max_v)
     robust = robust or model_set is not None
     models, nominal_index = _model_set(model, robust, model_set, ci95)
     problem = build_problem(models, nominal_index, sample_time_s, limits, load_v, robust, envelope,
-                            dense=not space.has_nlp)
+                            dense=not space.has_nlp, envelope_targets=envelope_targets)
     if not any(problem.is_setpoint(j) for j in range(len(problem.windows))):
         raise InputError("no scenario step can be settled with this input range: nothing to optimise")
     result = run_search(problem, space, settings, progress, extra)
@@ -399,7 +399,7 @@ def optimise_pid(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: float 
                  progress: Progress = None, ci95: dict | None = None, load_v: float = DEFAULT_LOAD_V,
                  settings: SearchSettings | None = None, seed: int | None = None,
                  verify_result: bool = True, envelope: Envelope | None = None,
-                 anti_windup: str = "conditional") -> Optimisation:
+                 anti_windup: str = "conditional", envelope_targets: EnvelopeTargets | None = None) -> Optimisation:
     """The comparison: 2-DOF PID gains on the same problem, judgement and stages as the PIDNN.
 
     The PID of :mod:`servotune.kernel.pid` with set-point weight b on P, derivative on measurement
@@ -440,6 +440,9 @@ def optimise_pid(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: float 
         (Tf, a) are searched
         (:data:`servotune.design.search.PID_BC_SPACE`), the family an envelope design needs: its
         large steps are decided by the anti-windup, its small ones by b and c.
+    envelope_targets : EnvelopeTargets, optional
+        The nominal model's targets on the envelope's steps (default: ``EnvelopeTargets()``); tighter
+        ones design to a margin.
 
     Returns
     -------
@@ -464,4 +467,4 @@ def optimise_pid(model: FopdtModel, sample_time_s: float = 0.01, u_min_v: float 
 
     return _design(PID_BC_SPACE if back else PID_SPACE, model, sample_time_s, u_min_v, u_max_v, robust, model_set,
                    ci95, load_v, settings, progress, limits, to_controller, verify_result=verify_result,
-                   envelope=envelope)
+                   envelope=envelope, envelope_targets=envelope_targets)

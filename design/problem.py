@@ -188,7 +188,8 @@ def _is_corner(m: FopdtModel, models: Sequence[FopdtModel]) -> bool:
 
 
 def envelope_windows(models: Sequence[FopdtModel], nominal_index: int, sample_time_s: float, limits: tuple,
-                     envelope: Envelope, robust: bool, dense: bool = False) -> list[WindowSpec]:
+                     envelope: Envelope, robust: bool, dense: bool = False,
+                     nominal_targets: EnvelopeTargets | None = None) -> list[WindowSpec]:
     """The envelope's steps as fixed-target windows (:mod:`servotune.design.envelope`'s targets).
 
     The nominal model sees the smallest step from the bottom and at the top, the largest step up
@@ -198,7 +199,8 @@ def envelope_windows(models: Sequence[FopdtModel], nominal_index: int, sample_ti
     ``dense`` (a family without an NLP, whose windows cost only simulation): the corners also see
     200, 400 and 800 RPM steps up from the bottom and down to it, where a partly saturated step
     overshoots most on the slow, long-delay corner, and the nominal model steps of 100 to 800 RPM
-    up and down, where the actuator starts to saturate.
+    up and down, where the actuator starts to saturate. ``nominal_targets`` replaces the nominal
+    model's targets (a design to a margin: the autotune's, tighter than the targets it checks).
     """
     u_min_v, u_max_v = limits[2], limits[3]
     lo, hi = envelope.setpoint_min_rpm / RPM_PER_VOLT, envelope.top_v
@@ -220,7 +222,7 @@ def envelope_windows(models: Sequence[FopdtModel], nominal_index: int, sample_ti
     out = []
     for i, m in enumerate(models):
         if i == nominal_index:
-            steps, targets = nominal_steps, EnvelopeTargets()
+            steps, targets = nominal_steps, nominal_targets or EnvelopeTargets()
         elif robust and _is_corner(m, models):
             steps, targets = corner_steps, EnvelopeTargets.robust()
         else:
@@ -259,9 +261,10 @@ def envelope_holds(models: Sequence[FopdtModel], envelope: Envelope) -> tuple:
 
 def build_problem(models: Sequence[FopdtModel], nominal_index: int, sample_time_s: float, limits: tuple,
                   load_v: float, robust: bool, envelope: Envelope | None = None,
-                  dense: bool = False) -> TuningProblem:
+                  dense: bool = False, envelope_targets: EnvelopeTargets | None = None) -> TuningProblem:
     """The windows and targets of a design over ``models`` (see the module docstring); with an
-    ``envelope``, also its steps (:func:`envelope_windows`) and its steady states (:func:`envelope_holds`)."""
+    ``envelope``, also its steps (:func:`envelope_windows`, the nominal model's at ``envelope_targets``)
+    and its steady states (:func:`envelope_holds`)."""
     u_min_v, u_max_v = limits[2], limits[3]
     over = ROBUST_OVERSHOOT_TARGET if robust else NOMINAL_OVERSHOOT_TARGET
     windows, limit_k, bound_k = [], [], []
@@ -307,7 +310,8 @@ def build_problem(models: Sequence[FopdtModel], nominal_index: int, sample_time_
             bound_k.append(b)
     holds = rest_points(models, load_v)
     if envelope is not None:
-        extra = envelope_windows(models, nominal_index, sample_time_s, limits, envelope, robust, dense)
+        extra = envelope_windows(models, nominal_index, sample_time_s, limits, envelope, robust, dense,
+                                 envelope_targets)
         windows += extra
         limit_k += [None] * len(extra)
         bound_k += [None] * len(extra)

@@ -62,7 +62,7 @@ import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -71,6 +71,8 @@ import numpy as np
 from servotune.design.envelope import (
     TRACKING_GAIN,
     Envelope,
+    EnvelopeCheck,
+    EnvelopeTargets,
     check_envelope,
     default_envelope,
     envelope_steps,
@@ -159,6 +161,11 @@ class AutotuneSettings:
         The profile's middle set-point [RPM] (None: twice ``setpoint_rpm``). The autotune lowers
         it to the top speed the first design set holds with the envelope's headroom
         (:func:`fit_profile`), so that a high set-point is tuned on a profile the plant can run.
+    envelope_design_overshoot_percent, envelope_design_settle_fraction : float
+        With ``envelope``: the targets the envelope designs aim at on the design model, tighter than
+        the nominal ones they are checked against (2 % overshoot; settled by max(2 × the limit,
+        0.3 s)), so that a plant inside the box off its centre still holds those: the overshoot
+        [%] and the fraction of the settling allowance (1: the nominal targets, no margin).
     moving_step : bool
         The step experiment steps between two moving levels (the operating point, the default):
         it holds the input of the set-point (or of the probe's speed, if higher) until settled, then
@@ -190,6 +197,8 @@ class AutotuneSettings:
     structure_overshoot_percent: float = 2.5
     moving_step: bool = True
     profile_top_rpm: float | None = None
+    envelope_design_overshoot_percent: float = 1.7
+    envelope_design_settle_fraction: float = 0.9
 
     def __post_init__(self) -> None:
         def positive(name: str, hi: float | None = None) -> None:
@@ -210,6 +219,12 @@ class AutotuneSettings:
             m = getattr(self, name)
             if len(m) != 3 or not all(isinstance(v, (int, float)) and 0.0 <= v < 1.0 for v in m):
                 raise ValueError(f"{name} must be three fractions (K, T, L) in [0, 1), got {m!r}")
+        if not 0.0 < self.envelope_design_overshoot_percent <= EnvelopeTargets().overshoot_percent:
+            raise ValueError(f"envelope_design_overshoot_percent must be in (0, 2], got "
+                             f"{self.envelope_design_overshoot_percent!r}")
+        if not 0.5 <= self.envelope_design_settle_fraction <= 1.0:
+            raise ValueError(f"envelope_design_settle_fraction must be in [0.5, 1], got "
+                             f"{self.envelope_design_settle_fraction!r}")
         if not 0.0 <= self.improvement < 1.0:
             raise ValueError(f"improvement must be in [0, 1), got {self.improvement!r}")
         if not (math.isfinite(self.rest_s) and self.rest_s >= 0.0):
@@ -227,6 +242,12 @@ class AutotuneSettings:
     @property
     def band_fraction(self) -> float:
         return self.band_percent / 100.0
+
+    def envelope_design_targets(self) -> EnvelopeTargets:
+        """The nominal envelope targets tightened by the design margin (``envelope_design_*``)."""
+        nominal, f = EnvelopeTargets(), self.envelope_design_settle_fraction
+        return replace(nominal, overshoot_percent=self.envelope_design_overshoot_percent,
+                       limit_ratio=f * nominal.limit_ratio, settle_floor_s=f * nominal.settle_floor_s)
 
     def profile(self):
         """The closed-loop profile: set-point, 2 × set-point (or ``profile_top_rpm``), set-point, ``segment_s`` each."""
@@ -553,18 +574,32 @@ def design_pidnn(model: FopdtModel, box: ModelBox, robust: bool, settings: Autot
 
 # The envelope's feasible set is thin on the slow, long-delay plants (a K -20 %, T +20 %, L +30 %
 # corner of the paper's model ends at margin 1.03-1.06 from the default 4000 candidates and 4
-# starts, and at 0.971 from twice both): a design that misses its own targets is made once more
-# with a larger search before the verification sees it.
+# starts, and at 0.971 from twice both): a design that misses its own targets, or the envelope at
+# the nominal targets on its design model, is made once more with a larger search before the
+# verification sees it, and the better of the two is kept (:func:`envelope_excess`).
 PID_RETRY_SCALES = (1, 2)
+
+
+def envelope_excess(check: EnvelopeCheck) -> float:
+    """How far an envelope check is from its targets: the worst of overshoot / its target,
+    settling / its allowance and steady-state error / its allowance (<= 1: every step holds)."""
+    w = check.worst()
+    return max(w["overshoot_percent"] / check.targets.overshoot_percent, w["settle_over_allowed"],
+               w["sse_over_allowed"])
 
 
 def design_pid(model: FopdtModel, box: ModelBox, robust: bool, settings: AutotuneSettings,
                progress: Progress = None) -> tuple:
     """The envelope designer (the default with ``settings.envelope``): the pipeline's recommended
     2-DOF PID (``pid-opt``: back-calculation, set-point weights and filter), over the envelope of
-    the design set; robust over ``box.models()``, else nominal on ``model``. A design whose exact
-    margin on its windows exceeds 1 (it misses its own targets) is made again with twice the
-    pre-search and starts (``PID_RETRY_SCALES``).
+    the design set; robust over ``box.models()``, else nominal on ``model``.
+
+    The design model's envelope windows aim at :meth:`AutotuneSettings.envelope_design_targets`
+    (a margin inside the nominal targets, for the true plant off the box's centre). A design whose
+    exact margin on its windows exceeds 1 (it misses its own targets), or that misses the
+    envelope at the nominal targets on ``model``, is made again with twice the pre-search and
+    starts (``PID_RETRY_SCALES``); the one that holds the nominal envelope, else the one nearest
+    to it (:func:`envelope_excess`), is kept.
 
     Without ``settings.envelope`` it is :func:`design_pidnn` (the paper's scenarios are the
     network's design; the PID's search then has nothing beyond them to hold).
@@ -590,19 +625,24 @@ def design_pid(model: FopdtModel, box: ModelBox, robust: bool, settings: Autotun
     models = box.models() if robust else [model]
     env = default_envelope(models, u)
     loop = DesignLoop(sample_time_s=settings.sample_time_s, u_min_v=-u, u_max_v=u)
-    data: dict = {}
+    best: tuple = ()
     for scale in PID_RETRY_SCALES:
         search = SearchSettings(candidates=scale * PID_ENVELOPE_CANDIDATES, starts=scale * PID_ENVELOPE_STARTS)
         options = PidOptOptions(robust=robust, model_set=tuple(models) if robust else None, envelope=env,
-                                settings=search)
+                                settings=search, envelope_targets=settings.envelope_design_targets())
         data = design_controller_file(model, "pid-opt", loop, options, progress=progress)
+        ctrl = controller_from_dict(data, "the autotune's design")
         margin = data["optimisation"]["judgement"]["margin"]
-        if margin is not None and margin <= 1.0:
+        check = check_envelope(ctrl, model, env)
+        excess = envelope_excess(check)
+        if not best or excess < best[0]:
+            best = (excess, ctrl, data)
+        if margin is not None and margin <= 1.0 and check.ok:
             break
         if progress is not None and scale != PID_RETRY_SCALES[-1]:
-            progress(f"the design misses its own envelope targets (margin {margin:.3g} > 1): again with "
-                     f"{PID_RETRY_SCALES[-1]} times the pre-search and starts")
-    return controller_from_dict(data, "the autotune's design"), data
+            progress(f"the design misses its own targets (margin {margin:.3g}) or the nominal envelope (worst "
+                     f"{excess:.3g} of the targets): again with {PID_RETRY_SCALES[-1]} times the pre-search and starts")
+    return best[1], best[2]
 
 
 def _profile_overshoots(controller: Controller, plants: Sequence[PlantLike], fopdt: Sequence[FopdtModel],
@@ -637,7 +677,8 @@ def predicted_metrics(controller: RangedController, box: ModelBox, settings: Aut
     every set-point step of every model settles, the first step (the design's event) stays within
     the overshoot ceiling on every model, and the whole profile does on the centre. The worst
     overshoot of the other steps over the corners is reported, not required (the robust search
-    optimises only the design step on the corners).
+    optimises only the design step on the corners). With ``settings.envelope`` the whole envelope
+    must also hold on the centre at the nominal targets (:func:`envelope_prediction`).
 
     With ``structure`` (the P2D the step experiment found when its second lag is significant: a
     plant the FOPDT box cannot hold, such as a tacho filter), the profile is also simulated on it:
@@ -662,7 +703,7 @@ def predicted_metrics(controller: RangedController, box: ModelBox, settings: Aut
         ``models``, ``worst_overshoot_percent``, ``first_step_overshoot_percent``,
         ``centre_overshoot_percent``, ``worst_settling_ratio``, ``predicted_overshoot_percent``,
         ``ok``; with a structure model ``structure_overshoot_percent`` and ``structure``; with
-        ``settings.envelope`` the envelope check (``envelope``, and ``structure_envelope``).
+        ``settings.envelope`` the envelope checks of :func:`envelope_prediction`.
     """
     models = box.models()
     worst_os = worst_ratio = first_os = centre_os = 0.0
@@ -687,28 +728,55 @@ def predicted_metrics(controller: RangedController, box: ModelBox, settings: Aut
         ok = ok and settled and s_os <= min(ceiling, settings.structure_overshoot_percent)
         out.update(structure=structure.to_dict(), structure_overshoot_percent=s_os, predicted_overshoot_percent=s_os)
     if settings.envelope:
-        # The whole envelope on the box's centre at the nominal targets: what the written
-        # controller promises beyond the run's own profile (reported; the profile decides ok).
-        env = default_envelope(models, settings.u_limit_v)
-        # (A ripple canceller is inert on the ripple-free FOPDT it takes its error against, the
-        # centre: tests/runtime/test_ripple_canceller.py. The check steps every step at once in
-        # arrays, which the canceller's float recursion does not take, so it runs without it.)
-        inner = controller.inner if isinstance(controller, RippleCancelledController) else controller
-        check = check_envelope(inner, box.centre, env)
-        out["envelope"] = {"ok": check.ok, **check.worst()}
-        if structure is not None:
-            # Required on the structure model (nothing else sees that plant), without the canceller
-            # (structure_envelope says why).
-            out["structure_envelope"] = structure_envelope(inner, box.centre, structure, env)
-            ok = ok and out["structure_envelope"]["overshoot_percent"] <= settings.structure_overshoot_percent
-        if ripple and ripple.get("pulses_per_rev"):
-            # With the tacho's ripple named, the envelope on the identified plant with that ripple
-            # (reported: what is left of the ripple in the true speed is the canceller's doing).
-            centre = box.centre if structure is None else FopdtModel(
-                box.centre.gain, structure.lag1_s, structure.dead_time_s + structure.lag2_s)
-            out["ripple_envelope"] = ripple_envelope(controller, centre, ripple, env)
+        envelope_out, envelope_ok = envelope_prediction(controller, box, settings, structure, ripple)
+        out.update(envelope_out)
+        ok = ok and envelope_ok
     out["ok"] = bool(ok)
     return out
+
+
+def envelope_prediction(controller: RangedController, box: ModelBox, settings: AutotuneSettings,
+                        structure: P2dModel | None = None, ripple: dict | None = None) -> tuple[dict, bool]:
+    """The envelope part of :func:`predicted_metrics`: what the written controller promises beyond
+    the run's own profile, and whether the verification holds it.
+
+    Required: the whole envelope of the box at the nominal targets on the box's centre
+    (``envelope``; the envelope designs aim inside them, :meth:`AutotuneSettings.envelope_design_targets`)
+    and, with a structure model, its overshoot within ``structure_overshoot_percent`` there.
+    Reported: the robust targets on the box's corners (``envelope_corners``) and, with the
+    tacho's ripple named, the envelope on the identified plant with that ripple.
+
+    Returns
+    -------
+    (dict, bool)
+        ``envelope`` (``ok`` and :meth:`EnvelopeCheck.worst`), ``envelope_corners``, and
+        ``structure_envelope`` / ``ripple_envelope`` when they apply; whether it is verified.
+    """
+    models = box.models()
+    env = default_envelope(models, settings.u_limit_v)
+    # (A ripple canceller is inert on the ripple-free FOPDT it takes its error against, the
+    # centre: tests/runtime/test_ripple_canceller.py. The check steps every step at once in
+    # arrays, which the canceller's float recursion does not take, so it runs without it.)
+    inner = controller.inner if isinstance(controller, RippleCancelledController) else controller
+    check = check_envelope(inner, box.centre, env)
+    corners = check_envelope(inner, models[1:], env, EnvelopeTargets.robust()) if len(models) > 1 else None
+    out: dict = {"envelope": {"ok": check.ok, **check.worst(),
+                              "design_targets": asdict(settings.envelope_design_targets())}}
+    if corners is not None:
+        out["envelope_corners"] = {"ok": corners.ok, **corners.worst()}
+    ok = check.ok
+    if structure is not None:
+        # Required on the structure model (nothing else sees that plant), without the canceller
+        # (structure_envelope says why).
+        out["structure_envelope"] = structure_envelope(inner, box.centre, structure, env)
+        ok = ok and out["structure_envelope"]["overshoot_percent"] <= settings.structure_overshoot_percent
+    if ripple and ripple.get("pulses_per_rev"):
+        # With the tacho's ripple named, the envelope on the identified plant with that ripple
+        # (reported: what is left of the ripple in the true speed is the canceller's doing).
+        centre = box.centre if structure is None else FopdtModel(
+            box.centre.gain, structure.lag1_s, structure.dead_time_s + structure.lag2_s)
+        out["ripple_envelope"] = ripple_envelope(controller, centre, ripple, env)
+    return out, bool(ok)
 
 
 def structure_envelope(controller: Controller, model: FopdtModel, structure: PlantLike, env: Envelope) -> dict:
