@@ -743,13 +743,14 @@ def envelope_prediction(controller: RangedController, box: ModelBox, settings: A
     Required: the whole envelope of the box at the nominal targets on the box's centre
     (``envelope``; the envelope designs aim inside them, :meth:`AutotuneSettings.envelope_design_targets`)
     and, with a structure model, its overshoot within ``structure_overshoot_percent`` there.
-    Reported: the robust targets on the box's corners (``envelope_corners``) and, with the
-    tacho's ripple named, the envelope on the identified plant with that ripple.
+    Reported: with the tacho's ripple named, the envelope on the identified plant with that ripple.
+    (The robust targets on the box's eight corners are not checked: their held-input limits cost
+    about 10 s per new box on the 2-core machine, against about 1 s for the centre's steps.)
 
     Returns
     -------
     (dict, bool)
-        ``envelope`` (``ok`` and :meth:`EnvelopeCheck.worst`), ``envelope_corners``, and
+        ``envelope`` (``ok``, :meth:`EnvelopeCheck.worst` and the ``design_targets``), and
         ``structure_envelope`` / ``ripple_envelope`` when they apply; whether it is verified.
     """
     models = box.models()
@@ -759,11 +760,8 @@ def envelope_prediction(controller: RangedController, box: ModelBox, settings: A
     # arrays, which the canceller's float recursion does not take, so it runs without it.)
     inner = controller.inner if isinstance(controller, RippleCancelledController) else controller
     check = check_envelope(inner, box.centre, env)
-    corners = check_envelope(inner, models[1:], env, EnvelopeTargets.robust()) if len(models) > 1 else None
     out: dict = {"envelope": {"ok": check.ok, **check.worst(),
                               "design_targets": asdict(settings.envelope_design_targets())}}
-    if corners is not None:
-        out["envelope_corners"] = {"ok": corners.ok, **corners.worst()}
     ok = check.ok
     if structure is not None:
         # Required on the structure model (nothing else sees that plant), without the canceller
