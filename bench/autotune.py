@@ -225,6 +225,7 @@ def setpoint_envelopes(setpoints: list[float], noise_rpm: float, corners: list[i
           f"{noise_rpm:g} RPM; envelope designs (AutotuneSettings.envelope), the check on each true plant "
           "(servotune.design.envelope.check_envelope at the nominal targets)\n", flush=True)
     written = held = total = 0
+    worst_os, worst_settle, t_start = (0.0, ""), (0.0, ""), time.perf_counter()
     for sp in setpoints:
         settings = AutotuneSettings(setpoint_rpm=sp, envelope=True)
         for j, (name, truth) in enumerate(chosen):
@@ -247,6 +248,9 @@ def setpoint_envelopes(setpoints: list[float], noise_rpm: float, corners: list[i
             check = check_envelope(controller, truth, env)
             worst = check.worst()
             held += check.ok
+            case = f"{sp:g} RPM {name}"
+            worst_os = max(worst_os, (worst["overshoot_percent"], case))
+            worst_settle = max(worst_settle, (worst["settle_over_allowed"], case))
             print(f"  {sp:5g} RPM {name}: controller written (run {result.final_index} of {len(result.iterations)}); "
                   f"envelope 0-{env.setpoint_max_rpm:g} RPM on the true plant: {'holds' if check.ok else 'misses'} "
                   f"({worst['misses']} of {worst['steps']} steps miss; worst overshoot "
@@ -254,6 +258,12 @@ def setpoint_envelopes(setpoints: list[float], noise_rpm: float, corners: list[i
                   f"sse/allowed {worst['sse_over_allowed']:.2f}); "
                   f"{wall:.0f} s (designs {design_s:.0f} s)", flush=True)
     print(f"\ncontroller written: {written} of {total}; the envelope held on its own plant: {held} of {total}")
+    if written:
+        print(f"worst on the true plants: overshoot {worst_os[0]:.2f} % ({worst_os[1]}; target 2 %), settling/allowed "
+              f"{worst_settle[0]:.2f} ({worst_settle[1]}; target 1); the designs aim at "
+              f"{AutotuneSettings().envelope_design_overshoot_percent:g} % and "
+              f"{AutotuneSettings().envelope_design_settle_fraction:g} of the allowance")
+    print(f"wall time {time.perf_counter() - t_start:.0f} s")
 
 
 if __name__ == "__main__":

@@ -670,15 +670,17 @@ def _profile_overshoots(controller: Controller, plants: Sequence[PlantLike], fop
 
 
 def predicted_metrics(controller: RangedController, box: ModelBox, settings: AutotuneSettings,
-                      structure: P2dModel | None = None, ripple: dict | None = None) -> dict:
+                      structure: P2dModel | None = None, ripple: dict | None = None,
+                      design_envelope: Envelope | None = None) -> dict:
     """Simulate the profile on every model of ``box``; the worst overshoot [%] and settling ratio.
 
     ``ok`` (the design is *verified*) holds the robust design's contract on the run's profile:
     every set-point step of every model settles, the first step (the design's event) stays within
     the overshoot ceiling on every model, and the whole profile does on the centre. The worst
     overshoot of the other steps over the corners is reported, not required (the robust search
-    optimises only the design step on the corners). With ``settings.envelope`` the whole envelope
-    must also hold on the centre at the nominal targets (:func:`envelope_prediction`).
+    optimises only the design step on the corners). With ``settings.envelope`` and the envelope a
+    design was made for (``design_envelope``, its controller file's) that envelope must also hold
+    on the centre at the nominal targets (:func:`envelope_prediction`).
 
     With ``structure`` (the P2D the step experiment found when its second lag is significant: a
     plant the FOPDT box cannot hold, such as a tacho filter), the profile is also simulated on it:
@@ -696,6 +698,10 @@ def predicted_metrics(controller: RangedController, box: ModelBox, settings: Aut
     settings : AutotuneSettings
     structure : P2dModel, optional
         The structure model (above).
+    ripple : dict, optional
+        :attr:`StepModel.ripple` (:func:`envelope_prediction`).
+    design_envelope : Envelope, optional
+        The envelope the design was made for; None: the box's default envelope, reported only.
 
     Returns
     -------
@@ -728,7 +734,8 @@ def predicted_metrics(controller: RangedController, box: ModelBox, settings: Aut
         ok = ok and settled and s_os <= min(ceiling, settings.structure_overshoot_percent)
         out.update(structure=structure.to_dict(), structure_overshoot_percent=s_os, predicted_overshoot_percent=s_os)
     if settings.envelope:
-        envelope_out, envelope_ok = envelope_prediction(controller, box, settings, structure, ripple)
+        envelope_out, envelope_ok = envelope_prediction(controller, box, settings, structure, ripple,
+                                                        design_envelope)
         out.update(envelope_out)
         ok = ok and envelope_ok
     out["ok"] = bool(ok)
@@ -736,13 +743,16 @@ def predicted_metrics(controller: RangedController, box: ModelBox, settings: Aut
 
 
 def envelope_prediction(controller: RangedController, box: ModelBox, settings: AutotuneSettings,
-                        structure: P2dModel | None = None, ripple: dict | None = None) -> tuple[dict, bool]:
+                        structure: P2dModel | None = None, ripple: dict | None = None,
+                        design_envelope: Envelope | None = None) -> tuple[dict, bool]:
     """The envelope part of :func:`predicted_metrics`: what the written controller promises beyond
     the run's own profile, and whether the verification holds it.
 
-    Required: the whole envelope of the box at the nominal targets on the box's centre
-    (``envelope``; the envelope designs aim inside them, :meth:`AutotuneSettings.envelope_design_targets`)
-    and, with a structure model, its overshoot within ``structure_overshoot_percent`` there.
+    Required: the envelope the design was made for (``design_envelope``; None: the box's default
+    envelope, reported only, as for a designer that knows no envelope) at the nominal targets on
+    the box's centre (``envelope``; the envelope designs aim inside them,
+    :meth:`AutotuneSettings.envelope_design_targets`) and, with a structure model, its overshoot
+    within ``structure_overshoot_percent`` there.
     Reported: with the tacho's ripple named, the envelope on the identified plant with that ripple.
     (The robust targets on the box's eight corners are not checked: their held-input limits cost
     about 10 s per new box on the 2-core machine, against about 1 s for the centre's steps.)
@@ -753,8 +763,7 @@ def envelope_prediction(controller: RangedController, box: ModelBox, settings: A
         ``envelope`` (``ok``, :meth:`EnvelopeCheck.worst` and the ``design_targets``), and
         ``structure_envelope`` / ``ripple_envelope`` when they apply; whether it is verified.
     """
-    models = box.models()
-    env = default_envelope(models, settings.u_limit_v)
+    env = design_envelope or default_envelope(box.models(), settings.u_limit_v)
     # (A ripple canceller is inert on the ripple-free FOPDT it takes its error against, the
     # centre: tests/runtime/test_ripple_canceller.py. The check steps every step at once in
     # arrays, which the canceller's float recursion does not take, so it runs without it.)
@@ -762,7 +771,7 @@ def envelope_prediction(controller: RangedController, box: ModelBox, settings: A
     check = check_envelope(inner, box.centre, env)
     out: dict = {"envelope": {"ok": check.ok, **check.worst(),
                               "design_targets": asdict(settings.envelope_design_targets())}}
-    ok = check.ok
+    ok = check.ok or design_envelope is None
     if structure is not None:
         # Required on the structure model (nothing else sees that plant), without the canceller
         # (structure_envelope says why).
@@ -908,7 +917,10 @@ def _design(designer: Designer, model: FopdtModel, box: ModelBox, robust: bool, 
     try:
         ctrl, data = designer(model, box, robust, settings, progress)
         ctrl, data = ripple_cancelled(ctrl, data, model, ripple or {})
-        predicted = predicted_metrics(ctrl, box, settings, structure, ripple)
+        # The envelope the design was made for is what its verification requires (a designer
+        # that knows none, such as the tests' cheap ones, is judged on the profile).
+        designed_for = Envelope.from_dict(data["envelope"]) if "envelope" in data else None
+        predicted = predicted_metrics(ctrl, box, settings, structure, ripple, designed_for)
     except KeyboardInterrupt:
         raise
     except Exception as exc:

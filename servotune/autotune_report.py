@@ -47,6 +47,25 @@ def _open_loop_lines(result: AutotuneResult) -> list[str]:
     return lines
 
 
+def _envelope_lines(result: AutotuneResult) -> list[str]:
+    """The envelope each design was verified on (its design set's centre), when there is one."""
+    rows = [(it, it.design.predicted["envelope"]) for it in result.iterations if "envelope" in it.design.predicted]
+    if not rows:
+        return []
+    aim = rows[0][1].get("design_targets") or {}
+    out = ["", "The operating envelope on each design set's centre at the nominal targets (2 % overshoot, "
+           "settled by max(2 × the held-input limit, 0.3 s)): required by the verification. The designs aim at "
+           f"{_fmt(aim.get('overshoot_percent'), 3)} % and {_fmt(aim.get('limit_ratio'), 3)} × the limit, "
+           f"{_fmt(aim.get('settle_floor_s'), 3)} s (a margin for the plant off the centre).", "",
+           "| run | holds | worst overshoot % | settling / allowed | sse / allowed | steps missed |",
+           "|---|---|---|---|---|---|"]
+    for it, env in rows:
+        out.append(f"| {it.index} | {'yes' if env['ok'] else 'no'} | {_fmt(env['overshoot_percent'], 3)} | "
+                   f"{_fmt(env['settle_over_allowed'], 3)} | {_fmt(env['sse_over_allowed'], 3)} | "
+                   f"{env['misses']} of {env['steps']} |")
+    return out
+
+
 def report_text(result: AutotuneResult) -> str:
     """The Markdown report (every number from ``result``)."""
     s = result.settings
@@ -95,6 +114,7 @@ def report_text(result: AutotuneResult) -> str:
                      f"{_fmt(it.step_ratio, 3)} | {_fmt(it.mean_ratio, 3)} | {_fmt(it.settling_ratio, 3)} | "
                      f"{_fmt(it.raw_overshoot_percent, 3)} / {_fmt(it.raw_settling_ratio, 3)} | "
                      f"{_fmt(it.noise_rpm, 2)} | {it.outcome} |")
+    lines += _envelope_lines(result)
     lines += ["", "Per segment (the log as it is):", "",
               "| run | segment | overshoot % | settling s | limit s | ratio |", "|---|---|---|---|---|---|"]
     for it in result.iterations:

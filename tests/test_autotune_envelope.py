@@ -70,9 +70,13 @@ def test_the_verification_requires_the_envelope_on_the_centre():
     box = widened_box(PAPER_MODEL, {}, (0.01, 0.01, 0.02))
     profile_only = predicted_metrics(NEAR, box, AutotuneSettings())
     assert profile_only["ok"]  # the run's profile alone accepts it
-    predicted = predicted_metrics(NEAR, box, AutotuneSettings(envelope=True))
-    check = check_envelope(NEAR, box.centre, default_envelope(box.models()))
+    env = default_envelope([box.centre])  # a nominal design's envelope: its model's
+    reported = predicted_metrics(NEAR, box, AutotuneSettings(envelope=True))
+    predicted = predicted_metrics(NEAR, box, AutotuneSettings(envelope=True), design_envelope=env)
+    check = check_envelope(NEAR, box.centre, env)
     assert not check.ok
+    # Without the design's envelope (a designer that knows none) it is reported, not required.
+    assert reported["envelope"]["ok"] is False and reported["ok"]
     assert predicted["envelope"]["ok"] is False and not predicted["ok"]
     assert predicted["envelope"]["settle_over_allowed"] == check.worst()["settle_over_allowed"] > 1.0
     assert predicted["envelope"]["design_targets"]["overshoot_percent"] == 1.7
@@ -133,3 +137,21 @@ def test_envelope_excess_is_the_worst_figure_against_its_target():
     assert envelope_excess(check) == max(w["overshoot_percent"] / 2.0, w["settle_over_allowed"],
                                          w["sse_over_allowed"])
     assert (envelope_excess(check) <= 1.0) == check.ok
+
+
+def test_the_report_shows_the_envelope_each_design_was_verified_on():
+    from types import SimpleNamespace
+
+    from servotune.autotune_report import _envelope_lines
+
+    box = widened_box(PAPER_MODEL, {}, (0.01, 0.01, 0.02))
+    predicted = predicted_metrics(NEAR, box, AutotuneSettings(envelope=True))
+    result = SimpleNamespace(iterations=[SimpleNamespace(index=1, design=SimpleNamespace(predicted=predicted))])
+    lines = _envelope_lines(result)
+    env = predicted["envelope"]
+    assert "1.7 %" in lines[1] and "1.8 × the limit, 0.27 s" in lines[1]
+    assert lines[-1] == (f"| 1 | no | {env['overshoot_percent']:.3g} | {env['settle_over_allowed']:.3g} | "
+                         f"{env['sse_over_allowed']:.3g} | {env['misses']} of {env['steps']} |")
+    paper = SimpleNamespace(iterations=[SimpleNamespace(index=1, design=SimpleNamespace(
+        predicted=predicted_metrics(NEAR, box, AutotuneSettings())))])
+    assert _envelope_lines(paper) == []  # no envelope, no section

@@ -593,7 +593,9 @@ def test_a_second_autotune_into_the_same_folder_is_refused(tmp_path, plant_file,
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("setpoint, signs", [(50.0, (1, -1, 1)), (800.0, (-1, 1, 1))])
+# 200 RPM on K+T-L+: a corner where a design at the nominal targets held them only on the box's
+# centre and missed them on the true plant (2.65 %), before the designs aimed inside them.
+@pytest.mark.parametrize("setpoint, signs", [(50.0, (1, -1, 1)), (800.0, (-1, 1, 1)), (200.0, (1, -1, 1))])
 def test_the_command_tunes_the_envelope_pid_at_any_setpoint(tmp_path, setpoint, signs):
     """Issue 19: `servotune autotune` (the envelope and the 2-DOF PID designer by default) at a low and
     a high set-point on a corner plant: a controller is written, and it holds the envelope on the true
@@ -614,6 +616,7 @@ def test_the_command_tunes_the_envelope_pid_at_any_setpoint(tmp_path, setpoint, 
     assert isinstance(ctrl, PidController) and ctrl.anti_windup == "back-calculation"
     check = check_envelope(ctrl, truth, Envelope.from_dict(data["envelope"]))
     assert check.ok, check.worst()
+    assert data["autotune"]["predicted"]["envelope"]["ok"]  # what the verification required, on the centre
 
 
 @pytest.mark.parametrize("flag, expected", [([], None), (["--design", "pid"], None),
