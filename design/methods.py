@@ -257,9 +257,6 @@ def _mirrored_set(options: _Set) -> _Set:
     return replace(options, ci95=ci, model_set=ms)
 
 
-
-
-# The options of some method of the registry (each method names its own class).
 @dataclass(frozen=True)
 class PidPathOptions:
     """The PID with a designed set-point path and a reference governor (``pid-path``;
@@ -283,7 +280,21 @@ class PidPathOptions:
         if self.model_set is not None:
             object.__setattr__(self, "model_set", tuple(self.model_set))
 
+    def mirrored(self) -> PidPathOptions:
+        """The options for the mirrored plant of a reverse-acting design: K's interval and the set mirrored.
 
+        Returns
+        -------
+        PidPathOptions
+        """
+        from servotune.design.reverse_acting import mirrored_interval, mirrored_model
+
+        ci = None if self.ci95 is None else {k: (mirrored_interval(v) if k == "K" else v) for k, v in self.ci95.items()}
+        ms = None if self.model_set is None else tuple(mirrored_model(m) for m in self.model_set)
+        return replace(self, ci95=ci, model_set=ms)
+
+
+# The options of some method of the registry (each method names its own class).
 MethodOptions = NoOptions | RuleOptions | PidnnOptOptions | PidOptOptions | PidPathOptions
 
 

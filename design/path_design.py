@@ -52,7 +52,7 @@ COMMAND_FRACTION = 0.98
 TRACKING_TI = 2.5  # back-calculation Kt = this / Ti (bench: 5 1/s on the CE110 against 20)
 # The LP's rows: every sample to 1.5 s (the path acts for 1 s), then every 5th to 3 s, where only the loop
 # itself still moves (a relaxation: with every 20th after 0.8 s, the LP hid a 15 % overshoot at 0.82 s).
-LP_SETTINGS = {"horizon_s": 3.0, "thin_after_s": 1.5, "thin_every": 5}
+LP_HORIZON_S, LP_THIN_AFTER_S, LP_THIN_EVERY = 3.0, 1.5, 5
 _NEIGHBOURS = ((1.0, 1.0, 1.0), (1.0, 0.8, 1.0), (0.9, 1.0, 1.0), (1.0, 1.25, 1.0), (1.1, 0.8, 1.0))
 
 
@@ -168,8 +168,9 @@ def design_path_pid(model: FopdtModel, models: Sequence[FopdtModel], sample_time
             continue
         reqs = requirements_for(models, ni, corners, level, sample_time_s, u_lim,
                                 paper_overshoot_fraction=ROBUST_OVERSHOOT_TARGET)
-        lp = prefilter_lp(fb, models, reqs, sample_time_s=sample_time_s, command_limit_v=COMMAND_FRACTION * u_lim,
-                          path_length_s=PATH_LENGTH_S, **LP_SETTINGS)
+        lp = prefilter_lp(tuple(float(v) for v in fb), models, reqs, horizon_s=LP_HORIZON_S,
+                          sample_time_s=sample_time_s, thin_after_s=LP_THIN_AFTER_S, thin_every=LP_THIN_EVERY,
+                          command_limit_v=COMMAND_FRACTION * u_lim, path_length_s=PATH_LENGTH_S)
         tried.append({"gains": fb.tolist(), "level": level, "ms": [ms_n, ms_c], "violation": lp.violation})
         if progress is not None:
             progress(f"path LP at R = {level:g}: Kp {fb[0]:.3g}, Ki {fb[1]:.3g} 1/s, Kd {fb[2]:.3g} s: "
@@ -182,7 +183,7 @@ def design_path_pid(model: FopdtModel, models: Sequence[FopdtModel], sample_time
         raise ValueError("no feedback of the path design meets its sensitivity bounds or the command limit")
     level, fb, lp, ms_n, ms_c = best
     assert lp.taps is not None  # (best only holds solved LPs)
-    controller = path_controller(fb, lp.taps, model, sample_time_s, u_min_v, u_max_v)
+    controller = path_controller(tuple(float(v) for v in fb), lp.taps, model, sample_time_s, u_min_v, u_max_v)
     return PathDesign(controller, float(level), float(lp.violation), lp.binding, ms_n, ms_c, tuple(tried))
 
 
@@ -259,8 +260,8 @@ def path_verification(controller: PathPidController, model: FopdtModel, models: 
     for m in models:
         step = simulate_steps(controller, m, [(0.0, paper_step_rpm)])[0]
         limit = held_input_limit_s(m, 0.0, paper_step_rpm, controller.sample_time_s, u_min_v, u_max_v)
-        settled = step.settling_time_s is not None and limit
-        ratios.append(step.settling_time_s / limit if settled else math.inf)
+        settling = step.settling_time_s
+        ratios.append(settling / limit if settling is not None and limit else math.inf)
     worst = max(ratios)
     return {"corners": {**corners.worst(), "ok": corners.ok}, "worst_paper_ratio": worst,
             "ok": bool(corners.ok and math.isfinite(worst))}

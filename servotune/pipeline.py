@@ -752,8 +752,9 @@ def _robust_files(side: SideProcess | None, found: Identified, plan: DesignPlan,
     """:func:`robust_designs`' files: from the second process (its progress lines printed now), or made here."""
     if side is not None:
         files, lines = side.result()
-        for line in lines if progress is not None else ():
-            progress(line)
+        for line in cast(list, lines):
+            if progress is not None:
+                progress(line)
         return cast(dict, files)
     if progress is not None:
         progress(f"designing pid-opt and pid-path robust over {label} and the envelope")
