@@ -578,6 +578,9 @@ def design_pidnn(model: FopdtModel, box: ModelBox, robust: bool, settings: Autot
 # the nominal targets on its design model, is made once more with a larger search before the
 # verification sees it, and the better of the two is kept (:func:`envelope_excess`).
 PID_RETRY_SCALES = (1, 2)
+# Where neither design aimed inside the targets meets its own windows and the nominal envelope (a
+# long-delay plant such as random motor 1 of bench/motor.py, L 53 ms: margin 1.3 and 1.8 at 1.7 %,
+# 5.7 % on a corner's first step), one more is made at the nominal targets themselves.
 
 
 def envelope_excess(check: EnvelopeCheck) -> float:
@@ -626,22 +629,27 @@ def design_pid(model: FopdtModel, box: ModelBox, robust: bool, settings: Autotun
     env = default_envelope(models, u)
     loop = DesignLoop(sample_time_s=settings.sample_time_s, u_min_v=-u, u_max_v=u)
     best: tuple = ()
-    for scale in PID_RETRY_SCALES:
+    attempts = [(scale, settings.envelope_design_targets()) for scale in PID_RETRY_SCALES] + [(1, None)]
+    for n, (scale, targets) in enumerate(attempts):
         search = SearchSettings(candidates=scale * PID_ENVELOPE_CANDIDATES, starts=scale * PID_ENVELOPE_STARTS)
         options = PidOptOptions(robust=robust, model_set=tuple(models) if robust else None, envelope=env,
-                                settings=search, envelope_targets=settings.envelope_design_targets())
+                                settings=search, envelope_targets=targets)
         data = design_controller_file(model, "pid-opt", loop, options, progress=progress)
         ctrl = controller_from_dict(data, "the autotune's design")
         margin = data["optimisation"]["judgement"]["margin"]
         check = check_envelope(ctrl, model, env)
-        excess = envelope_excess(check)
-        if not best or excess < best[0]:
-            best = (excess, ctrl, data)
-        if margin is not None and margin <= 1.0 and check.ok:
+        held = margin is not None and margin <= 1.0 and check.ok
+        # The first design that meets its own windows and the nominal envelope; else the nearest to it.
+        key = (not held, envelope_excess(check), margin if margin is not None else math.inf)
+        if not best or key < best[0]:
+            best = (key, ctrl, data)
+        if held:
             break
-        if progress is not None and scale != PID_RETRY_SCALES[-1]:
+        if progress is not None and n + 1 < len(attempts):
+            again = (f"{attempts[n + 1][0]} times the pre-search and starts" if attempts[n + 1][1] is not None
+                     else "the nominal targets themselves")
             progress(f"the design misses its own targets (margin {margin:.3g}) or the nominal envelope (worst "
-                     f"{excess:.3g} of the targets): again with {PID_RETRY_SCALES[-1]} times the pre-search and starts")
+                     f"{key[1]:.3g} of the targets): again with {again}")
     return best[1], best[2]
 
 

@@ -115,20 +115,25 @@ def _fake_designs(monkeypatch, outcomes: list) -> list:
 
 
 @pytest.mark.parametrize("outcomes, chosen, designs", [
-    ([(0.95, 0.9)], 1, 1),                  # meets its own targets and the envelope: once
-    ([(0.95, 1.03), (0.97, 0.8)], 2, 2),    # misses the envelope on its model: again, the second kept
-    ([(3.0, 0.9), (2.0, 1.2)], 1, 2),       # misses its own targets: again, the nearer (first) kept
-    ([(1.2, 1.5), (1.1, 1.1)], 2, 2),       # both miss: the nearer one
+    ([(0.95, 0.9)], 1, 1),                                  # meets its own targets and the envelope: once
+    ([(0.95, 1.03), (0.97, 0.8)], 2, 2),                    # misses the envelope on its model: again, the second kept
+    ([(3.0, 0.9), (2.0, 1.2), (0.9, 0.95)], 3, 3),          # both aimed inside miss their own targets: the
+                                                            # design at the nominal targets, which meets them
+    ([(3.0, 0.9), (2.0, 1.2), (1.5, 1.3)], 1, 3),           # all three miss: the nearest to the envelope
+    ([(1.2, 1.5), (1.1, 1.1), (1.3, 1.4)], 2, 3),           # all three miss: the nearest
 ])
 def test_a_design_that_misses_the_envelope_is_made_again_and_the_nearer_kept(monkeypatch, outcomes, chosen,
                                                                               designs):
+    """Aimed inside the targets at 1× and 2× the search, then at the nominal targets themselves (random
+    motor 1 of bench/motor.py: both aimed designs miss their corners' windows, the third holds)."""
     seen = _fake_designs(monkeypatch, outcomes)
     settings = AutotuneSettings(envelope=True)
     box = ModelBox(PAPER_MODEL, {"K": (0.9, 1.0), "T": (0.4, 0.5), "L": (0.03, 0.035)})
     ctrl, data = design_pid(PAPER_MODEL, box, False, settings)
     assert data["n"] == chosen and ctrl is data and len(seen) == designs
-    assert all(o.envelope_targets == settings.envelope_design_targets() for o in seen)
-    assert [o.settings.candidates for o in seen] == [s * seen[0].settings.candidates for s in (1, 2)][:designs]
+    expected_targets = [settings.envelope_design_targets()] * 2 + [None]
+    assert [o.envelope_targets for o in seen] == expected_targets[:designs]
+    assert [o.settings.candidates for o in seen] == [s * seen[0].settings.candidates for s in (1, 2, 1)][:designs]
 
 
 def test_envelope_excess_is_the_worst_figure_against_its_target():
