@@ -270,11 +270,10 @@ def prefilter_lp(gains: Sequence[float], models: Sequence[FopdtModel], requireme
         return PrefilterBound(_gains(gains), math.inf, ("command limit",), None)
     if res.status != 0:
         raise RuntimeError(f"the prefilter LP did not solve: {res.message}")
-    x = res.x
-    slack_left = b - a @ x
+    slack_left = b - a @ res.x
     active = sorted({lab for lab, sl in zip(labels, slack_left, strict=True) if sl <= 1e-7})
     taps = np.zeros(n)
-    taps[:m] = x[:-1]
+    taps[:m] = res.x[:-1]
     return PrefilterBound(_gains(gains), float(res.x[-1]), tuple(active), taps)
 
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -89,6 +89,9 @@ class PathPidController:
     sample_time_s: float = 0.01
     u_min_v: float = -10.0
     u_max_v: float = 10.0
+    # The taps and the response as arrays, made once: the rig's loop steps every 10 ms.
+    _taps_a: np.ndarray = field(init=False, repr=False, compare=False)
+    _resp_a: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name in ("kp", "ki_per_s", "kd_s", "tracking_gain_per_s", "governor_limit_v", "sample_time_s",
@@ -105,9 +108,8 @@ class PathPidController:
             if not lo <= len(values) <= PATH_TAPS_MAX or not all(math.isfinite(v) for v in values):
                 raise ValueError(f"{name} must hold {lo}..{PATH_TAPS_MAX} finite numbers")
             object.__setattr__(self, name, values)
-
-    def _taps(self) -> np.ndarray:
-        return np.asarray(self.path_taps)
+        object.__setattr__(self, "_taps_a", np.asarray(self.path_taps, dtype=float))
+        object.__setattr__(self, "_resp_a", np.asarray(self.governor_response_v, dtype=float))
 
     def initial_state(self, r: FloatOrArray = 0.0, y: FloatOrArray = 0.0, u: FloatOrArray = 0.0) -> PathPidState:
         """The state whose first step at (r, y) outputs ``u``: the path's history at r, the
@@ -125,7 +127,7 @@ class PathPidController:
         shape = np.broadcast_shapes(np.shape(r), np.shape(y), np.shape(u))
         r_a, y_a, u_a = (np.broadcast_to(np.asarray(v, dtype=float), shape).copy() for v in (r, y, u))
         ts = self.sample_time_s
-        integral = u_a + self.kp * y_a - float(np.sum(self._taps())) * r_a - self.ki_per_s * ts * (r_a - y_a)
+        integral = u_a + self.kp * y_a - float(np.sum(self._taps_a)) * r_a - self.ki_per_s * ts * (r_a - y_a)
         history = np.repeat(r_a[None, ...], len(self.path_taps), axis=0)
         predicted = np.repeat(u_a[None, ...], max(len(self.governor_response_v), 1), axis=0)
         return PathPidState(_scalar(integral), _scalar(y_a), history, _scalar(0.0 * y_a), _scalar(r_a), predicted,
@@ -147,7 +149,7 @@ class PathPidController:
         ndarray
             d, between 0 and ``want``: 0 when no part of it is admissible.
         """
-        resp = np.asarray(self.governor_response_v).reshape((-1,) + (1,) * (base.ndim - 1))
+        resp = self._resp_a.reshape((-1,) + (1,) * (base.ndim - 1))
         lim = self.governor_limit_v
         moves = np.abs(resp) > _TINY
         safe = np.where(moves, resp, 1.0)
@@ -182,7 +184,7 @@ class PathPidController:
             bias = np.asarray(state.u_prev_v, dtype=float) - predicted[0]
             predicted = np.concatenate([predicted[1:], predicted[-1:]], axis=0)
             d = self.governed_increment(want, predicted + bias)
-            resp = np.asarray(self.governor_response_v).reshape((-1,) + (1,) * (predicted.ndim - 1))
+            resp = self._resp_a.reshape((-1,) + (1,) * (predicted.ndim - 1))
             predicted = predicted + d * resp
         else:
             d = want
@@ -190,7 +192,7 @@ class PathPidController:
         history = np.concatenate([np.broadcast_to(governed, state.history_v.shape[1:])[None, ...],
                                   state.history_v[:-1]], axis=0)
         integral = state.integral_v + self.ki_per_s * ts * (governed - y_a) + state.correction_v
-        path = np.tensordot(self._taps(), history, 1)
+        path = np.tensordot(self._taps_a, history, 1)
         raw = integral - self.kp * y_a - self.kd_s * (y_a - state.y_prev_v) / ts + path
         u = np.clip(raw, self.u_min_v, self.u_max_v)
         correction = self.tracking_gain_per_s * ts * (u - raw)
